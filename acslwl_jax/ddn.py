@@ -1,0 +1,453 @@
+"""The agent's dynamic decision network (DDN): CPT tensors, hidden-variable masks, prediction, MEU.
+
+SPEC §2 (paper §3.4 and the appendix "Transition Probabilities"). Chance variables at t and t+1 are
+X in (D, HA, BT, TVF) with 5, 11, 2, 2 categories; the decisions are SF (5) and SA (11), 55 joint
+actions. Each X_{t+1} has parents X_t, SF_t, SA_t and, when X is a child of the hidden variable,
+HV_t. Structure is data: the binary HV is always present in the tensors::
+
+    cpts[X][x', x, sf, sa, h] = P(X_{t+1} = x' | X_t = x, SF = sf, SA = sa, HV_t = h)
+    hv[d, ha, bt, tvf]        = P(HV_t = 1 | pa(HV)_t)   (constant along non-parent axes)
+
+so that the predictive distribution of the next observation x' = (D', HA', BT', TVF') is the
+mixture of two products (SPEC §2 "MEU")::
+
+    P(x' | x_t, a) = sum_h P(HV = h | x_t) prod_X cpts[X][x'_X, x_{t,X}, a, h].
+
+"No HV" is ``hv == 0`` (then the mixture is the h = 0 product exactly); a non-child X has equal h
+slices. Every function below is pure, jit-able and vmap-able over models (stacked ``DDN`` pytrees)
+and over states; ``paper_prior`` and ``check_ddn`` are host-side (NumPy) by design.
+
+Expected utility and MEU (paper §5.1.1, eq:MEU)::
+
+    EU(a)  = E_{P(x' | x_t, a)} [U(x', a)],     a* = argmax_a EU(a),     MEU(t) = EU(a*),
+
+computed exactly and factorised (see ``expected_utility``), never by sampling.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from acslwl_jax import utility as _u
+
+Array = jax.Array
+
+# Cardinalities (SPEC §2). Observation variables are ordered (D, HA, BT, TVF) everywhere.
+N_D, N_HA, N_BT, N_TVF = 5, 11, 2, 2
+N_SF, N_SA = 5, 11
+N_HV = 2
+N_ACTIONS = N_SF * N_SA  # 55 joint actions, flat index sf * 11 + sa
+OBS_CARDS = (N_D, N_HA, N_BT, N_TVF)
+OBS_NAMES = ("D", "HA", "BT", "TVF")
+CPT_SHAPES = tuple((n, n, N_SF, N_SA, N_HV) for n in OBS_CARDS)
+# (5,5,5,11,2), (11,11,5,11,2), (2,2,5,11,2), (2,2,5,11,2)
+HV_SHAPE = OBS_CARDS  # (5, 11, 2, 2)
+
+
+class DDN(NamedTuple):
+    """The agent's DDN as a pytree of arrays (SPEC §2; shapes without a batch axis).
+
+    Attributes:
+      cpts: 4 arrays in the order (D, HA, BT, TVF); ``cpts[X][x_next, x_prev, sf, sa, h]``, shapes
+        (5,5,5,11,2), (11,11,5,11,2), (2,2,5,11,2), (2,2,5,11,2). Column-stochastic: the sum over
+        axis 0 is 1 for every (x_prev, sf, sa, h).
+      hv: float[5, 11, 2, 2], ``P(HV_t = 1 | D_t, HA_t, BT_t, TVF_t)`` over the full joint of x_t
+        (a table depending only on the masked parents is constant along the other axes).
+        All zeros means "no hidden variable".
+      parents: bool[4], HV parent mask over (D, HA, BT, TVF) at time t.
+      children: bool[4], HV child mask over (D, HA, BT, TVF) at time t+1; for a non-child X,
+        ``cpts[X][..., 1] == cpts[X][..., 0]``.
+    """
+
+    cpts: tuple  # (Array[5,5,5,11,2], Array[11,11,5,11,2], Array[2,2,5,11,2], Array[2,2,5,11,2])
+    hv: Array  # float[5, 11, 2, 2]
+    parents: Array  # bool[4]
+    children: Array  # bool[4]
+
+
+# --------------------------------------------------------------------------------------------
+# Paper prior (host side)
+# --------------------------------------------------------------------------------------------
+
+# The appendix HA matrix exactly as printed (row = HA_{t+1}, column = HA_t). "m"/"p" = the -/+
+# superscripts. Reproduced verbatim so that it can be compared with the paper by eye.
+_HA_PRINTED = """
+F1  F1m 0   0   0   0   0   0   0   0   F4p
+F1p F1  F1m 0   0   0   0   0   0   0   0
+0   F1p F1  F2m 0   0   0   0   0   0   0
+0   0   F1p F1  F2m 0   0   0   0   0   0
+0   0   0   F2p F1  F2m 0   0   0   0   0
+0   0   0   0   F2p F1  F3m 0   0   0   0
+0   0   0   0   0   F2p F1  F3m 0   0   0
+0   0   0   0   0   0   F3p F1  F4m 0   0
+0   0   0   0   0   0   0   F3p F1  F4m 0
+0   0   0   0   0   0   0   0   F4p F1  F4m
+F1m 0   0   0   0   0   0   0   0   F4p F1
+"""
+_HA_LAYOUT = tuple(tuple(line.split()) for line in _HA_PRINTED.strip().splitlines())
+
+
+def _ha_functions(p: float) -> dict:
+    """The appendix's F functions of (SF, SA) as float64 arrays [5, 11] (SF, SA = categories)."""
+    sf = np.arange(N_SF, dtype=np.float64)[:, None]
+    sa = np.arange(N_SA, dtype=np.float64)[None, :]
+    s = (sa - 5.0) / 5.0
+    pos = np.maximum(0.0, s) + 0.0 * sf  # broadcast to (5, 11)
+    neg = -np.minimum(0.0, s) + 0.0 * sf
+    fwd = (1.0 - p) * sf / 6.0 + 0.0 * sa
+    return {
+        "F1": p * (1.0 - np.abs(s)) + (1.0 - p) * (1.0 - sf / 6.0),
+        "F1m": p * pos + fwd,
+        "F1p": p * neg,
+        "F2m": p * neg + fwd,
+        "F2p": p * pos,
+        "F3m": p * neg,
+        "F3p": p * pos + fwd,
+        "F4m": p * pos,
+        "F4p": p * neg + fwd,
+        "0": np.zeros((N_SF, N_SA)),
+    }
+
+
+def _paper_prior_np(p: float) -> tuple:
+    """The four appendix CPTs as float64 arrays ``T[x_next, x_prev, sf, sa]`` (no HV axis)."""
+    sf = np.arange(N_SF, dtype=np.float64)[:, None] + np.zeros((1, N_SA))  # (5, 11)
+    sa = np.arange(N_SA, dtype=np.float64)[None, :] + np.zeros((N_SF, 1))  # (5, 11)
+
+    # D: from D = j >= 1 one bin closer with prob SF/6, else stay; D = 0 is (almost) absorbing.
+    t_d = np.zeros((N_D, N_D, N_SF, N_SA))
+    t_d[0, 0] = 0.9999
+    t_d[1, 0] = 0.0001
+    for j in range(1, N_D):
+        t_d[j - 1, j] = sf / 6.0
+        t_d[j, j] = 1.0 - sf / 6.0
+
+    # HA: the printed matrix, entry by entry.
+    f = _ha_functions(p)
+    t_ha = np.stack([np.stack([f[name] for name in row]) for row in _HA_LAYOUT])  # (11, 11, 5, 11)
+
+    # BT: C = P(BT'=0 | BT=0), L = P(BT'=0 | BT=1).
+    c = np.where(sa == 5, 0.99, 0.95)
+    l_ = np.where(sa < 5, 0.5, np.where(sa == 5, 0.6, 0.65))
+    t_bt = np.stack([np.stack([c, l_]), np.stack([1.0 - c, 1.0 - l_])])  # (2, 2, 5, 11)
+
+    # TVF: r = |SA - 5| / 5.
+    r = np.abs(sa - 5.0) / 5.0
+    t_tvf = np.stack(
+        [
+            np.stack([np.full_like(r, 0.9), 0.4 * r + 0.01 * (1.0 - r)]),
+            np.stack([np.full_like(r, 0.1), 0.6 * r + 0.99 * (1.0 - r)]),
+        ]
+    )  # (2, 2, 5, 11)
+    return t_d, t_ha, t_bt, t_tvf
+
+
+def _validate_tables_np(cpts, hv, atol: float, where: str) -> None:
+    """Host-side checks of CPT / HV tables (trailing shapes; any leading batch axes)."""
+    batch = None
+    for name, t, shape in zip(OBS_NAMES, cpts, CPT_SHAPES, strict=True):
+        label = f"{where} table cpts[{name}] (T_{name}[x_next, x_prev, sf, sa, h])"
+        t = np.asarray(t, dtype=np.float64)
+        if t.ndim < 5 or t.shape[-5:] != shape:
+            want = ", ".join(map(str, shape))
+            raise ValueError(f"{label}: shape {t.shape}, expected (..., {want})")
+        if batch is None:
+            batch = t.shape[:-5]
+        elif t.shape[:-5] != batch:
+            raise ValueError(f"{label}: batch shape {t.shape[:-5]} differs from cpts[D]'s {batch}")
+        if not np.all(np.isfinite(t)):
+            raise ValueError(f"{label}: contains NaN or inf")
+        lo, hi = float(t.min()), float(t.max())
+        if lo < -atol or hi > 1.0 + atol:
+            raise ValueError(
+                f"{label}: entries must lie in [0, 1], found range [{lo:.3g}, {hi:.3g}]"
+            )
+        sums = t.sum(axis=-5)  # (..., x_prev, sf, sa, h)
+        err = np.abs(sums - 1.0)
+        if err.max() > atol:
+            idx = np.unravel_index(int(np.argmax(err)), err.shape)
+            *b, x_prev, sf, sa, h = (int(i) for i in idx)
+            at = f"batch {tuple(b)}, " if b else ""
+            raise ValueError(
+                f"{label}: column ({at}x_prev={x_prev}, sf={sf}, sa={sa}, h={h}) sums to "
+                f"{sums[idx]:.8g}, not 1 (atol {atol:g}); CPTs are column-stochastic over axis 0"
+            )
+    if hv is not None:
+        label = f"{where} table hv (P(HV=1 | D, HA, BT, TVF))"
+        hv = np.asarray(hv, dtype=np.float64)
+        if hv.shape != batch + HV_SHAPE:
+            raise ValueError(f"{label}: shape {hv.shape}, expected {batch + HV_SHAPE}")
+        if not np.all(np.isfinite(hv)):
+            raise ValueError(f"{label}: contains NaN or inf")
+        if hv.size and (hv.min() < -atol or hv.max() > 1.0 + atol):
+            raise ValueError(
+                f"{label}: entries must lie in [0, 1], found range [{hv.min():.3g}, {hv.max():.3g}]"
+            )
+
+
+def paper_prior(p: float = 0.2, dtype=None) -> DDN:
+    """The initial DDN of the paper (SPEC §2, paper appendix "Transition Probabilities").
+
+    Built from the appendix formulas, column = value at t, row = value at t+1, SF and SA the
+    category indices (q = SF/6, s = (SA-5)/5, r = |SA-5|/5):
+
+    - D: ``P(D'=j-1 | D=j) = q``, ``P(D'=j | D=j) = 1 - q`` for j >= 1; from D=0: stay 0.9999,
+      to 1 0.0001.
+    - HA: the printed 11 x 11 matrix (wrapping: row 10 of column 0 is F1-, row 0 of column 10
+      is F4+)::
+
+        F1  = p (1 - |s|) + (1-p)(1 - q)
+        F1- = p max(0,s) + (1-p) q      F1+ = p max(0,-s)
+        F2- = p max(0,-s) + (1-p) q     F2+ = p max(0,s)
+        F3- = p max(0,-s)               F3+ = p max(0,s) + (1-p) q
+        F4- = p max(0,s)                F4+ = p max(0,-s) + (1-p) q
+
+      Every column is F1 plus one F-/F+ pair of one index, so it sums to 1 for every (sf, sa).
+    - TVF: from 0: [0.9, 0.1]; from 1: [0.4 r + 0.01 (1-r), 0.6 r + 0.99 (1-r)].
+    - BT: from 0: [C, 1-C], C = 0.99 if SA = 5 else 0.95; from 1: [L, 1-L], L = 0.5 (SA<5),
+      0.6 (SA=5), 0.65 (SA>5).
+
+    The HV slice h=1 is a copy of h=0, ``hv`` is all zeros and both masks are False (no HV).
+    The tables are validated host-side (float64) before returning: every column sums to 1 within
+    1e-6 and every entry lies in [0, 1].
+
+    Args:
+      p: the HA balance between SA and SF (config ``agent.p``), a concrete number in [0, 1].
+      dtype: float dtype of the tables (default: JAX's default float, float32 unless x64).
+    Returns:
+      ``DDN`` with cpts of shapes (5,5,5,11,2), (11,11,5,11,2), (2,2,5,11,2), (2,2,5,11,2).
+    Raises:
+      ValueError: if ``agent.p`` is not in [0, 1].
+    """
+    try:
+        p = float(p)
+    except (TypeError, jax.errors.ConcretizationTypeError) as e:
+        raise TypeError(
+            f"agent.p must be a concrete number (paper_prior is host-side), got {p!r}"
+        ) from e
+    if not (np.isfinite(p) and 0.0 <= p <= 1.0):
+        raise ValueError(f"agent.p must lie in [0, 1], got {p}")
+    tables = tuple(np.repeat(t[..., None], N_HV, axis=-1) for t in _paper_prior_np(p))
+    _validate_tables_np(tables, None, atol=1e-6, where="paper_prior")
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    return DDN(
+        cpts=tuple(jnp.asarray(t, dtype=dtype) for t in tables),
+        hv=jnp.zeros(HV_SHAPE, dtype=dtype),
+        parents=jnp.zeros(4, dtype=bool),
+        children=jnp.zeros(4, dtype=bool),
+    )
+
+
+def check_ddn(model: DDN, atol: float = 1e-5) -> None:
+    """Host-side validation of a DDN (any leading batch axes, e.g. a stack of seeds).
+
+    Checks the shapes (SPEC §2), that every CPT entry is finite and in [0, 1], that every column
+    ``cpts[X][:, x_prev, sf, sa, h]`` sums to 1, that ``hv`` is in [0, 1], that the masks are
+    bool[4], that a non-child X has equal h slices and that ``hv`` is constant along the axes of
+    non-parent variables (all within ``atol``).
+
+    Args:
+      model: a ``DDN`` (concrete arrays; not for use under ``jit``).
+      atol: absolute tolerance.
+    Raises:
+      ValueError: naming the offending table.
+    """
+    if not isinstance(model, DDN):
+        raise ValueError(f"check_ddn expects a DDN, got {type(model).__name__}")
+    if len(model.cpts) != 4:
+        raise ValueError(
+            f"DDN table cpts: expected 4 tables (D, HA, BT, TVF), got {len(model.cpts)}"
+        )
+    _validate_tables_np(model.cpts, model.hv, atol=atol, where="DDN")
+    batch = np.shape(model.hv)[:-4]
+    masks = {}
+    for name in ("parents", "children"):
+        m = np.asarray(getattr(model, name))
+        if m.shape != batch + (4,) or m.dtype != np.bool_:
+            raise ValueError(
+                f"DDN mask {name}: expected bool{list(batch + (4,))}, got {m.dtype}{list(m.shape)}"
+            )
+        masks[name] = m.reshape(-1, 4)
+    n = masks["children"].shape[0]
+    for i, (name, t) in enumerate(zip(OBS_NAMES, model.cpts, strict=True)):
+        t = np.asarray(t, dtype=np.float64).reshape((n,) + CPT_SHAPES[i])
+        gap = np.abs(t[..., 1] - t[..., 0]).reshape(n, -1).max(axis=1)
+        bad = (~masks["children"][:, i]) & (gap > atol)
+        if bad.any():
+            raise ValueError(
+                f"DDN table cpts[{name}]: {name} is not an HV child but its h=1 slice differs from "
+                f"h=0 by {gap[bad].max():.3g} (model {int(np.argmax(bad))} of the batch)"
+            )
+    hv = np.asarray(model.hv, dtype=np.float64).reshape((n,) + HV_SHAPE)
+    for i, name in enumerate(OBS_NAMES):
+        spread = (hv.max(axis=1 + i) - hv.min(axis=1 + i)).reshape(n, -1).max(axis=1)
+        bad = (~masks["parents"][:, i]) & (spread > atol)
+        if bad.any():
+            raise ValueError(
+                f"DDN table hv: {name} is not an HV parent but P(HV=1 | .) varies along {name} by "
+                f"{spread[bad].max():.3g} (model {int(np.argmax(bad))} of the batch)"
+            )
+
+
+def with_hidden_variable(model: DDN, parents, children) -> DDN:
+    """Set the HV parent / child masks (SPEC §4 XM structure); the tables are left unchanged.
+
+    Args:
+      model: a ``DDN``.
+      parents: bool[4] over (D, HA, BT, TVF) at t.
+      children: bool[4] over (D, HA, BT, TVF) at t+1.
+    Returns:
+      the ``DDN`` with the new masks.
+    """
+    return model._replace(
+        parents=jnp.asarray(parents).astype(bool), children=jnp.asarray(children).astype(bool)
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Inference (jit / vmap-able)
+# --------------------------------------------------------------------------------------------
+
+
+def hv_probability(model: DDN, x) -> Array:
+    """``P(HV_t = 1 | x_t) = hv[x_t]`` (SPEC §2; depends only on the HV parents by construction).
+
+    Args:
+      model: a ``DDN``.
+      x: int32[4], the observation x_t ordered (D, HA, BT, TVF).
+    Returns:
+      float scalar.
+    """
+    x = jnp.asarray(x)
+    return model.hv[x[0], x[1], x[2], x[3]]
+
+
+def _hv_weights(model: DDN, x) -> Array:
+    """``[P(HV=0 | x), P(HV=1 | x)]``, float[2]."""
+    ph = hv_probability(model, x)
+    return jnp.stack([1.0 - ph, ph])
+
+
+def transition_columns(model: DDN, x) -> tuple:
+    """The CPT columns of the observed x_t, gathered once per step.
+
+    ``C_X[x', sf, sa, h] = cpts[X][x', x_{t,X}, sf, sa, h]``.
+
+    Args:
+      model: a ``DDN``.
+      x: int32[4], x_t ordered (D, HA, BT, TVF).
+    Returns:
+      tuple of 4 arrays, shapes [5,5,11,2], [11,5,11,2], [2,5,11,2], [2,5,11,2].
+    """
+    x = jnp.asarray(x)
+    return tuple(t[:, x[i]] for i, t in enumerate(model.cpts))
+
+
+def predictive(model: DDN, x, action) -> tuple:
+    """Predictive marginals ``P(X' | x_t, a) = sum_h P(h | x_t) cpts[X][:, x_{t,X}, sf, sa, h]``.
+
+    Used by the observation surprise test (SPEC §3). Since the X_{t+1} are independent given
+    (x_t, a, h), these are exactly the marginals of ``predictive_joint``.
+
+    Args:
+      model: a ``DDN``.
+      x: int32[4], x_t ordered (D, HA, BT, TVF).
+      action: int32[2], (sf, sa).
+    Returns:
+      tuple of 4 probability vectors, shapes [5], [11], [2], [2].
+    """
+    x = jnp.asarray(x)
+    action = jnp.asarray(action)
+    w = _hv_weights(model, x)  # (2,)
+    return tuple(
+        jnp.sum(t[:, x[i], action[0], action[1], :] * w, axis=-1) for i, t in enumerate(model.cpts)
+    )
+
+
+def predictive_joint(model: DDN, x, action) -> Array:
+    """Predictive joint of the next observation (SPEC §2 "MEU", paper §5.1.1).
+
+    ``P(x' | x_t, a) = sum_h P(HV=h | x_t) prod_X cpts[X][x'_X, x_{t,X}, sf, sa, h]``, a mixture
+    of two product distributions (one product when ``P(HV=1 | x_t) = 0``).
+
+    Args:
+      model: a ``DDN``.
+      x: int32[4], x_t ordered (D, HA, BT, TVF).
+      action: int32[2], (sf, sa).
+    Returns:
+      float[5, 11, 2, 2] over (D', HA', BT', TVF'), summing to 1.
+    """
+    x = jnp.asarray(x)
+    action = jnp.asarray(action)
+    c_d, c_ha, c_bt, c_tvf = (t[:, x[i], action[0], action[1], :] for i, t in enumerate(model.cpts))
+    per_h = (
+        c_d[:, None, None, None, :]
+        * c_ha[None, :, None, None, :]
+        * c_bt[None, None, :, None, :]
+        * c_tvf[None, None, None, :, :]
+    )  # (5, 11, 2, 2, h)
+    return jnp.sum(per_h * _hv_weights(model, x), axis=-1)
+
+
+def expected_utility(model: DDN, x) -> Array:
+    """Expected utility of all 55 joint actions (paper §5.1.1 eq:MEU, SPEC §2), exact, factorised.
+
+    Given HV = h the next observation variables are independent, and the utility
+    (eq:utility_function) is ``1[BT'=0] (-2 D' - |HA'-5| + 10 TVF') - 10 * 1[BT'=1] - E(a)``, so::
+
+        E[U | x_t, a, h] = P(BT'=0 | h) (E[-2 D' | h] + E[-|HA'-5| | h] + 10 P(TVF'=1 | h))
+                           + P(BT'=1 | h) (-10)
+        EU(a) = sum_h P(HV=h | x_t) E[U | x_t, a, h] - E_SF(sf) - E_SA(sa),
+
+    with every expectation taken under the CPT columns of x_t. This is exactly
+    ``sum_{x'} P(x' | x_t, a) U(x', a)`` over the 220 outcomes without materialising the
+    220 x 55 joint (elementwise products and sums only: exact in the input dtype on every backend).
+
+    Args:
+      model: a ``DDN``.
+      x: int32[4], x_t ordered (D, HA, BT, TVF).
+    Returns:
+      float[5, 11], ``EU[sf, sa]``.
+    """
+    c_d, c_ha, c_bt, c_tvf = transition_columns(model, x)  # [n_X, 5, 11, 2]
+    dt = c_d.dtype
+    w_d = (_u.W_DEPTH * jnp.arange(N_D, dtype=dt))[:, None, None, None]  # (5, 1, 1, 1)
+    w_ha = (_u.W_HEADING * jnp.abs(jnp.arange(N_HA, dtype=dt) - _u.HA_CENTRE))[:, None, None, None]
+    good = jnp.sum(w_d * c_d, axis=0) + jnp.sum(w_ha * c_ha, axis=0) + _u.W_TVF * c_tvf[1]
+    eu_h = c_bt[0] * good + c_bt[1] * _u.BUMP_UTILITY  # (5, 11, 2) over (sf, sa, h)
+    eu = jnp.sum(eu_h * _hv_weights(model, x), axis=-1)  # (5, 11)
+    return eu - jnp.asarray(_u.ENERGY_TABLE, dtype=dt)
+
+
+def argmax_action(eu) -> tuple:
+    """MEU decision from an EU table: ``a* = argmax EU``, ties to the lowest flat index sf*11+sa.
+
+    Args:
+      eu: float[..., 5, 11], ``EU[sf, sa]``.
+    Returns:
+      ``(action, meu)``: int32[..., 2] (sf, sa) and float[...] ``EU(a*)``.
+    """
+    eu = jnp.asarray(eu)
+    flat = eu.reshape(eu.shape[:-2] + (N_ACTIONS,))
+    idx = jnp.argmax(flat, axis=-1)  # first maximal index
+    action = jnp.stack([idx // N_SA, idx % N_SA], axis=-1).astype(jnp.int32)
+    meu = jnp.take_along_axis(flat, idx[..., None], axis=-1)[..., 0]
+    return action, meu
+
+
+def select_action(model: DDN, x) -> tuple:
+    """MEU action (paper §5.1.1 eq:MEU): ``a* = argmax_a EU(a)``, ``MEU(t) = EU(a*)``.
+
+    Ties go to the lowest flat index ``sf * 11 + sa`` (SPEC §2).
+
+    Args:
+      model: a ``DDN``.
+      x: int32[4], x_t ordered (D, HA, BT, TVF).
+    Returns:
+      ``(action, meu)``: int32[2] (sf, sa) and a float scalar.
+    """
+    return argmax_action(expected_utility(model, x))
