@@ -3,6 +3,7 @@
 import os
 import pathlib
 
+import acslwl_jax  # noqa: F401  (pins the XLA CPU ISA before the backend starts)
 import jax
 
 _CACHE = pathlib.Path(os.environ.get("ACSLWL_TEST_CACHE", pathlib.Path.home() / ".cache" / "acslwl-jax-tests"))

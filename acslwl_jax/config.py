@@ -1,0 +1,362 @@
+"""Structured configuration: Hydra schemas for every group, and the validation pass.
+
+Configuration enters the engine only through :func:`load_config`, which turns a Hydra/OmegaConf
+``DictConfig`` (or a plain mapping, or nothing: the embedded defaults) into a validated
+:class:`Config` of plain dataclasses *before anything is traced*. Every invalid value raises one
+:class:`ConfigError` naming the key, the value and the allowed range.
+
+The defaults follow ``SPEC.md`` (section numbers in the field comments). A variant that changes a
+claim's outcome is a named configuration under ``conf/``, never a changed default here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+ENV_KINDS = ("detour",)
+INITIAL_DDNS = ("paper", "learned", "file")
+TEST_MODES = ("per_step", "pooled")
+EM_METHODS = ("hard", "gradient")
+EM_INITS = ("threshold", "sample")
+EM_DATA = ("epoch", "cumulative")
+PHASE1_ESTIMATORS = ("mle", "map")
+PRECISIONS = ("float32", "float64")
+
+
+class ConfigError(ValueError):
+    """An invalid configuration value; the message names the key, the value and what is allowed."""
+
+    def __init__(self, key: str, value: Any, allowed: str):
+        self.key, self.value, self.allowed = key, value, allowed
+        super().__init__(f"invalid config value {key}={value!r}: {allowed}")
+
+
+@dataclass
+class EnvConfig:
+    """The detour environment (SPEC §1)."""
+
+    kind: str = "detour"  # detour | model_world (a world sampled from a known DDN, see docs/validity.md)
+    width: float = 10.0  # arena x in [0, width]
+    height: float = 15.0  # arena y in [0, height]
+    target: list[float] = field(default_factory=lambda: [10.0, 7.5])
+    start: list[float] = field(default_factory=lambda: [1.0, 7.5])  # agent centre at reset
+    orientation: float = 0.0  # heading alpha (radians), constant
+    agent_side: float = 0.75  # side of the axis-aligned agent square
+    barrier: bool = True  # fence present (phase 2) or not (phase 1)
+    barrier_start: list[float] = field(default_factory=lambda: [4.5, 1.5])
+    barrier_end: list[float] = field(default_factory=lambda: [4.5, 15.0])
+    spike_gap: float = 0.5  # distance between spike centres along the barrier
+    spike_length: float = 0.5  # spike segment length, perpendicular to the barrier
+    tactile_range: float = 2.0  # BT = 1 iff inf-norm distance to a spike centre <= this
+    visual_range: float = 2.0  # TVF needs D <= this
+    reach_radius: float = 0.5  # episode ends when D <= this
+
+
+@dataclass
+class WorldConfig:
+    """The model world (env.kind=model_world): observations sampled from a known DDN."""
+
+    effect: float = 0.0  # 0 = no latent, 1 = children fully switched when L = 1
+    parents: list[str] = field(default_factory=lambda: ["BT", "D"])  # parents of the latent L
+    children: list[str] = field(default_factory=lambda: ["BT", "D"])  # children of L
+    latent_rate: float = 0.5  # P(L=1 | parents) in the parent cells where L is active
+
+
+@dataclass
+class AgentConfig:
+    """The agent's initial DDN (SPEC §2)."""
+
+    p: float = 0.2  # weight of SA vs SF in the HA transition (appendix)
+    initial_ddn: str = "paper"  # paper | learned (phase 1) | file (agent.cpt_file)
+    cpt_file: str | None = None  # .npz with arrays cpt_D, cpt_HA, cpt_BT, cpt_TVF when initial_ddn=file
+
+
+@dataclass
+class SurpriseConfig:
+    """Surprise statistics and tests (SPEC §3, §4)."""
+
+    alpha: float = 0.05  # level of the observation surprise test
+    p_floor: float = 1e-12  # probabilities clipped to [p_floor, 1] before any log
+    v_floor: float = 1e-12  # information dispersion floored here
+    detect_threshold: float | None = None  # IP_HV threshold of a latent event; None = 1 - alpha/2
+    test: str = "per_step"  # per_step | pooled
+    min_rejections: int = 1  # per_step: rejections at latent events needed to relate a variable
+
+
+@dataclass
+class EMConfig:
+    """CPT estimation with the hidden variable (SPEC §5)."""
+
+    method: str = "hard"  # hard (Algorithm 1) | gradient (optax, marginal likelihood)
+    init: str = "threshold"  # threshold: HV_i = 1 iff IP_HV_i > 0.5 | sample: HV_i ~ Bernoulli(IP_HV_i)
+    kappa: float = 1.0  # MAP blend weight of the prior
+    update_hv0: bool = False  # re-estimate the HV = 0 slice of children CPTs too
+    tol: float = 1e-6  # stop when the largest parameter change is below this
+    max_iters: int = 100
+    data: str = "epoch"  # epoch | cumulative
+    learning_rate: float = 0.05  # gradient method: Adam step size
+    gradient_steps: int = 200  # gradient method: optimiser steps
+
+
+@dataclass
+class ExperimentConfig:
+    """The batch: seeds, epochs, chunks, precision (SPEC §6)."""
+
+    name: str = "default"
+    n_seeds: int = 1024
+    seed: int = 0  # root PRNG seed; seed i's key is fold_in(PRNGKey(seed), i)
+    t_max: int = 100  # steps per epoch
+    max_epochs: int = 5
+    epoch_tol: float = 1e-3  # stop a seed when its largest CPT change between epochs is below this
+    chunk_size: int = 0  # seeds per jitted call; 0 = all at once
+    precision: str = "float32"  # float32 | float64
+    shard: bool = False  # shard the seed axis over all local devices
+
+
+@dataclass
+class Phase1Config:
+    """Causal discovery from random interaction (SPEC §6.1)."""
+
+    steps: int = 20000  # random steps per seed
+    alpha_dep: float = 0.01  # level of the G-test of dependence
+    alpha_c: float = 0.05  # |C(X, Y)| above this orients an intratemporal edge
+    min_gain: float = 0.02  # forward selection stops when the NormT gain is below this
+    estimator: str = "map"  # mle | map
+    prior_count: float = 1.0  # Dirichlet pseudo-count of MAP
+
+
+@dataclass
+class OutputConfig:
+    """What a run writes."""
+
+    trace_seeds: int = 8  # steps.parquet holds every step of the first trace_seeds seeds
+    figures: bool = False  # write PNG figures next to the tables
+    resume: bool = True  # a job whose DONE exists is skipped; with false it refuses to overwrite
+    dir: str | None = None  # output directory; None = Hydra's run directory (or cwd without Hydra)
+    progress: bool = True  # progress bar over chunks and epochs
+
+
+@dataclass
+class Config:
+    """The whole configuration (one Hydra job)."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    surprise: SurpriseConfig = field(default_factory=SurpriseConfig)
+    em: EMConfig = field(default_factory=EMConfig)
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
+    phase1: Phase1Config = field(default_factory=Phase1Config)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+
+def register_configs() -> None:
+    """Register the schema in Hydra's ConfigStore as ``config_schema`` (used by conf/config.yaml)."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="config_schema", node=Config)
+
+
+# ----------------------------------------------------------------------------------------------
+# Validation
+
+
+def _check(ok: bool, key: str, value: Any, allowed: str) -> None:
+    if not ok:
+        raise ConfigError(key, value, allowed)
+
+
+def _finite(key: str, value: Any) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(key, value, "must be a number") from None
+    _check(math.isfinite(v), key, value, "must be finite")
+    return v
+
+
+def _interval(key, value, lo, hi, lo_open=False, hi_open=False):
+    v = _finite(key, value)
+    lo_ok = v > lo if lo_open else v >= lo
+    hi_ok = v < hi if hi_open else v <= hi
+    text = f"{'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+    _check(lo_ok and hi_ok, key, value, f"must be in {text}")
+    return v
+
+
+def _positive_int(key, value, minimum=1):
+    _check(isinstance(value, int) and not isinstance(value, bool) and value >= minimum, key, value,
+           f"must be an integer >= {minimum}")
+
+
+def _choice(key, value, choices):
+    _check(value in choices, key, value, f"must be one of {', '.join(choices)}")
+
+
+def _point(key, value):
+    _check(isinstance(value, list | tuple) and len(value) == 2, key, value, "must be a pair [x, y]")
+    return tuple(_finite(f"{key}[{i}]", v) for i, v in enumerate(value))
+
+
+def _validate_env(env: EnvConfig) -> None:
+    _choice("env.kind", env.kind, ENV_KINDS)
+    w = _interval("env.width", env.width, 0.0, 1e6, lo_open=True)
+    h = _interval("env.height", env.height, 0.0, 1e6, lo_open=True)
+    side = _interval("env.agent_side", env.agent_side, 0.0, min(w, h), lo_open=True, hi_open=True)
+    _finite("env.orientation", env.orientation)
+    for key in ("tactile_range", "visual_range"):
+        _interval(f"env.{key}", getattr(env, key), 0.0, 1e6)
+    _interval("env.reach_radius", env.reach_radius, 0.0, math.hypot(w, h), lo_open=True)
+    gap = _interval("env.spike_gap", env.spike_gap, 0.0, 1e6, lo_open=True)
+    length = _interval("env.spike_length", env.spike_length, 0.0, 1e6)
+    start, target = _point("env.start", env.start), _point("env.target", env.target)
+    for key, (x, y) in (("env.start", start), ("env.target", target)):
+        _check(0.0 <= x <= w and 0.0 <= y <= h, key, [x, y], f"must lie in the arena [0, {w}] x [0, {h}]")
+    b0, b1 = _point("env.barrier_start", env.barrier_start), _point("env.barrier_end", env.barrier_end)
+    vertical, horizontal = b0[0] == b1[0], b0[1] == b1[1]
+    _check(vertical != horizontal, "env.barrier_end", list(b1),
+           "the barrier must be a non-empty axis-aligned segment (same x or same y as env.barrier_start)")
+    seg_len = abs(b1[1] - b0[1]) if vertical else abs(b1[0] - b0[0])
+    _check(gap <= seg_len, "env.spike_gap", gap, f"must be in (0, {seg_len}] (the barrier's length)")
+    if env.barrier:
+        r = side / 2.0
+        # The agent is inside the fence when its square overlaps a spike's Minkowski box.
+        for key, (x, y) in (("env.start", start), ("env.target", target)):
+            along, across = (y, x) if vertical else (x, y)
+            lo, hi = sorted((b0[1], b1[1]) if vertical else (b0[0], b1[0]))
+            line = b0[0] if vertical else b0[1]
+            inside = (lo - r < along < hi + r) and abs(across - line) < length / 2 + r
+            _check(not inside, key, [x, y], "must not overlap the fence (agent square against the spikes)")
+
+
+def _validate(cfg: Config) -> None:
+    _validate_env(cfg.env)
+    world = cfg.world
+    _interval("world.effect", world.effect, 0.0, 1.0)
+    _interval("world.latent_rate", world.latent_rate, 0.0, 1.0)
+    names = ("D", "HA", "BT", "TVF")
+    for key in ("parents", "children"):
+        values = list(getattr(world, key))
+        _check(all(v in names for v in values) and len(set(values)) == len(values), f"world.{key}",
+               values, "must be distinct names among D, HA, BT, TVF")
+    _check(len(world.children) > 0 or world.effect == 0.0, "world.children", list(world.children),
+           "must name at least one variable when world.effect > 0")
+
+    agent = cfg.agent
+    _interval("agent.p", agent.p, 0.0, 1.0)
+    _choice("agent.initial_ddn", agent.initial_ddn, INITIAL_DDNS)
+    _check(agent.initial_ddn != "file" or bool(agent.cpt_file), "agent.cpt_file", agent.cpt_file,
+           "must be a path to an .npz file when agent.initial_ddn=file")
+
+    s = cfg.surprise
+    _interval("surprise.alpha", s.alpha, 0.0, 1.0, lo_open=True, hi_open=True)
+    _interval("surprise.p_floor", s.p_floor, 0.0, 1e-3, lo_open=True)
+    _interval("surprise.v_floor", s.v_floor, 0.0, 1e-3, lo_open=True)
+    if s.detect_threshold is not None:
+        _interval("surprise.detect_threshold", s.detect_threshold, 0.5, 1.0, hi_open=True)
+    _choice("surprise.test", s.test, TEST_MODES)
+    _positive_int("surprise.min_rejections", s.min_rejections)
+
+    em = cfg.em
+    _choice("em.method", em.method, EM_METHODS)
+    _choice("em.init", em.init, EM_INITS)
+    _choice("em.data", em.data, EM_DATA)
+    _interval("em.kappa", em.kappa, 0.0, 1e9)
+    _interval("em.tol", em.tol, 0.0, 1.0, lo_open=True)
+    _positive_int("em.max_iters", em.max_iters)
+    _interval("em.learning_rate", em.learning_rate, 0.0, 10.0, lo_open=True)
+    _positive_int("em.gradient_steps", em.gradient_steps)
+
+    ex = cfg.experiment
+    _positive_int("experiment.n_seeds", ex.n_seeds)
+    _check(isinstance(ex.seed, int) and 0 <= ex.seed < 2**31, "experiment.seed", ex.seed,
+           "must be an integer in [0, 2^31)")
+    _positive_int("experiment.t_max", ex.t_max)
+    _check(ex.t_max <= 100_000, "experiment.t_max", ex.t_max, "must be <= 100000")
+    _positive_int("experiment.max_epochs", ex.max_epochs)
+    _interval("experiment.epoch_tol", ex.epoch_tol, 0.0, 1.0)
+    _positive_int("experiment.chunk_size", ex.chunk_size, minimum=0)
+    _choice("experiment.precision", ex.precision, PRECISIONS)
+
+    p1 = cfg.phase1
+    _positive_int("phase1.steps", p1.steps, minimum=10)
+    _interval("phase1.alpha_dep", p1.alpha_dep, 0.0, 1.0, lo_open=True, hi_open=True)
+    _interval("phase1.alpha_c", p1.alpha_c, 0.0, 1.0)
+    _interval("phase1.min_gain", p1.min_gain, 0.0, 1.0)
+    _choice("phase1.estimator", p1.estimator, PHASE1_ESTIMATORS)
+    _interval("phase1.prior_count", p1.prior_count, 0.0, 1e9)
+    _check(p1.estimator == "mle" or p1.prior_count > 0, "phase1.prior_count", p1.prior_count,
+           "must be > 0 when phase1.estimator=map")
+
+    out = cfg.output
+    _positive_int("output.trace_seeds", out.trace_seeds, minimum=0)
+
+
+def _build(schema: type, data: Mapping[str, Any], prefix: str) -> Any:
+    """Instantiate ``schema`` from a nested mapping; unknown keys are errors."""
+    fields = {f.name: f for f in dataclasses.fields(schema)}
+    kwargs = {}
+    for key, value in data.items():
+        if key not in fields:
+            raise ConfigError(f"{prefix}{key}", value, f"unknown key; allowed: {', '.join(fields)}")
+        sub = fields[key].type
+        sub = globals().get(sub, sub) if isinstance(sub, str) else sub
+        if dataclasses.is_dataclass(sub):
+            if not isinstance(value, Mapping):
+                raise ConfigError(f"{prefix}{key}", value, "must be a group of keys")
+            kwargs[key] = _build(sub, value, f"{prefix}{key}.")
+        else:
+            kwargs[key] = list(value) if isinstance(value, list | tuple) else value
+    return schema(**kwargs)
+
+
+def load_config(cfg: Any = None, overrides: Mapping[str, Any] | None = None) -> Config:
+    """Validate a configuration and return it as a :class:`Config`.
+
+    Args:
+      cfg: a Hydra ``DictConfig``, a nested mapping, a :class:`Config`, or None (the defaults).
+      overrides: optional flat mapping of dotted keys (``{"experiment.n_seeds": 64}``) applied on top.
+
+    Returns:
+      the validated configuration.
+
+    Raises:
+      ConfigError: naming the first invalid key, its value and the allowed range.
+    """
+    if cfg is None:
+        data: dict[str, Any] = {}
+    elif isinstance(cfg, Config):
+        data = dataclasses.asdict(cfg)
+    else:
+        try:
+            from omegaconf import DictConfig, OmegaConf
+
+            if isinstance(cfg, DictConfig):
+                cfg = OmegaConf.to_container(cfg, resolve=True)
+        except ImportError:  # pragma: no cover - omegaconf is a dependency
+            pass
+        data = dict(cfg)
+    data = {k: v for k, v in data.items() if k != "hydra" and k != "sweep"}
+    for dotted, value in (overrides or {}).items():
+        node = data
+        *path, leaf = dotted.split(".")
+        for part in path:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    config = _build(Config, data, "")
+    _validate(config)
+    return config
+
+
+def config_to_dict(cfg: Config) -> dict[str, Any]:
+    """Plain nested dict of a configuration (for run.json)."""
+    return dataclasses.asdict(cfg)
+
+
+def detect_threshold(cfg: SurpriseConfig) -> float:
+    """The IP_HV threshold of a latent event: the configured value or 1 - alpha/2 (SPEC §4)."""
+    return 1.0 - cfg.alpha / 2.0 if cfg.detect_threshold is None else float(cfg.detect_threshold)

@@ -1,0 +1,336 @@
+"""Phase 2 for a batch of seeds: epochs of MEU interaction, detection, XM structure and EM (SPEC §6).
+
+One seed's epoch is a pure function (:func:`epoch_step`); the batch is ``jax.vmap`` over seeds
+and jitted once. The host loops over seed chunks (bounded memory) and epochs (progress), so the
+per-seed results do not depend on the chunk size: every seed's randomness comes from
+``fold_in(PRNGKey(experiment.seed), global_seed_index)``, then ``fold_in(., epoch)``.
+
+Per seed and epoch e:
+
+1. roll out one epoch with the current model (``rollout.rollout``);
+2. latent events and the related variables of the epoch (``detection``);
+3. the first epoch whose latent events relate at least one variable switches the hidden variable on
+   with the XM structure (parents = children = related variables; §5.1.4); the structure is then
+   kept (the paper's step "repeat (a) and (b), skipping (b.i)");
+4. while the HV is on, EM re-estimates its CPTs from the prior on the epoch's (or all epochs')
+   transitions; a seed stops when the largest CPT change between epochs is below
+   ``experiment.epoch_tol`` (its later epochs are still simulated in lock-step but marked inactive
+   and change nothing).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from acslwl_jax import ddn as ddn_lib
+from acslwl_jax import detection, em, rollout
+from acslwl_jax.config import Config, detect_threshold
+from acslwl_jax.types import Array
+
+SA_STRAIGHT = 5  # the Step Aside category of no sideways move
+
+
+@dataclasses.dataclass(frozen=True)
+class Static:
+    """Everything that sets a shape or selects code: fixed before tracing."""
+
+    t_max: int
+    max_epochs: int
+    test: str
+    min_rejections: int
+    em_method: str
+    em_init: str
+    em_max_iters: int
+    em_update_hv0: bool
+    em_data: str
+    em_steps: int
+    em_learning_rate: float
+
+    @property
+    def n_data(self) -> int:
+        return self.t_max * (self.max_epochs if self.em_data == "cumulative" else 1)
+
+
+class PhaseParams(NamedTuple):
+    """Numeric parameters of phase 2 (a pytree)."""
+
+    rollout: rollout.RolloutParams
+    em: em.EMParams
+    epoch_tol: Array
+
+
+class SeedCarry(NamedTuple):
+    """What one seed carries from epoch to epoch."""
+
+    model: ddn_lib.DDN  # the current DDN
+    prior: ddn_lib.DDN  # the initial DDN (EM's prior and fallback)
+    hv_on: Array  # bool: the hidden variable has been added
+    detect_epoch: Array  # int32: epoch whose detection added the HV (-1: none yet)
+    related: Array  # bool[4]: the HV's parents = children (XM)
+    stopped: Array  # bool: CPTs converged between epochs; later epochs change nothing
+    data: em.Transitions  # EM data buffer (n_data transitions)
+
+
+class EpochSummary(NamedTuple):
+    """One row per (seed, epoch); every field a scalar or a short vector per seed."""
+
+    epoch_active: Array  # bool: the seed was still learning at the start of this epoch
+    hv_active: Array  # bool: the epoch was played with the HV in the model
+    steps: Array  # int32: executed steps
+    reached: Array  # bool: target reached
+    bumps: Array  # int32: BarrierImpact activations
+    right_share: Array  # float: share of executed steps with Step Aside to the right (SA > 5)
+    aside_share: Array  # float: share of executed steps with any Step Aside (SA != 5)
+    mean_forward: Array  # float: mean SF category
+    n_latent: Array  # int32: latent events
+    first_latent_step: Array  # int32: step of the first latent event (-1: none)
+    detected: Array  # bool: at least one latent event
+    related: Array  # bool[4]: variables related at this epoch's latent events
+    reject_at_latent: Array  # int32[4]: per-step rejections at latent events
+    pooled_z: Array  # float[4]: pooled statistic over the latent events
+    n_reject: Array  # int32[4]: per-step rejections at all executed steps
+    mean_cs: Array  # float[4]: mean C_S over executed steps
+    mean_abs_cu: Array  # float: mean |C_U| over executed steps
+    mean_cu: Array  # float: mean C_U over executed steps
+    hv_added: Array  # bool: the HV was switched on at the end of this epoch
+    em_ran: Array  # bool: EM ran at the end of this epoch
+    em_iterations: Array  # int32
+    em_loglik: Array  # float: final weighted complete-data log-likelihood
+    em_marginal_loglik: Array  # float: weighted marginal log-likelihood (HV summed out)
+    cpt_change: Array  # float: largest CPT change made at the end of this epoch
+    stopped: Array  # bool: the seed stopped learning at the end of this epoch (or before)
+
+
+def make_static(cfg: Config) -> Static:
+    """The static part of a configuration."""
+    return Static(
+        t_max=cfg.experiment.t_max, max_epochs=cfg.experiment.max_epochs, test=cfg.surprise.test,
+        min_rejections=cfg.surprise.min_rejections, em_method=cfg.em.method, em_init=cfg.em.init,
+        em_max_iters=cfg.em.max_iters, em_update_hv0=cfg.em.update_hv0, em_data=cfg.em.data,
+        em_steps=cfg.em.gradient_steps, em_learning_rate=cfg.em.learning_rate,
+    )
+
+
+def make_env_params(cfg: Config):
+    """EnvParams of the configured world (host side)."""
+    from acslwl_jax import env as env_lib
+
+    e = cfg.env
+    return env_lib.make_env_params(
+        width=e.width, height=e.height, target=tuple(e.target), start=tuple(e.start),
+        orientation=e.orientation, agent_side=e.agent_side, barrier=e.barrier,
+        barrier_start=tuple(e.barrier_start), barrier_end=tuple(e.barrier_end),
+        spike_gap=e.spike_gap, spike_length=e.spike_length, tactile_range=e.tactile_range,
+        visual_range=e.visual_range, reach_radius=e.reach_radius,
+    )
+
+
+def make_params(cfg: Config) -> PhaseParams:
+    """Numeric parameters of a configuration (host side, before tracing)."""
+    s = cfg.surprise
+    rp = rollout.make_rollout_params(make_env_params(cfg), s.p_floor, s.v_floor, s.alpha,
+                                     detect_threshold(s))
+    return PhaseParams(rp, em.EMParams(jnp.asarray(cfg.em.kappa, float), jnp.asarray(cfg.em.tol, float)),
+                       jnp.asarray(cfg.experiment.epoch_tol, float))
+
+
+def empty_transitions(n: int) -> em.Transitions:
+    """An all-invalid EM data buffer of n transitions."""
+    return em.Transitions(
+        x=jnp.zeros((n, 4), jnp.int32), x_next=jnp.zeros((n, 4), jnp.int32),
+        action=jnp.zeros((n, 2), jnp.int32), ip_hv=jnp.zeros((n,), float),
+        utility=jnp.zeros((n,), float), valid=jnp.zeros((n,), bool), first=jnp.zeros((n,), bool),
+    )
+
+
+def trace_transitions(trace: rollout.Trace) -> em.Transitions:
+    """The EM data of one epoch's trace (T transitions, first one flagged)."""
+    first = jnp.zeros(trace.active.shape, bool).at[0].set(True)
+    return em.Transitions(trace.x, trace.x_next, trace.action, trace.ip_hv, trace.utility,
+                          trace.active, first)
+
+
+def init_carry(prior: ddn_lib.DDN, static: Static) -> SeedCarry:
+    """The carry of one seed before its first epoch."""
+    return SeedCarry(prior, prior, jnp.array(False), jnp.array(-1, jnp.int32), jnp.zeros(4, bool),
+                     jnp.array(False), empty_transitions(static.n_data))
+
+
+def _masked_mean(values, mask):
+    n = jnp.maximum(jnp.sum(mask), 1)
+    return jnp.sum(jnp.where(mask, values, 0.0), axis=0) / n
+
+
+def summarise(trace: rollout.Trace, related: Array) -> dict:
+    """Epoch statistics of one trace (the behavioural and surprise columns of a row)."""
+    act = trace.active
+    n = jnp.maximum(jnp.sum(act), 1)
+    sa = trace.action[:, 1]
+    events = trace.latent
+    idx = jnp.arange(act.shape[0])
+    return dict(
+        steps=jnp.sum(act).astype(jnp.int32), reached=jnp.any(trace.reached),
+        bumps=jnp.sum(trace.bumped & act).astype(jnp.int32),
+        right_share=jnp.sum((sa > SA_STRAIGHT) & act) / n,
+        aside_share=jnp.sum((sa != SA_STRAIGHT) & act) / n,
+        mean_forward=jnp.sum(jnp.where(act, trace.action[:, 0], 0)) / n,
+        n_latent=jnp.sum(events).astype(jnp.int32),
+        first_latent_step=jnp.min(jnp.where(events, idx, act.shape[0])).astype(jnp.int32),
+        detected=jnp.any(events), related=related,
+        reject_at_latent=detection.rejection_counts(trace.reject, events),
+        pooled_z=detection.pooled_statistics(trace.s, events),
+        n_reject=jnp.sum(trace.reject & act[:, None], axis=0).astype(jnp.int32),
+        mean_cs=_masked_mean(trace.c_s, act[:, None]),
+        mean_abs_cu=_masked_mean(jnp.abs(trace.c_u), act),
+        mean_cu=_masked_mean(trace.c_u, act),
+    )
+
+
+def epoch_step(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, static: Static):
+    """One epoch of one seed: rollout, detection, structure, EM.
+
+    Args:
+      carry: the seed's :class:`SeedCarry`.
+      key: the seed's PRNG key; this epoch uses ``fold_in(key, epoch)``.
+      epoch: int32 scalar epoch index.
+      params: numeric parameters; static: the static configuration.
+
+    Returns:
+      ``(carry, summary, trace)``: the next carry, an :class:`EpochSummary` and the epoch's trace.
+    """
+    key_epoch = jax.random.fold_in(key, epoch)
+    key_roll, key_em = jax.random.split(key_epoch)
+    trace = rollout.rollout(key_roll, carry.model, params.rollout, static.t_max)
+    related = detection.related_variables(trace.reject, trace.s, trace.latent, params.rollout.alpha,
+                                          test=static.test, min_rejections=static.min_rejections)
+    stats = summarise(trace, related)
+    learning = ~carry.stopped
+
+    # Structure (§5.1.4): the first epoch whose latent events relate a variable adds the HV.
+    add = learning & ~carry.hv_on & jnp.any(related)
+    hv_on = carry.hv_on | add
+    mask = jnp.where(add, related, carry.related)
+
+    # EM data: this epoch, or every epoch so far.
+    new = trace_transitions(trace)
+    if static.em_data == "cumulative":
+        start = epoch * static.t_max
+        data = jax.tree.map(lambda buf, d: jax.lax.dynamic_update_slice_in_dim(buf, d, start, 0),
+                            carry.data, new)
+    else:
+        data = new
+
+    fitted, result = em.fit(key_em, carry.prior, data, mask, mask, params.em, method=static.em_method,
+                            init=static.em_init, max_iters=static.em_max_iters,
+                            update_hv0=static.em_update_hv0, steps=static.em_steps,
+                            learning_rate=static.em_learning_rate)
+    run_em = learning & hv_on
+    model = jax.tree.map(lambda a, b: jnp.where(run_em, a, b), fitted, carry.model)
+    change = jnp.where(run_em, em.max_parameter_change(model, carry.model), 0.0)
+    # A seed stops when EM changed its CPTs by less than epoch_tol after the HV was already on.
+    stopped = carry.stopped | (learning & carry.hv_on & (change < params.epoch_tol))
+
+    summary = EpochSummary(
+        epoch_active=learning, hv_active=carry.hv_on, hv_added=add, em_ran=run_em,
+        em_iterations=jnp.where(run_em, result.iterations, 0).astype(jnp.int32),
+        em_loglik=jnp.where(run_em, result.final_loglik, 0.0),
+        em_marginal_loglik=jnp.where(run_em, result.marginal_loglik, 0.0),
+        cpt_change=change, stopped=stopped, **stats,
+    )
+    new_carry = SeedCarry(model, carry.prior, hv_on,
+                          jnp.where(add, epoch, carry.detect_epoch).astype(jnp.int32), mask, stopped,
+                          data if static.em_data == "cumulative" else carry.data)
+    return new_carry, summary, trace
+
+
+def seed_keys(root_seed: int, start: int, stop: int) -> Array:
+    """PRNG keys of seeds [start, stop): ``fold_in(PRNGKey(root_seed), i)``. key[n]."""
+    root = jax.random.PRNGKey(root_seed)
+    return jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.arange(start, stop, dtype=jnp.uint32))
+
+
+def make_batched_epoch(static: Static) -> Callable:
+    """``jit(vmap(epoch_step))`` over seeds: (carry[n], key[n], epoch, params) -> (carry, summary, trace)."""
+
+    def fn(carry, keys, epoch, params):
+        return jax.vmap(epoch_step, in_axes=(0, 0, None, None, None))(carry, keys, epoch, params, static)
+
+    return jax.jit(fn, donate_argnums=(0,))
+
+
+class BatchResult(NamedTuple):
+    """Host-side (numpy) results of a batch; leading axes (n_seeds, max_epochs)."""
+
+    summary: EpochSummary  # each field [n_seeds, max_epochs, ...]
+    final: SeedCarry  # the final carry (without the data buffer) per seed, [n_seeds, ...]
+    traces: rollout.Trace  # [n_traced, max_epochs, t_max, ...] of the first trace_seeds seeds
+    timings: dict
+
+
+def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: ddn_lib.DDN | None = None,
+               progress: Callable | None = None) -> BatchResult:
+    """Run phase 2 for ``cfg.experiment.n_seeds`` seeds, in chunks, on the host loop.
+
+    Args:
+      cfg: validated configuration.
+      prior: the initial DDN shared by all seeds (default: the paper prior with ``agent.p``).
+      priors_per_seed: optional per-seed initial DDNs (leading axis n_seeds), e.g. from phase 1.
+      progress: optional callable ``progress(done_units, total_units, text)`` for a progress bar.
+
+    Returns:
+      a :class:`BatchResult` of numpy arrays.
+    """
+    static = make_static(cfg)
+    params = make_params(cfg)
+    if prior is None and priors_per_seed is None:
+        prior = ddn_lib.paper_prior(cfg.agent.p)
+    n_seeds = cfg.experiment.n_seeds
+    chunk = cfg.experiment.chunk_size or n_seeds
+    n_traced = min(cfg.output.trace_seeds, n_seeds)
+    batched = make_batched_epoch(static)
+
+    summaries, finals, traces = [], [], []
+    compile_s, t0 = None, time.perf_counter()
+    n_chunks = -(-n_seeds // chunk)
+    total_units = n_chunks * static.max_epochs
+    for c in range(n_chunks):
+        # The last chunk is padded to the chunk size (seeds past n_seeds are simulated and dropped),
+        # so every chunk reuses the one compiled function.
+        lo, hi = c * chunk, min((c + 1) * chunk, n_seeds)
+        keys = seed_keys(cfg.experiment.seed, lo, lo + chunk)
+        if priors_per_seed is not None:
+            idx = np.minimum(np.arange(lo, lo + chunk), n_seeds - 1)
+            chunk_prior = jax.tree.map(lambda a: a[idx], priors_per_seed)
+            carry = jax.vmap(init_carry, in_axes=(0, None))(chunk_prior, static)
+        else:
+            carry = jax.vmap(lambda _: init_carry(prior, static))(jnp.arange(chunk))
+        per_epoch, trace_epochs = [], []
+        for e in range(static.max_epochs):
+            t_call = time.perf_counter()
+            carry, summary, trace = batched(carry, keys, jnp.asarray(e, jnp.int32), params)
+            summary = jax.device_get(jax.tree.map(lambda a: a[: hi - lo], summary))
+            if compile_s is None:
+                compile_s = time.perf_counter() - t_call
+            per_epoch.append(summary)
+            if lo < n_traced:
+                trace_epochs.append(jax.device_get(jax.tree.map(lambda a: a[: min(n_traced, hi) - lo], trace)))
+            if progress is not None:
+                progress(c * static.max_epochs + e + 1, total_units,
+                         f"seeds {lo}-{hi - 1} epoch {e + 1}/{static.max_epochs}")
+        summaries.append(jax.tree.map(lambda *a: np.stack(a, axis=1), *per_epoch))
+        finals.append(jax.device_get(jax.tree.map(lambda a: a[: hi - lo], carry._replace(data=None))))
+        if trace_epochs:
+            traces.append(jax.tree.map(lambda *a: np.stack(a, axis=1), *trace_epochs))
+    wall = time.perf_counter() - t0
+    summary = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *summaries)
+    final = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *finals)
+    trace = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *traces) if traces else None
+    return BatchResult(summary, final, trace, {"wall_s": wall, "first_call_s": compile_s or 0.0,
+                                               "n_chunks": n_chunks, "chunk_size": chunk})

@@ -1,0 +1,233 @@
+"""One job: a validated configuration in, the run directory's files out.
+
+Files (each written atomically; ``DONE`` last, so a directory without ``DONE`` is unfinished and is
+re-run on resume):
+
+* ``seeds.parquet``, ``steps.parquet``, ``cpts.npz``, ``summary.json``, ``run.json``;
+* ``phase1_edges.parquet`` and ``phase1.json`` when the initial DDN is learned (phase 1);
+* ``figures/*.png`` with ``output.figures=true``;
+* ``DONE``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import platform
+import subprocess
+import sys
+import time
+from importlib import metadata
+
+import numpy as np
+
+from acslwl_jax.config import Config, config_to_dict
+
+DONE = "DONE"
+
+
+class JobError(RuntimeError):
+    """A job that cannot run as asked (e.g. it would overwrite a finished job)."""
+
+
+def _versions() -> dict:
+    out = {"python": platform.python_version()}
+    for pkg in ("acslwl-jax", "jax", "jaxlib", "numpy", "optax", "chex", "hydra-core", "pandas"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def _git_revision() -> str | None:
+    try:
+        here = pathlib.Path(__file__).resolve().parent
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
+                             timeout=5)
+        return rev.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def set_precision(cfg: Config) -> None:
+    """Enable float64 when asked (must happen before any array is created)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", cfg.experiment.precision == "float64")
+
+
+def load_prior_file(path: str):
+    """An initial DDN from an ``.npz`` with ``cpt_D``, ``cpt_HA``, ``cpt_BT``, ``cpt_TVF``.
+
+    Each array is ``T_X[x_next, x_prev, sf, sa]`` (column-stochastic) or already has the HV axis.
+    Raises ConfigError naming ``agent.cpt_file`` on a missing file, a wrong shape or a column
+    that does not sum to 1.
+    """
+    import jax.numpy as jnp
+
+    from acslwl_jax import ddn as ddn_lib
+    from acslwl_jax.config import ConfigError
+
+    key = "agent.cpt_file"
+    p = pathlib.Path(path)
+    if not p.is_file():
+        raise ConfigError(key, path, "must be an existing .npz file")
+    try:
+        data = np.load(p)
+    except Exception as err:  # noqa: BLE001 - any unreadable file is the user's input error
+        raise ConfigError(key, path, f"could not be read as .npz ({err})") from None
+    prior = ddn_lib.paper_prior()
+    cpts = []
+    for name, ref in zip(("D", "HA", "BT", "TVF"), prior.cpts, strict=True):
+        arr_name = f"cpt_{name}"
+        if arr_name not in data:
+            raise ConfigError(key, path, f"must contain the array {arr_name}")
+        arr = np.asarray(data[arr_name], dtype=np.float64)
+        if arr.shape == ref.shape[:-1]:
+            arr = np.stack([arr, arr], axis=-1)
+        if arr.shape != ref.shape:
+            raise ConfigError(key, path, f"{arr_name} must have shape {ref.shape[:-1]} "
+                                         f"(x_next, x_prev, sf, sa), got {arr.shape}")
+        if not np.all(np.isfinite(arr)) or arr.min() < 0 or arr.max() > 1:
+            raise ConfigError(key, path, f"{arr_name} entries must be probabilities in [0, 1]")
+        sums = arr.sum(axis=0)
+        if not np.allclose(sums, 1.0, atol=1e-5):
+            bad = np.argwhere(~np.isclose(sums, 1.0, atol=1e-5))[0].tolist()
+            raise ConfigError(key, path, f"every column of {arr_name} must sum to 1; column {bad} "
+                                         f"sums to {sums[tuple(bad)]:.6g}")
+        cpts.append(jnp.asarray(arr, dtype=ref.dtype))
+    return prior._replace(cpts=tuple(cpts))
+
+
+def check_output_dir(out_dir: pathlib.Path, resume: bool) -> bool:
+    """True when the job is already finished and should be skipped.
+
+    Raises JobError when it is finished and ``output.resume=false`` (never overwrite results).
+    """
+    if (out_dir / DONE).exists():
+        if resume:
+            return True
+        raise JobError(f"{out_dir} holds a finished job (DONE exists) and output.resume=false: "
+                       "refusing to overwrite it; choose another output.dir or remove it")
+    return False
+
+
+def run_job(cfg: Config, out_dir: pathlib.Path, overrides: list[str] | None = None,
+            quiet: bool = False) -> dict | None:
+    """Run one validated configuration and write its files into ``out_dir``.
+
+    Returns:
+      the summary dict, or None when the job was skipped (already finished, resume).
+    """
+    out_dir = pathlib.Path(out_dir)
+    if check_output_dir(out_dir, cfg.output.resume):
+        if not quiet:
+            print(f"acslwl-run: {out_dir} is finished (DONE exists); skipped (output.resume=true)")
+        return None
+    set_precision(cfg)
+    if cfg.agent.initial_ddn == "file":
+        prior = load_prior_file(cfg.agent.cpt_file)  # validated before anything compiles
+    import jax
+
+    from acslwl_jax import ddn as ddn_lib
+    from acslwl_jax import experiment, results
+
+    t_start = time.perf_counter()
+    bar = _progress_bar(cfg, quiet)
+    extra: dict = {}
+    priors = None
+    phase1_s = 0.0
+    if cfg.agent.initial_ddn == "learned":
+        from acslwl_jax import discovery
+
+        t1 = time.perf_counter()
+        learned = discovery.run_phase1(cfg)
+        phase1_s = time.perf_counter() - t1
+        priors = learned.priors
+        results.write_parquet(learned.edges, out_dir / "phase1_edges.parquet")
+        extra["phase1"] = learned.report
+        results.write_json(learned.report, out_dir / "phase1.json")
+        prior = None
+    elif cfg.agent.initial_ddn == "paper":
+        prior = ddn_lib.paper_prior(cfg.agent.p)
+    batch = experiment.run_phase2(cfg, prior=prior, priors_per_seed=priors, progress=bar)
+    if bar is not None:
+        bar(None, None, None)
+    seeds = results.seeds_table(batch)
+    steps = results.steps_table(batch)
+    final = batch.final
+    structure = np.asarray(final.related) & np.asarray(final.hv_on)[:, None]
+    summary = results.summarise_run(seeds, np.asarray(final.model.hv), np.asarray(final.model.cpts[2]),
+                                    structure)
+    results.write_parquet(seeds, out_dir / "seeds.parquet")
+    results.write_parquet(steps, out_dir / "steps.parquet")
+    results.write_npz(out_dir / "cpts.npz", hv=np.asarray(final.model.hv),
+                      cpt_D=np.asarray(final.model.cpts[0]), cpt_HA=np.asarray(final.model.cpts[1]),
+                      cpt_BT=np.asarray(final.model.cpts[2]), cpt_TVF=np.asarray(final.model.cpts[3]),
+                      structure=structure, detect_epoch=np.asarray(final.detect_epoch))
+    results.write_json(summary, out_dir / "summary.json")
+    wall = time.perf_counter() - t_start
+    run_info = {
+        "config": config_to_dict(cfg), "overrides": overrides or [], "versions": _versions(),
+        "git_revision": _git_revision(), "devices": [str(d) for d in jax.devices()],
+        "argv": sys.argv, "wall_time_s": wall, "phase2_wall_s": batch.timings["wall_s"],
+        "first_call_s": batch.timings["first_call_s"], "phase1_wall_s": phase1_s,
+        "n_chunks": batch.timings["n_chunks"], "chunk_size": batch.timings["chunk_size"],
+        "seed_steps_per_s": cfg.experiment.n_seeds * cfg.experiment.t_max * cfg.experiment.max_epochs
+        / max(batch.timings["wall_s"], 1e-9),
+        **extra,
+    }
+    results.write_json(run_info, out_dir / "run.json")
+    if cfg.output.figures:
+        from acslwl_jax import plots
+
+        plots.run_figures(out_dir, seeds, steps, cfg)
+    results.atomic_write_bytes(out_dir / DONE, json.dumps({"finished": time.time()}).encode())
+    if not quiet:
+        print(format_summary(summary, run_info, out_dir))
+    return summary
+
+
+def _progress_bar(cfg: Config, quiet: bool):
+    if quiet or not cfg.output.progress:
+        return None
+    from tqdm.auto import tqdm
+
+    state: dict = {}
+
+    def update(done, total, text):
+        if done is None:
+            if "bar" in state:
+                state["bar"].close()
+            return
+        if "bar" not in state:
+            state["bar"] = tqdm(total=total, desc="phase 2", unit="epoch-chunk", file=sys.stderr,
+                                disable=not sys.stderr.isatty() and os.environ.get("CI") == "true")
+        state["bar"].set_postfix_str(text)
+        state["bar"].update(done - state["bar"].n)
+
+    return update
+
+
+def format_summary(summary: dict, run_info: dict, out_dir: pathlib.Path) -> str:
+    """A short human-readable summary of a job."""
+    def pct(r):
+        return f"{100 * r['rate']:.1f}% [{100 * r['lo']:.1f}, {100 * r['hi']:.1f}] ({r['k']}/{r['n']})"
+
+    lines = [f"acslwl-run: {summary['n_seeds']} seeds -> {out_dir}",
+             f"  wall {run_info['wall_time_s']:.1f} s (first call incl. compile "
+             f"{run_info['first_call_s']:.1f} s), {run_info['seed_steps_per_s']:.3g} seed-steps/s",
+             f"  detection in epoch 0: {pct(summary['detection_rate_epoch0'])}",
+             f"  hidden variable added: {pct(summary['hv_added_rate'])}"]
+    sets = sorted(summary["structure_sets"].items(), key=lambda kv: -kv[1]["k"])[:5]
+    lines.append("  structures: " + ", ".join(f"{k} {100 * v['rate']:.1f}%" for k, v in sets))
+    b, a = summary["before"], summary["after"]
+    lines.append(f"  epoch 0: bumps {b['bumps']['mean']:.2f}, steps {b['steps']['mean']:.1f}, "
+                 f"reached {100 * b['reached']['rate']:.1f}%")
+    if a:
+        lines.append(f"  last epoch with HV ({summary['after_n_seeds']} seeds): bumps "
+                     f"{a['bumps']['mean']:.2f}, steps {a['steps']['mean']:.1f}, reached "
+                     f"{100 * a['reached']['rate']:.1f}%")
+    return "\n".join(lines)

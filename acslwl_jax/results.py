@@ -1,0 +1,267 @@
+"""Results: batch pytrees -> tidy pandas tables; detection rates with Wilson intervals; atomic I/O.
+
+Tables (DESIGN "Results are tidy tables"):
+
+* ``seeds.parquet``: one row per (seed, epoch), columns :data:`SEED_COLUMNS`;
+* ``steps.parquet``: one row per (seed, epoch, step) of the first ``output.trace_seeds`` seeds,
+  columns :data:`STEP_COLUMNS`;
+* ``summary.json``: the cross-seed summary (:func:`summarise_run`);
+* ``cpts.npz``: every seed's final HV CPT, children CPTs and structure masks.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import pathlib
+import tempfile
+from collections.abc import Iterable
+
+import numpy as np
+import pandas as pd
+
+OBS = ("D", "HA", "BT", "TVF")
+Z95 = 1.959963984540054
+
+SEED_COLUMNS = (
+    ["seed", "epoch", "epoch_active", "hv_active", "steps", "reached", "bumps", "right_share",
+     "aside_share", "mean_forward", "n_latent", "first_latent_step", "detected"]
+    + [f"related_{v}" for v in OBS] + ["related_set"]
+    + [f"reject_at_latent_{v}" for v in OBS] + [f"pooled_z_{v}" for v in OBS]
+    + [f"n_reject_{v}" for v in OBS] + [f"mean_cs_{v}" for v in OBS]
+    + ["mean_abs_cu", "mean_cu", "hv_added", "em_ran", "em_iterations", "em_loglik",
+       "em_marginal_loglik", "cpt_change", "stopped", "detect_epoch", "structure_set"]
+)
+STEP_COLUMNS = (
+    ["seed", "epoch", "t", "active", "x", "y", "x_next", "y_next"]
+    + list(OBS) + [f"{v}_next" for v in OBS]
+    + ["sf", "sa", "forward", "aside", "bumped", "utility", "meu", "c_u", "ip_hv", "hv_prob"]
+    + [f"cs_{v}" for v in OBS] + [f"s_{v}" for v in OBS] + [f"p_{v}" for v in OBS]
+    + [f"reject_{v}" for v in OBS] + ["latent", "reached"]
+)
+
+
+def set_name(mask: Iterable[bool]) -> str:
+    """Name of a variable set from a bool[4] mask, e.g. ``"D+BT"``; ``"none"`` when empty."""
+    names = [v for v, m in zip(OBS, mask, strict=True) if m]
+    return "+".join(names) if names else "none"
+
+
+def wilson_interval(successes, n, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (z = 1.96 for 95 %); (nan, nan) when n = 0.
+
+    ``(p + z^2/2n -+ z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n)`` with ``p = successes / n``.
+    """
+    if n <= 0:
+        return (math.nan, math.nan)
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def rate(mask) -> dict:
+    """Proportion of True in ``mask`` with its Wilson 95 % interval."""
+    mask = np.asarray(mask, bool)
+    n, k = int(mask.size), int(mask.sum())
+    lo, hi = wilson_interval(k, n)
+    return {"rate": (k / n) if n else math.nan, "lo": lo, "hi": hi, "k": k, "n": n}
+
+
+def seeds_table(result, seed_offset: int = 0) -> pd.DataFrame:
+    """One row per (seed, epoch) from a :class:`~acslwl_jax.experiment.BatchResult`."""
+    s = result.summary
+    n_seeds, n_epochs = np.asarray(s.steps).shape
+    seed = np.repeat(np.arange(n_seeds) + seed_offset, n_epochs)
+    epoch = np.tile(np.arange(n_epochs), n_seeds)
+    cols: dict[str, np.ndarray] = {"seed": seed, "epoch": epoch}
+    flat = lambda a: np.asarray(a).reshape(n_seeds * n_epochs, *np.asarray(a).shape[2:])  # noqa: E731
+    for name in ("epoch_active", "hv_active", "steps", "reached", "bumps", "right_share",
+                 "aside_share", "mean_forward", "n_latent", "first_latent_step", "detected"):
+        cols[name] = flat(getattr(s, name))
+    t_max = result.traces.active.shape[-1] if result.traces is not None else None
+    fl = cols["first_latent_step"]
+    if t_max is not None:
+        cols["first_latent_step"] = np.where(fl >= t_max, -1, fl)
+    cols["first_latent_step"] = np.where(cols["n_latent"] > 0, cols["first_latent_step"], -1)
+    related = flat(s.related)
+    for i, v in enumerate(OBS):
+        cols[f"related_{v}"] = related[:, i]
+    cols["related_set"] = np.array([set_name(m) for m in related])
+    for field, prefix in (("reject_at_latent", "reject_at_latent_"), ("pooled_z", "pooled_z_"),
+                          ("n_reject", "n_reject_"), ("mean_cs", "mean_cs_")):
+        arr = flat(getattr(s, field))
+        for i, v in enumerate(OBS):
+            cols[prefix + v] = arr[:, i]
+    for name in ("mean_abs_cu", "mean_cu", "hv_added", "em_ran", "em_iterations", "em_loglik",
+                 "em_marginal_loglik", "cpt_change", "stopped"):
+        cols[name] = flat(getattr(s, name))
+    final = result.final
+    cols["detect_epoch"] = np.repeat(np.asarray(final.detect_epoch), n_epochs)
+    structure = np.asarray(final.related) & np.asarray(final.hv_on)[:, None]
+    cols["structure_set"] = np.repeat(np.array([set_name(m) for m in structure]), n_epochs)
+    df = pd.DataFrame(cols)
+    return df[SEED_COLUMNS]
+
+
+def steps_table(result, seed_offset: int = 0) -> pd.DataFrame:
+    """One row per (seed, epoch, step) of the traced seeds."""
+    tr = result.traces
+    if tr is None:
+        return pd.DataFrame(columns=STEP_COLUMNS)
+    n, e, t = tr.active.shape
+    m = n * e * t
+    r = lambda a: np.asarray(a).reshape(m, *np.asarray(a).shape[3:])  # noqa: E731
+    cols = {
+        "seed": np.repeat(np.arange(n) + seed_offset, e * t),
+        "epoch": np.tile(np.repeat(np.arange(e), t), n),
+        "t": np.tile(np.arange(t), n * e),
+        "active": r(tr.active),
+    }
+    pos, pos_next = r(tr.pos), r(tr.pos_next)
+    cols.update(x=pos[:, 0], y=pos[:, 1], x_next=pos_next[:, 0], y_next=pos_next[:, 1])
+    x, xn = r(tr.x), r(tr.x_next)
+    for i, v in enumerate(OBS):
+        cols[v] = x[:, i]
+    for i, v in enumerate(OBS):
+        cols[f"{v}_next"] = xn[:, i]
+    a, av = r(tr.action), r(tr.action_value)
+    cols.update(sf=a[:, 0], sa=a[:, 1], forward=av[:, 0], aside=av[:, 1], bumped=r(tr.bumped),
+                utility=r(tr.utility), meu=r(tr.meu), c_u=r(tr.c_u), ip_hv=r(tr.ip_hv),
+                hv_prob=r(tr.hv_prob))
+    for field, prefix in (("c_s", "cs_"), ("s", "s_"), ("p_value", "p_"), ("reject", "reject_")):
+        arr = r(getattr(tr, field))
+        for i, v in enumerate(OBS):
+            cols[prefix + v] = arr[:, i]
+    cols.update(latent=r(tr.latent), reached=r(tr.reached))
+    return pd.DataFrame(cols)[STEP_COLUMNS]
+
+
+def marginal_bt_table(cpt_bt: np.ndarray) -> np.ndarray:
+    """Action-marginalised ``P(BT_{t+1} | HV, BT_t)`` from ``T_BT[bt', bt, sf, sa, h]`` (uniform over
+    the 55 joint actions, as SPEC §7). Returns float[2 (h), 2 (bt), 2 (bt')]."""
+    m = np.asarray(cpt_bt).mean(axis=(-3, -2))  # [..., bt', bt, h]
+    return np.moveaxis(m, (-1, -2, -3), (-3, -2, -1))
+
+
+def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarray,
+                  structure: np.ndarray) -> dict:
+    """The cross-seed summary the paper reports (SPEC §7), as measured.
+
+    Args:
+      seeds: the seeds table.
+      final_hv: float[n_seeds, 5, 11, 2, 2] final P(HV=1 | x_t) per seed.
+      final_bt: float[n_seeds, 2, 2, 5, 11, 2] final BT CPT per seed.
+      structure: bool[n_seeds, 4] final HV parents (= children) per seed (all False without HV).
+
+    Returns:
+      a JSON-able dict.
+    """
+    first = seeds[seeds.epoch == 0]
+    n = len(first)
+    per_seed = seeds.groupby("seed")
+    detected_any = per_seed["detected"].any().to_numpy()
+    hv_on = structure.any(axis=1)
+    out: dict = {"n_seeds": n}
+    out["detection_rate_epoch0"] = rate(first.detected.to_numpy())
+    out["detection_rate_any_epoch"] = rate(detected_any)
+    out["hv_added_rate"] = rate(hv_on)
+    names = np.array([set_name(m) for m in structure])
+    sets = {}
+    for name in sorted(set(names)):
+        sets[name] = rate(names == name)
+    out["structure_sets"] = sets
+    out["related_sets_epoch0"] = {k: rate(first.related_set.to_numpy() == k)
+                                  for k in sorted(first.related_set.unique())}
+    # Learned P(HV=1 | BT_t, D_t) over seeds whose structure is exactly {BT, D}.
+    exact = structure[:, 0] & structure[:, 2] & ~structure[:, 1] & ~structure[:, 3]
+    if exact.any():
+        table = np.asarray(final_hv)[exact][:, :, 0, :, 0]  # [k, d, bt]
+        out["hv_table_bt_d"] = {
+            "n_seeds": int(exact.sum()),
+            "index": "P(HV=1 | BT_t=bt, D_t=d) as [bt][d]",
+            "mean": np.moveaxis(table.mean(0), 0, 1).tolist(),
+            "q05": np.moveaxis(np.quantile(table, 0.05, axis=0), 0, 1).tolist(),
+            "q95": np.moveaxis(np.quantile(table, 0.95, axis=0), 0, 1).tolist(),
+        }
+    else:
+        out["hv_table_bt_d"] = {"n_seeds": 0}
+    bt = marginal_bt_table(np.asarray(final_bt))  # [n, h, bt, bt']
+    with_bt = structure[:, 2]
+    out["bt_marginal_before"] = bt[:, 0].mean(0).tolist() if n else None
+    out["bt_marginal_hv1"] = bt[with_bt][:, 1].mean(0).tolist() if with_bt.any() else None
+    out["bt_marginal_index"] = "[bt_t][bt_t+1], uniform over the 55 actions"
+    # Behaviour before (epoch 0) and after learning (last epoch of seeds with the HV on).
+    last = seeds[seeds.epoch == seeds.epoch.max()]
+    after = last[last.hv_active.to_numpy()]
+    out["before"] = _behaviour(first)
+    out["after"] = _behaviour(after) if len(after) else None
+    out["after_n_seeds"] = int(len(after))
+    return out
+
+
+def _behaviour(df: pd.DataFrame) -> dict:
+    keys = ["bumps", "steps", "right_share", "aside_share", "mean_forward"] + \
+        [f"mean_cs_{v}" for v in OBS] + ["mean_abs_cu", "n_latent"]
+    out = {k: {"mean": float(df[k].mean()), "sem": float(df[k].std(ddof=1) / math.sqrt(len(df)))
+               if len(df) > 1 else 0.0} for k in keys}
+    out["reached"] = rate(df.reached.to_numpy())
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Atomic I/O
+
+
+def atomic_write_bytes(path: os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same directory and a rename, so a crash
+    leaves either the old file or the new one, never half a file."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_parquet(df: pd.DataFrame, path: os.PathLike) -> None:
+    """Atomic parquet write."""
+    buf = io.BytesIO()
+    df.to_parquet(buf, index=False)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def write_json(obj, path: os.PathLike) -> None:
+    """Atomic JSON write (NaN written as null)."""
+    atomic_write_bytes(path, json.dumps(_jsonable(obj), indent=2, allow_nan=False).encode())
+
+
+def write_npz(path: os.PathLike, **arrays) -> None:
+    """Atomic compressed npz write."""
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj

@@ -1,0 +1,137 @@
+"""One epoch of one agent: a ``lax.scan`` over ``t_max`` steps (SPEC §6.2, paper §5 phase 2 (a)).
+
+Each step: collect evidence x_t, choose the MEU action a* (eq:MEU), draw its continuous value,
+act through the restrictors, observe x_{t+1}, and compute the surprises of the outcome against the
+prediction made before acting: per observation variable the surprise coefficient C_S and the
+signed standardised information s (eq:surprise_coefficient, eq:hypothesis test), and for the
+utility C_U (eq:Utility_surprise) and the probability of influence IP_HV
+(eq:probability_influence_HV). Steps after the episode ended (target reached) are masked
+(``active = False``) and leave the state unchanged.
+
+The function is of ONE seed; batches are ``jax.vmap`` over seed keys (see ``experiment.py``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from acslwl_jax import ddn as ddn_lib
+from acslwl_jax import detection
+from acslwl_jax import env as env_lib
+from acslwl_jax import spaces, surprise, utility
+from acslwl_jax.types import Array
+
+OBS_NAMES = ("D", "HA", "BT", "TVF")
+
+
+class RolloutParams(NamedTuple):
+    """Numeric parameters of a rollout (a pytree; can be vmapped over for grids)."""
+
+    env: env_lib.EnvParams
+    p_floor: Array  # float scalar, SPEC §3
+    v_floor: Array  # float scalar
+    alpha: Array  # float scalar, level of the observation test
+    detect_threshold: Array  # float scalar, IP_HV threshold of a latent event (SPEC §4)
+
+
+def make_rollout_params(env_params, p_floor=1e-12, v_floor=1e-12, alpha=0.05,
+                        detect_threshold=None) -> RolloutParams:
+    """Bundle rollout parameters; ``detect_threshold=None`` means ``1 - alpha/2`` (SPEC §4)."""
+    thr = 1.0 - alpha / 2.0 if detect_threshold is None else detect_threshold
+    f = jnp.asarray
+    return RolloutParams(env_params, f(p_floor, float), f(v_floor, float), f(alpha, float), f(thr, float))
+
+
+class Trace(NamedTuple):
+    """Per-step record of one epoch; leading axis t_max (plus a seed axis when vmapped)."""
+
+    pos: Array  # float[T, 2]   agent centre before the step
+    pos_next: Array  # float[T, 2]   agent centre after the step
+    x: Array  # int32[T, 4]   observation categories at t (D, HA, BT, TVF)
+    x_next: Array  # int32[T, 4]   observation categories at t+1
+    action: Array  # int32[T, 2]   chosen categories (SF, SA)
+    action_value: Array  # float[T, 2]   continuous values sent to the environment
+    bumped: Array  # bool[T]       BarrierImpact activated
+    utility: Array  # float[T]      realised utility U(x_{t+1}, a_t)
+    meu: Array  # float[T]      MEU(t)
+    c_u: Array  # float[T]      utility surprise coefficient C_U
+    ip_hv: Array  # float[T]      IP_HV = P(HV=1 | C_U)
+    hv_prob: Array  # float[T]      the model's P(HV=1 | x_t) (0 without HV)
+    c_s: Array  # float[T, 4]   C_S of each observation variable
+    s: Array  # float[T, 4]   signed standardised information of each variable
+    p_value: Array  # float[T, 4]   p-value of the per-step test
+    reject: Array  # bool[T, 4]    per-step test rejects H0 at alpha
+    latent: Array  # bool[T]       latent event: C_U < 0 and IP_HV >= threshold (SPEC §4)
+    active: Array  # bool[T]       step executed before the episode ended
+    reached: Array  # bool[T]       target reached at the end of this step
+
+
+def step_surprises(model: ddn_lib.DDN, x: Array, action: Array, x_next: Array,
+                   meu: Array, params: RolloutParams):
+    """Surprise statistics of an observed transition under the model's prediction.
+
+    Args:
+      model: the agent's DDN.
+      x: int32[4] observation at t; action: int32[2] chosen (sf, sa); x_next: int32[4] at t+1.
+      meu: float scalar, MEU(t) of the chosen action.
+      params: floors, alpha and threshold.
+
+    Returns:
+      dict with utility, c_u, ip_hv, c_s float[4], s float[4], p_value float[4], reject bool[4],
+      latent bool.
+    """
+    pf, vf = params.p_floor, params.v_floor
+    marginals = ddn_lib.predictive(model, x, action)
+    c_s = jnp.stack([surprise.surprise_coefficient(m, x_next[i], pf, vf) for i, m in enumerate(marginals)])
+    s = jnp.stack([surprise.signed_information(m, x_next[i], pf, vf) for i, m in enumerate(marginals)])
+    joint = ddn_lib.predictive_joint(model, x, action)
+    p_u = utility.utility_distribution(joint)
+    u = utility.utility(x_next, action)
+    c_u = surprise.utility_surprise(p_u, utility.utility_group(x_next), u, meu, pf, vf)
+    ip = surprise.influence_probability(c_u)
+    return dict(
+        utility=u, c_u=c_u, ip_hv=ip, c_s=c_s, s=s,
+        p_value=surprise.p_value(c_s), reject=surprise.reject(c_s, params.alpha),
+        latent=detection.latent_events(c_u, ip, True, params.detect_threshold),
+    )
+
+
+def rollout(key: Array, model: ddn_lib.DDN, params: RolloutParams, t_max: int) -> Trace:
+    """Run one epoch of one agent from the start state.
+
+    Args:
+      key: PRNG key of this (seed, epoch); step t uses ``fold_in(key, t)``.
+      model: the agent's DDN (fixed during the epoch).
+      params: rollout parameters.
+      t_max: static number of steps.
+
+    Returns:
+      the epoch's :class:`Trace`, each field with leading axis ``t_max``.
+    """
+    env_params = params.env
+    state0 = env_lib.reset(key, env_params)
+
+    def body(state, t):
+        key_act, key_env = jax.random.split(jax.random.fold_in(key, t))
+        active = jnp.logical_not(state.done)
+        x = spaces.discretize_observation(env_lib.observe(state, env_params), env_params)
+        action, meu = ddn_lib.select_action(model, x)
+        value = spaces.action_to_continuous(key_act, action)
+        new_state, info = env_lib.step(key_env, state, value, env_params)
+        x_next = spaces.discretize_observation(env_lib.observe(new_state, env_params), env_params)
+        stats = step_surprises(model, x, action, x_next, meu, params)
+        out = Trace(
+            pos=state.pos, pos_next=new_state.pos, x=x, x_next=x_next, action=action,
+            action_value=value, bumped=info.bumped & active, utility=stats["utility"], meu=meu,
+            c_u=stats["c_u"], ip_hv=stats["ip_hv"], hv_prob=ddn_lib.hv_probability(model, x),
+            c_s=stats["c_s"], s=stats["s"], p_value=stats["p_value"],
+            reject=stats["reject"] & active, latent=stats["latent"] & active, active=active,
+            reached=new_state.done,
+        )
+        return new_state, out
+
+    _, trace = jax.lax.scan(body, state0, jnp.arange(t_max))
+    return trace

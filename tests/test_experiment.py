@@ -1,0 +1,81 @@
+"""Phase 2 over seeds: end to end on the default config, chunk-size independence, stopping."""
+
+import dataclasses
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from acslwl_jax import experiment, results
+from acslwl_jax.config import load_config
+
+
+@pytest.fixture(scope="module")
+def default64():
+    """The default configuration with 64 seeds (SPEC defaults otherwise)."""
+    cfg = load_config(overrides={"experiment.n_seeds": 64, "output.trace_seeds": 4})
+    return cfg, experiment.run_phase2(cfg)
+
+
+def test_end_to_end_default_config(default64):
+    cfg, batch = default64
+    seeds = results.seeds_table(batch)
+    assert list(seeds.columns) == list(results.SEED_COLUMNS)
+    assert len(seeds) == 64 * cfg.experiment.max_epochs
+    assert seeds.detected.any(), "at least one of 64 seeds detects a latent variable"
+    assert not seeds.select_dtypes("number").isna().any().any()
+    assert np.isfinite(seeds.select_dtypes("number").to_numpy(float)).all()
+    steps = results.steps_table(batch)
+    assert list(steps.columns) == list(results.STEP_COLUMNS)
+    assert len(steps) == 4 * cfg.experiment.max_epochs * cfg.experiment.t_max
+    final = batch.final
+    structure = np.asarray(final.related) & np.asarray(final.hv_on)[:, None]
+    summary = results.summarise_run(seeds, np.asarray(final.model.hv), np.asarray(final.model.cpts[2]), structure)
+    for key in ("detection_rate_epoch0", "hv_added_rate", "structure_sets", "hv_table_bt_d", "before"):
+        assert key in summary
+    r = summary["detection_rate_epoch0"]
+    assert r["lo"] <= r["rate"] <= r["hi"]
+
+
+def test_learned_cpts_are_column_stochastic(default64):
+    _, batch = default64
+    for cpt in batch.final.model.cpts:
+        np.testing.assert_allclose(np.asarray(cpt).sum(axis=1), 1.0, atol=1e-5)
+    hv = np.asarray(batch.final.model.hv)
+    assert ((hv >= 0) & (hv <= 1)).all()
+    # Seeds without the HV keep P(HV=1) = 0 everywhere.
+    off = ~np.asarray(batch.final.hv_on)
+    assert np.all(hv[off] == 0)
+
+
+def test_hv_is_added_at_the_first_epoch_with_related_variables(default64):
+    _, batch = default64
+    s = batch.summary
+    related_any = np.asarray(s.related).any(-1) & np.asarray(s.epoch_active)
+    added = np.asarray(s.hv_added)
+    for i in range(added.shape[0]):
+        if related_any[i].any():
+            first = int(np.argmax(related_any[i]))
+            assert added[i, first] and added[i].sum() == 1
+            assert int(batch.final.detect_epoch[i]) == first
+        else:
+            assert not added[i].any() and int(batch.final.detect_epoch[i]) == -1
+
+
+def test_stopped_seeds_no_longer_change(default64):
+    _, batch = default64
+    s = batch.summary
+    stopped, change, active = (np.asarray(s.stopped), np.asarray(s.cpt_change), np.asarray(s.epoch_active))
+    for i in range(stopped.shape[0]):
+        for e in range(1, stopped.shape[1]):
+            if stopped[i, e - 1]:
+                assert not active[i, e] and change[i, e] == 0.0
+
+
+def test_chunk_size_does_not_change_results():
+    base = load_config(overrides={"experiment.n_seeds": 10, "experiment.t_max": 30,
+                                  "experiment.max_epochs": 2, "em.max_iters": 10, "output.trace_seeds": 3})
+    full = results.seeds_table(experiment.run_phase2(base))
+    chunked_cfg = dataclasses.replace(base, experiment=dataclasses.replace(base.experiment, chunk_size=4))
+    chunked = results.seeds_table(experiment.run_phase2(chunked_cfg))
+    pd.testing.assert_frame_equal(full, chunked)
