@@ -1,0 +1,632 @@
+"""CPT estimation of the hidden variable by hard weighted EM (SPEC §5, paper §5.2, Algorithm 1).
+
+After a detection (SPEC §4) the DDN gets a binary hidden variable HV_t with parents pa(HV) (the
+``parents`` mask over x_t) and children (the ``children`` mask over x_{t+1}). Its parameters are
+
+    theta_HV[pa] = P(HV_t = 1 | pa(HV)_t)                       (ddn.DDN.hv, float[5, 11, 2, 2])
+    T_c[x', x, sf, sa, h] = P(c_{t+1} = x' | c_t = x, a_t, HV_t = h)   for every child c
+
+and they are learned from one seed's data set of N transitions ``(x_i, a_i, x'_i)`` with the
+probability of influence ``IP_HV_i`` (SPEC §3) and the realised utilities ``U_i``.
+
+Algorithm 1 (hard weighted EM), as resolved in SPEC §5:
+
+1. weights ``w_0 = 1``, ``w_i = 1 + |U_{i-1} - U_i|`` (``transition_weights``);
+2. E-step 0: ``HV_i = 1[IP_HV_i > 0.5]`` (or ``HV_i ~ Bernoulli(IP_HV_i)``; ``initial_assignment``);
+3. M-step (``m_step``): weighted counts, MAP blend with pseudo-count ``kappa``::
+
+       n_HV[pa, h]          = sum_i w_i 1[pa_i = pa, HV_i = h]           (masked parents only)
+       theta_HV[pa]         = (n_HV[pa, 1] + kappa / 2) / (n_HV[pa] + kappa),  0.5 if n_HV[pa] = 0
+       n_c[x', x, a, h]     = sum_i w_i 1[x'_{i,c} = x', x_{i,c} = x, a_i = a, HV_i = h]
+       T_c[:, x, a, h]      = (n_c[:, x, a, h] + kappa T0_c[:, x, a]) / (n_c[., x, a, h] + kappa),
+                              T0_c[:, x, a] if n_c[., x, a, h] = 0,
+
+   with T0_c the CPT before the HV was added (``prior.cpts[c][..., 0]``). By default the h = 0
+   slice stays T0_c (``update_hv0 = False``); a non-child keeps T0 in both slices;
+4. E-step t (``e_step``):
+   ``HV_i = argmax_h P(h | pa_i) prod_{c child} T_c[x'_{i,c}, x_{i,c}, a_i, h]``
+   under the previous parameters (ties -> 0);
+5. repeat 3-4 while the largest absolute parameter change exceeds ``tol`` and fewer than
+   ``max_iters`` iterations have run (``fit_hard``: one ``lax.while_loop``).
+
+Hard EM is coordinate ascent on the MAP objective (``map_objective``)::
+
+    J(z, theta) = sum_i w_i [log P(z_i | pa_i) + sum_{c child} log T_c[x'_{i,c}, x_{i,c}, a_i, z_i]]
+                  + kappa sum_{pa} [1/2 log theta_HV[pa] + 1/2 log(1 - theta_HV[pa])]
+                  + kappa sum_{free child columns} sum_{x'} T0_c[x', x, a] log T_c[x', x, a, h]
+
+(the first line is the weighted complete-data log-likelihood ``complete_loglik``): the E-step
+maximises J over z for fixed theta, the M-step maximises J over theta for fixed z (the blend above
+is its exact maximiser, and a column without data is maximised by its prior), so J never
+decreases; with ``kappa = 0`` J is the complete-data log-likelihood itself.
+
+``fit_gradient`` is the soft counterpart: from the same M-step-0 estimate it maximises the
+weighted *marginal* log-likelihood (HV summed out, ``marginal_loglik``) plus the same pseudo-count
+prior by Adam on logits.
+
+All logs are natural and take ``max(p, 1e-12)`` (SPEC §3 numerical policy). Every function is
+jit-able and vmap-able over seeds (masks, kappa and tol are data; ``init``, ``method``,
+``max_iters``, ``steps`` are static), and dtype-agnostic (the prior's float dtype is used).
+Shapes: N transitions; observation variables ordered (D, HA, BT, TVF), cardinalities
+(5, 11, 2, 2); actions (sf, sa) with cardinalities (5, 11).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from acslwl_jax.ddn import DDN
+from acslwl_jax.types import Array
+
+OBS_CARDS = (5, 11, 2, 2)  # (D, HA, BT, TVF)
+N_SF, N_SA = 5, 11
+P_FLOOR = 1e-12  # probability floor before every log (SPEC §3)
+INITS = ("threshold", "sample")
+METHODS = ("hard", "gradient")
+
+
+class Transitions(NamedTuple):
+    """One seed's data set of N transitions (N static; pad with ``valid = False``).
+
+    Attributes:
+      x: int32[N, 4], x_i = (D, HA, BT, TVF) at time t.
+      x_next: int32[N, 4], x'_i at time t+1.
+      action: int32[N, 2], a_i = (sf, sa) categories.
+      ip_hv: float[N], probability of influence IP_HV_i = P(HV = 1 | C_U) (SPEC §3).
+      utility: float[N], realised utility U_i of transition i (of the observation it produced).
+      valid: bool[N], False for padding and for steps after the episode ended.
+      first: bool[N], True at the first transition of an epoch (its weight is 1).
+    """
+
+    x: Array
+    x_next: Array
+    action: Array
+    ip_hv: Array
+    utility: Array
+    valid: Array
+    first: Array
+
+
+class EMParams(NamedTuple):
+    """Traced EM settings (a pytree, so a study can vmap over them).
+
+    Attributes:
+      kappa: float scalar, MAP pseudo-count (``em.kappa``; 0 = MLE).
+      tol: float scalar, stop when the largest absolute parameter change is <= tol (``em.tol``).
+    """
+
+    kappa: Array
+    tol: Array
+
+
+class EMResult(NamedTuple):
+    """Diagnostics of one fit.
+
+    Attributes:
+      iterations: int32, E/M iterations after M-step 0 (``fit_gradient``: the Adam steps).
+      loglik: float[max_iters + 1] (``fit_gradient``: [steps + 1]); entry t = weighted
+        complete-data log-likelihood after iteration t (entry 0: after M-step 0); entries past the
+        last iteration repeat the last value. ``fit_gradient``: under the hard assignment
+        ``e_step`` of the parameters after step t.
+      final_loglik: float, the last entry of ``loglik``.
+      marginal_loglik: float, weighted marginal log-likelihood of the final model (HV summed out).
+      converged: bool, the last parameter change is <= tol.
+      max_change: float, largest absolute parameter change of the last iteration (inf if none ran).
+      objective: float[max_iters + 1] (``fit_gradient``: [steps + 1]), the objective that the
+        method maximises, per iteration like ``loglik``: hard EM the MAP objective
+        ``map_objective`` (non-decreasing), gradient the marginal MAP objective.
+    """
+
+    iterations: Array
+    loglik: Array
+    final_loglik: Array
+    marginal_loglik: Array
+    converged: Array
+    max_change: Array
+    objective: Array
+
+
+# --------------------------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------------------------
+
+
+def _log(p):
+    """``log(max(p, 1e-12))``."""
+    return jnp.log(jnp.maximum(p, P_FLOOR))
+
+
+def _float_dtype(model: DDN):
+    return model.hv.dtype
+
+
+def _pool_unmasked(table, mask):
+    """Sum a [5, 11, 2, 2(, ...)] table over the axes k with ``mask[k] = False`` and broadcast back.
+
+    The result depends only on the masked axes: the counts of the joint of the masked parents.
+    """
+    for k in range(4):
+        table = jnp.where(mask[k], table, jnp.sum(table, axis=k, keepdims=True))
+    return table
+
+
+def _replication(mask, dtype):
+    """Number of full-joint cells per masked-parent configuration: ``prod_{k unmasked} |X_k|``."""
+    cards = jnp.asarray(OBS_CARDS, dtype=dtype)
+    return jnp.prod(jnp.where(mask, jnp.ones_like(cards), cards))
+
+
+def _hv_cell_counts(data: Transitions, weights, hv_assign, parents, dtype):
+    """Weighted counts over the joint of the masked parents, broadcast to [5, 11, 2, 2].
+
+    Returns ``(total, ones)``: ``sum_i w_i 1[pa_i = pa]`` and ``sum_i w_i HV_i 1[pa_i = pa]``.
+    """
+    x = data.x
+    w = weights.astype(dtype)
+    idx = (x[:, 0], x[:, 1], x[:, 2], x[:, 3])
+    total = jnp.zeros(OBS_CARDS, dtype).at[idx].add(w)
+    ones = jnp.zeros(OBS_CARDS, dtype).at[idx].add(w * hv_assign.astype(dtype))
+    return _pool_unmasked(total, parents), _pool_unmasked(ones, parents)
+
+
+def _child_counts(data: Transitions, weights, hv_assign, c: int, dtype):
+    """``n_c[x', x, sf, sa, h] = sum_i w_i 1[x'_{i,c}=x', x_{i,c}=x, a_i=(sf,sa), HV_i=h]``."""
+    k = OBS_CARDS[c]
+    idx = (data.x_next[:, c], data.x[:, c], data.action[:, 0], data.action[:, 1], hv_assign)
+    return jnp.zeros((k, k, N_SF, N_SA, 2), dtype).at[idx].add(weights.astype(dtype))
+
+
+def _column_weight(data: Transitions, weights, c: int, dtype):
+    """``sum_i w_i 1[x_{i,c} = x, a_i = (sf, sa)]``, float[|X_c|, 5, 11] (any h)."""
+    k = OBS_CARDS[c]
+    idx = (data.x[:, c], data.action[:, 0], data.action[:, 1])
+    return jnp.zeros((k, N_SF, N_SA), dtype).at[idx].add(weights.astype(dtype))
+
+
+def _log_tables(model: DDN):
+    """Floored log tables: ``(log P(HV=0|.), log P(HV=1|.))`` [5,11,2,2] and log CPTs."""
+    return _log(1.0 - model.hv), _log(model.hv), tuple(_log(t) for t in model.cpts)
+
+
+def _scores_from_logs(log_hv0, log_hv1, log_cpts, children, data: Transitions):
+    """``s[i, h] = log P(h | pa_i) + sum_{c child} log T_c[x'_{i,c}, x_{i,c}, a_i, h]``, [N, 2]."""
+    x, xn, sf, sa = data.x, data.x_next, data.action[:, 0], data.action[:, 1]
+    idx = (x[:, 0], x[:, 1], x[:, 2], x[:, 3])
+    s = jnp.stack([log_hv0[idx], log_hv1[idx]], axis=-1)  # (N, 2)
+    for c, lt in enumerate(log_cpts):
+        col = lt[xn[:, c], x[:, c], sf, sa, :]  # (N, 2)
+        s = s + jnp.where(children[c], col, jnp.zeros_like(col))
+    return s
+
+
+def _scores(model: DDN, data: Transitions):
+    """Per-transition log joint of (HV = h, children's outcomes), float[N, 2]."""
+    log_hv0, log_hv1, log_cpts = _log_tables(model)
+    return _scores_from_logs(log_hv0, log_hv1, log_cpts, model.children, data)
+
+
+def _log_prior_from_logs(log_hv0, log_hv1, log_cpts, prior: DDN, parents, children, kappa,
+                         update_hv0):
+    """MAP pseudo-count term of the objective, from log tables (see module docstring)."""
+    dtype = log_hv1.dtype
+    rep = _replication(parents, dtype)
+    hv_term = jnp.sum(0.5 * (log_hv0 + log_hv1)) / rep  # each masked-parent configuration once
+    child_term = jnp.zeros((), dtype)
+    for c, lt in enumerate(log_cpts):
+        p0 = prior.cpts[c][..., 0]
+        per_h = jnp.sum(p0[..., None] * lt, axis=0)  # (x, sf, sa, h): sum_{x'} T0 log T
+        h1 = jnp.sum(per_h[..., 1])
+        h0 = jnp.sum(per_h[..., 0])
+        term = h1 + jnp.where(update_hv0, h0, jnp.zeros_like(h0))
+        child_term = child_term + jnp.where(children[c], term, jnp.zeros_like(term))
+    return jnp.asarray(kappa, dtype) * (hv_term + child_term)
+
+
+# --------------------------------------------------------------------------------------------
+# Weights, initial imputation, E- and M-steps, likelihoods
+# --------------------------------------------------------------------------------------------
+
+
+def transition_weights(utility, valid, first) -> Array:
+    """Utility-difference weights of Algorithm 1 (SPEC §5, paper eq. of w_i).
+
+    ``w_0 = 1``, ``w_i = 1 + |U_{i-1} - U_i|``; ``w_i = 1`` also wherever ``first[i]`` (a new epoch
+    starts) or transition i-1 is not valid (no predecessor in the data); ``w_i = 0`` where
+    ``valid[i]`` is False.
+
+    Args:
+      utility: float[N] realised utilities U_i; valid: bool[N]; first: bool[N].
+    Returns:
+      float[N].
+    """
+    u = jnp.asarray(utility)
+    u = u.astype(jnp.result_type(u.dtype, float))
+    valid = jnp.asarray(valid, bool)
+    prev_u = jnp.concatenate([u[:1], u[:-1]])
+    prev_valid = jnp.concatenate([jnp.zeros((1,), bool), valid[:-1]])
+    w = 1.0 + jnp.abs(prev_u - u)
+    restart = jnp.asarray(first, bool) | ~prev_valid  # includes i = 0
+    w = jnp.where(restart, jnp.ones_like(w), w)
+    return jnp.where(valid, w, jnp.zeros_like(w))
+
+
+def initial_assignment(key, ip_hv, valid, init: str = "threshold") -> Array:
+    """E-step 0 of Algorithm 1: impute HV from the probability of influence (SPEC §5).
+
+    ``init = "threshold"``: ``HV_i = 1[IP_HV_i > 0.5]``; ``"sample"``: ``HV_i ~ Bernoulli(IP_HV_i)``
+    with ``key``. Invalid transitions get 0 (their weight is 0 anyway).
+
+    Args:
+      key: PRNG key (used by "sample" only); ip_hv: float[N]; valid: bool[N]; init: static str.
+    Returns:
+      int32[N].
+    """
+    ip_hv = jnp.asarray(ip_hv)
+    if init == "threshold":
+        z = ip_hv > 0.5
+    elif init == "sample":
+        z = jax.random.bernoulli(key, jnp.clip(ip_hv, 0.0, 1.0))
+    else:
+        raise ValueError(f"em.init must be one of {INITS}, got {init!r}")
+    return jnp.where(jnp.asarray(valid, bool), z, False).astype(jnp.int32)
+
+
+def m_step(prior: DDN, data: Transitions, weights, hv_assign, parents, children, kappa,
+           update_hv0=False) -> DDN:
+    """M-step of Algorithm 1: weighted counts and MAP blend (SPEC §5).
+
+    HV CPT over the joint of the masked parents (unmasked axes summed out, broadcast back to
+    [5, 11, 2, 2])::
+
+        theta_HV[pa] = (n[pa, HV=1] + kappa * 0.5) / (n[pa] + kappa),    exactly 0.5 if n[pa] = 0.
+
+    Child c (``children[c]``), every column (x, sf, sa, h), with the prior
+    T0_c = prior.cpts[c][..., 0]::
+
+        T_c[:, x, sf, sa, h] = (n_c[:, x, sf, sa, h] + kappa T0_c[:, x, sf, sa])
+                               / (sum_{x'} n_c[x', x, sf, sa, h] + kappa),
+                               exactly T0_c[:, x, sf, sa] if the column has no weight.
+
+    The h = 0 slice is learned only if ``update_hv0`` (default: kept equal to T0_c); a non-child
+    has T0_c in both slices. This blend is the exact maximiser of ``map_objective`` over theta.
+
+    Args:
+      prior: DDN whose h = 0 slices are the CPTs before the HV was added.
+      data: Transitions [N]; weights: float[N]; hv_assign: int32[N] in {0, 1}.
+      parents, children: bool[4] masks over (D, HA, BT, TVF).
+      kappa: float scalar >= 0; update_hv0: bool (Python or traced).
+    Returns:
+      DDN with the learned hv, cpts and masks ``(parents, children)``.
+    """
+    dtype = _float_dtype(prior)
+    parents = jnp.asarray(parents, bool)
+    children = jnp.asarray(children, bool)
+    kappa = jnp.asarray(kappa, dtype)
+    hv_assign = jnp.asarray(hv_assign, jnp.int32)
+
+    total, ones = _hv_cell_counts(data, weights, hv_assign, parents, dtype)
+    has = total > 0
+    denom = jnp.where(has, total + kappa, jnp.ones_like(total))
+    hv = jnp.where(has, (ones + 0.5 * kappa) / denom, jnp.full_like(total, 0.5))
+
+    cpts = []
+    for c in range(4):
+        p0 = prior.cpts[c][..., 0]  # (K, K, 5, 11)
+        pri = jnp.stack([p0, p0], axis=-1)  # (K, K, 5, 11, 2)
+        n = _child_counts(data, weights, hv_assign, c, dtype)
+        tot = jnp.sum(n, axis=0, keepdims=True)
+        col_has = tot > 0
+        den = jnp.where(col_has, tot + kappa, jnp.ones_like(tot))
+        learned = jnp.where(col_has, (n + kappa * pri) / den, pri)
+        h0 = jnp.where(update_hv0, learned[..., 0], p0)
+        new = jnp.stack([h0, learned[..., 1]], axis=-1)
+        cpts.append(jnp.where(children[c], new, pri))
+    return prior._replace(cpts=tuple(cpts), hv=hv, parents=parents, children=children)
+
+
+def e_step(model: DDN, data: Transitions) -> Array:
+    """E-step t of Algorithm 1 (SPEC §5): the most probable HV of each transition.
+
+    ``HV_i = argmax_h [log P(HV=h | pa_i) + sum_{c child} log T_c[x'_{i,c}, x_{i,c}, a_i, h]]``
+    (logs floored at 1e-12; ties -> 0; invalid transitions -> 0).
+
+    Args:
+      model: DDN (its ``children`` mask selects the children); data: Transitions [N].
+    Returns:
+      int32[N].
+    """
+    s = _scores(model, data)
+    z = (s[:, 1] > s[:, 0]) & jnp.asarray(data.valid, bool)
+    return z.astype(jnp.int32)
+
+
+def complete_loglik(model: DDN, data: Transitions, weights, hv_assign) -> Array:
+    """Weighted complete-data log-likelihood of the hidden-variable part of the model.
+
+    ``sum_i w_i [log P(HV_i | pa_i) + sum_{c child} log T_c[x'_{i,c}, x_{i,c}, a_i, HV_i]]``
+    (the factors that do not involve HV are constant and left out; w_i = 0 drops invalid rows).
+
+    Returns:
+      float scalar.
+    """
+    s = _scores(model, data)
+    z = jnp.asarray(hv_assign, jnp.int32)
+    picked = jnp.take_along_axis(s, z[:, None], axis=1)[:, 0]
+    return jnp.sum(weights.astype(s.dtype) * picked)
+
+
+def marginal_loglik(model: DDN, data: Transitions, weights) -> Array:
+    """Weighted marginal log-likelihood, HV summed out.
+
+    ``sum_i w_i log sum_h P(HV=h | pa_i) prod_{c child} T_c[x'_{i,c}, x_{i,c}, a_i, h]``.
+
+    Returns:
+      float scalar.
+    """
+    s = _scores(model, data)
+    return jnp.sum(weights.astype(s.dtype) * jax.nn.logsumexp(s, axis=1))
+
+
+def log_prior(model: DDN, prior: DDN, kappa, update_hv0=False) -> Array:
+    """MAP pseudo-count term of the hard-EM objective (SPEC §5 blend as a Dirichlet-type prior).
+
+    ``kappa [sum_pa (1/2 log theta_HV[pa] + 1/2 log(1 - theta_HV[pa]))
+    + sum_{c child} sum_{free columns (x, a, h)} sum_{x'} T0_c[x', x, a] log T_c[x', x, a, h]]``,
+    pa over the configurations of the masked parents (``model.parents``), free columns: h = 1, and
+    h = 0 when ``update_hv0``. The M-step blend maximises ``complete_loglik + log_prior``.
+
+    Returns:
+      float scalar.
+    """
+    log_hv0, log_hv1, log_cpts = _log_tables(model)
+    return _log_prior_from_logs(log_hv0, log_hv1, log_cpts, prior, model.parents, model.children,
+                                kappa, update_hv0)
+
+
+def map_objective(model: DDN, prior: DDN, data: Transitions, weights, hv_assign, kappa,
+                  update_hv0=False) -> Array:
+    """The objective J(z, theta) that hard EM ascends: ``complete_loglik + log_prior``.
+
+    Returns:
+      float scalar.
+    """
+    return complete_loglik(model, data, weights, hv_assign) + log_prior(model, prior, kappa,
+                                                                         update_hv0)
+
+
+def max_parameter_change(a: DDN, b: DDN) -> Array:
+    """Largest absolute difference over ``hv`` and all CPT entries (the EM stopping criterion)."""
+    diffs = [jnp.max(jnp.abs(a.hv - b.hv))]
+    diffs += [jnp.max(jnp.abs(ta - tb)) for ta, tb in zip(a.cpts, b.cpts, strict=True)]
+    return jnp.max(jnp.stack(diffs))
+
+
+# --------------------------------------------------------------------------------------------
+# Hard weighted EM
+# --------------------------------------------------------------------------------------------
+
+
+class _HardCarry(NamedTuple):
+    model: DDN
+    hv_assign: Array  # int32[N]
+    iterations: Array  # int32
+    change: Array  # float
+    running: Array  # bool
+    loglik: Array  # float[max_iters + 1]
+    objective: Array  # float[max_iters + 1]
+
+
+def _start(key, prior, data, parents, children, kappa, init, update_hv0):
+    """Weights, E-step 0 and M-step 0 (shared by both methods)."""
+    weights = transition_weights(data.utility, data.valid, data.first).astype(_float_dtype(prior))
+    z0 = initial_assignment(key, data.ip_hv, data.valid, init)
+    m0 = m_step(prior, data, weights, z0, parents, children, kappa, update_hv0)
+    return weights, z0, m0
+
+
+def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMParams, *,
+             init: str = "threshold", max_iters: int = 100, update_hv0=False):
+    """Hard weighted EM (Algorithm 1, SPEC §5) in one ``lax.while_loop``.
+
+    E-step 0 from IP_HV (``init``), M-step 0; then, while the largest absolute parameter change of
+    the last iteration exceeds ``params.tol`` and fewer than ``max_iters`` iterations ran
+    (at least one runs if ``max_iters > 0``): E-step under the previous parameters, M-step.
+    Under ``vmap`` the loop runs until every seed stopped; a stopped seed's carry is frozen by
+    ``jnp.where`` on its own ``running`` flag, so vmapped and per-seed fits agree.
+
+    Args:
+      key: PRNG key (``init = "sample"``); prior: DDN (the CPTs before the HV, h = 0 slices);
+      data: Transitions [N]; parents, children: bool[4]; params: EMParams (kappa, tol);
+      init: "threshold" | "sample" (static); max_iters: static int >= 0;
+      update_hv0: learn the h = 0 slices of the children too.
+    Returns:
+      ``(model, EMResult)``; ``EMResult.loglik`` / ``objective`` are float[max_iters + 1].
+    """
+    dtype = _float_dtype(prior)
+    kappa = jnp.asarray(params.kappa, dtype)
+    tol = jnp.asarray(params.tol, dtype)
+    weights, z0, m0 = _start(key, prior, data, parents, children, kappa, init, update_hv0)
+    ll0 = complete_loglik(m0, data, weights, z0)
+    obj0 = ll0 + log_prior(m0, prior, kappa, update_hv0)
+    steps = jnp.arange(max_iters + 1)
+
+    carry = _HardCarry(
+        model=m0,
+        hv_assign=z0,
+        iterations=jnp.zeros((), jnp.int32),
+        change=jnp.full((), jnp.inf, dtype),
+        running=jnp.asarray(max_iters > 0),
+        loglik=jnp.full((max_iters + 1,), ll0, dtype),
+        objective=jnp.full((max_iters + 1,), obj0, dtype),
+    )
+
+    def body(c: _HardCarry) -> _HardCarry:
+        z = e_step(c.model, data)
+        model = m_step(prior, data, weights, z, parents, children, kappa, update_hv0)
+        change = max_parameter_change(model, c.model)
+        it = c.iterations + 1
+        ll = complete_loglik(model, data, weights, z)
+        obj = ll + log_prior(model, prior, kappa, update_hv0)
+        new = _HardCarry(
+            model=model,
+            hv_assign=z,
+            iterations=it,
+            change=change,
+            running=(change > tol) & (it < max_iters),
+            loglik=jnp.where(steps >= it, ll, c.loglik),
+            objective=jnp.where(steps >= it, obj, c.objective),
+        )
+        # Freeze a seed that has stopped (vmap runs the body until all seeds stop).
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(c.running, a, b), new, c)
+
+    out = jax.lax.while_loop(lambda c: c.running, body, carry)
+    result = EMResult(
+        iterations=out.iterations,
+        loglik=out.loglik,
+        final_loglik=out.loglik[-1],
+        marginal_loglik=marginal_loglik(out.model, data, weights),
+        converged=out.change <= tol,
+        max_change=out.change,
+        objective=out.objective,
+    )
+    return out.model, result
+
+
+# --------------------------------------------------------------------------------------------
+# Gradient (soft) counterpart
+# --------------------------------------------------------------------------------------------
+
+
+def fit_gradient(key, prior: DDN, data: Transitions, parents, children, params: EMParams, *,
+                 init: str = "threshold", steps: int = 200, learning_rate=0.05,
+                 update_hv0=False):
+    """Maximise the weighted marginal log-likelihood plus the MAP prior by Adam (soft EM analogue).
+
+    Start: the hard M-step-0 estimate theta_0 (as in ``fit_hard``). Free parameters, as logits
+    (softmax over the outcome axis; initialised at ``log max(theta_0, 1e-12)``):
+
+    - the HV CPT: logits over h per cell of [5, 11, 2, 2], averaged along the non-parent axes
+      (so P(HV | .) depends on the masked parents only);
+    - for each child c: the h = 1 columns, and the h = 0 columns if ``update_hv0``.
+
+    Objective (maximised; ``optax.adam(learning_rate)``, ``steps`` steps in ``lax.scan``)::
+
+        sum_i w_i log sum_h P(h | pa_i) prod_{c child} T_c[x'_{i,c}, x_{i,c}, a_i, h]
+        + kappa sum_pa 1/2 (log theta_HV[pa] + log(1 - theta_HV[pa]))
+        + kappa sum_{free child columns} sum_{x'} T0_c log T_c.
+
+    Columns without weight keep the fallbacks exactly: HV cells whose masked-parent configuration
+    has no weighted data stay 0.5, child columns (x, sf, sa) with no weighted data stay T0_c.
+
+    Args:
+      as ``fit_hard``; steps: static int >= 1; learning_rate: Adam step size.
+    Returns:
+      ``(model, EMResult)``: iterations = steps; loglik[t] (t = 0..steps) = complete-data
+      log-likelihood of the parameters after step t under their hard assignment ``e_step``;
+      objective[t] = the marginal MAP objective; max_change = change of the last step.
+    """
+    dtype = _float_dtype(prior)
+    kappa = jnp.asarray(params.kappa, dtype)
+    tol = jnp.asarray(params.tol, dtype)
+    parents = jnp.asarray(parents, bool)
+    children = jnp.asarray(children, bool)
+    weights, _, m0 = _start(key, prior, data, parents, children, kappa, init, update_hv0)
+
+    hv_total, _ = _hv_cell_counts(data, weights, jnp.zeros_like(data.valid, jnp.int32), parents,
+                                  dtype)
+    hv_has = hv_total > 0  # [5, 11, 2, 2]
+    col_has = [_column_weight(data, weights, c, dtype) > 0 for c in range(4)]  # [K, 5, 11]
+    free = []
+    for c in range(4):
+        h1 = children[c] & col_has[c]
+        h0 = h1 & jnp.asarray(update_hv0, bool)
+        free.append(jnp.stack([h0, h1], axis=-1)[None])  # [1, K, 5, 11, 2]
+    fixed_logs = tuple(_log(prior.cpts[c][..., 0])[..., None] for c in range(4))
+    log_half = jnp.log(jnp.asarray(0.5, dtype))
+
+    def logs_of(theta):
+        hv_logits, cpt_logits = theta
+        for k in range(4):
+            hv_logits = jnp.where(parents[k], hv_logits,
+                                  jnp.mean(hv_logits, axis=k, keepdims=True))
+        lhv = jax.nn.log_softmax(hv_logits, axis=-1)
+        log_hv0 = jnp.where(hv_has, lhv[..., 0], log_half)
+        log_hv1 = jnp.where(hv_has, lhv[..., 1], log_half)
+        log_cpts = tuple(
+            jnp.where(free[c], jax.nn.log_softmax(cpt_logits[c], axis=0), fixed_logs[c])
+            for c in range(4)
+        )
+        return log_hv0, log_hv1, log_cpts
+
+    def model_of(theta) -> DDN:
+        log_hv0, log_hv1, log_cpts = logs_of(theta)
+        hv = jnp.where(hv_has, jnp.exp(log_hv1), jnp.full_like(log_hv1, 0.5))
+        cpts = tuple(
+            jnp.where(free[c], jnp.exp(log_cpts[c]),
+                      jnp.broadcast_to(prior.cpts[c][..., :1], log_cpts[c].shape))
+            for c in range(4)
+        )
+        return prior._replace(cpts=cpts, hv=hv, parents=parents, children=children)
+
+    def objective(theta):
+        log_hv0, log_hv1, log_cpts = logs_of(theta)
+        s = _scores_from_logs(log_hv0, log_hv1, log_cpts, children, data)
+        marg = jnp.sum(weights * jax.nn.logsumexp(s, axis=1))
+        return marg + _log_prior_from_logs(log_hv0, log_hv1, log_cpts, prior, parents, children,
+                                           kappa, update_hv0)
+
+    def loglik_of(theta):
+        model = model_of(theta)
+        return complete_loglik(model, data, weights, e_step(model, data))
+
+    theta0 = (
+        jnp.stack([_log(1.0 - m0.hv), _log(m0.hv)], axis=-1),
+        tuple(_log(t) for t in m0.cpts),
+    )
+    opt = optax.adam(learning_rate)
+    value_and_grad = jax.value_and_grad(lambda th: -objective(th))
+
+    def step(carry, _):
+        theta, state, _prev = carry
+        neg, grad = value_and_grad(theta)
+        updates, state = opt.update(grad, state, theta)
+        return (optax.apply_updates(theta, updates), state, theta), (-neg, loglik_of(theta))
+
+    init_carry = (theta0, opt.init(theta0), theta0)
+    (theta, _, prev), (objs, lls) = jax.lax.scan(step, init_carry, None, length=steps)
+    # The scan recorded the values before each step; append those of the final parameters.
+    objs = jnp.concatenate([objs, objective(theta)[None]])
+    lls = jnp.concatenate([lls, loglik_of(theta)[None]])
+    model = model_of(theta)
+    change = max_parameter_change(model, model_of(prev))  # of the last Adam step
+    result = EMResult(
+        iterations=jnp.asarray(steps, jnp.int32),
+        loglik=lls,
+        final_loglik=lls[-1],
+        marginal_loglik=marginal_loglik(model, data, weights),
+        converged=change <= tol,
+        max_change=change,
+        objective=objs,
+    )
+    return model, result
+
+
+def fit(key, prior: DDN, data: Transitions, parents, children, params: EMParams, *,
+        method: str = "hard", init: str = "threshold", max_iters: int = 100, update_hv0=False,
+        steps: int = 200, learning_rate=0.05):
+    """CPT estimation by the static ``method``: "hard" (fit_hard) | "gradient" (fit_gradient).
+
+    Returns:
+      ``(model, EMResult)``.
+    """
+    if method == "hard":
+        return fit_hard(key, prior, data, parents, children, params, init=init,
+                        max_iters=max_iters, update_hv0=update_hv0)
+    if method == "gradient":
+        return fit_gradient(key, prior, data, parents, children, params, init=init, steps=steps,
+                            learning_rate=learning_rate, update_hv0=update_hv0)
+    raise ValueError(f"em.method must be one of {METHODS}, got {method!r}")
