@@ -25,6 +25,7 @@ EM_INITS = ("threshold", "sample")
 EM_DATA = ("epoch", "cumulative")
 PHASE1_ESTIMATORS = ("mle", "map")
 PRECISIONS = ("float32", "float64")
+MAP_BOUNDS = ("skip", "clip")
 
 
 class ConfigError(ValueError):
@@ -54,6 +55,7 @@ class EnvConfig:
     tactile_range: float = 2.0  # BT = 1 iff inf-norm distance to a spike centre <= this
     visual_range: float = 2.0  # TVF needs D <= this
     reach_radius: float = 0.5  # episode ends when D <= this
+    map_bounds: str = "skip"  # skip (SPEC: a move leaving the arena is not carried out) | clip (variant)
 
 
 @dataclass
@@ -204,6 +206,7 @@ def _point(key, value):
 
 def _validate_env(env: EnvConfig) -> None:
     _choice("env.kind", env.kind, ENV_KINDS)
+    _choice("env.map_bounds", env.map_bounds, MAP_BOUNDS)
     w = _interval("env.width", env.width, 0.0, 1e6, lo_open=True)
     h = _interval("env.height", env.height, 0.0, 1e6, lo_open=True)
     side = _interval("env.agent_side", env.agent_side, 0.0, min(w, h), lo_open=True, hi_open=True)

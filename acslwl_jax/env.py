@@ -166,6 +166,7 @@ class EnvParams:
     tactile_range: Array = _scalar(2.0)  # float[]  BT threshold, inf-norm (env.tactile_range)
     visual_range: Array = _scalar(2.0)  # float[]  TVF depth threshold     (env.visual_range)
     reach_radius: Array = _scalar(0.5)  # float[]  episode ends at D <= this (env.reach_radius)
+    bounds_clip: Array = _scalar(0.0)  # float[]  0 = MapBounds skips the move (SPEC), 1 = clips it to the arena (env.map_bounds)
 
     @property
     def num_spikes(self) -> int:
@@ -188,6 +189,7 @@ def make_env_params(
     tactile_range: float = 2.0,
     visual_range: float = 2.0,
     reach_radius: float = 0.5,
+    map_bounds: str = "skip",
 ) -> EnvParams:
     """Build :class:`EnvParams` on the host (plain Python/NumPy, before tracing). SPEC §1.
 
@@ -234,7 +236,14 @@ def make_env_params(
         tactile_range=_farr(tactile_range),
         visual_range=_farr(visual_range),
         reach_radius=_farr(reach_radius),
+        bounds_clip=_farr(_bounds_mode(map_bounds)),
     )
+
+
+def _bounds_mode(map_bounds: str) -> float:
+    if map_bounds not in ("skip", "clip"):
+        raise ValueError(f"env.map_bounds must be skip or clip, got {map_bounds!r}")
+    return 1.0 if map_bounds == "clip" else 0.0
 
 
 class EnvState(NamedTuple):
@@ -382,7 +391,9 @@ def map_bounds(pos: Array, new_pos: Array, params: EnvParams) -> tuple[Array, Ar
     """MapBounds: skip a move whose end lies outside the closed arena (SPEC §1).
 
     ``skipped = not (0 <= x' <= width and 0 <= y' <= height)``; the result is ``pos`` if
-    skipped, else ``new_pos`` (the bounds themselves are inside).
+    skipped, else ``new_pos`` (the bounds themselves are inside). With the variant
+    ``env.map_bounds=clip`` (``params.bounds_clip = 1``) an outside end is clipped to the arena
+    instead (``skipped`` still reports that the move left it).
 
     Args:
       pos: ``float[2]`` centre before the move component.
@@ -394,7 +405,10 @@ def map_bounds(pos: Array, new_pos: Array, params: EnvParams) -> tuple[Array, Ar
     """
     upper = jnp.stack([params.width, params.height]).astype(new_pos.dtype)
     inside = jnp.all((new_pos >= 0) & (new_pos <= upper))
-    return jnp.where(inside, new_pos, pos), jnp.logical_not(inside)
+    # The named variant env.map_bounds=clip stops the move at the wall instead of skipping it.
+    clipped = jnp.clip(new_pos, 0.0, upper)
+    out = jnp.where(inside, new_pos, jnp.where(params.bounds_clip > 0.5, clipped, pos))
+    return out, jnp.logical_not(inside)
 
 
 # --------------------------------------------------------------------------------------------

@@ -128,7 +128,7 @@ def make_env_params(cfg: Config):
         orientation=e.orientation, agent_side=e.agent_side, barrier=e.barrier,
         barrier_start=tuple(e.barrier_start), barrier_end=tuple(e.barrier_end),
         spike_gap=e.spike_gap, spike_length=e.spike_length, tactile_range=e.tactile_range,
-        visual_range=e.visual_range, reach_radius=e.reach_radius,
+        visual_range=e.visual_range, reach_radius=e.reach_radius, map_bounds=e.map_bounds,
     )
 
 

@@ -486,3 +486,16 @@ def test_works_under_x64():
         s, info = env.step(KEY, s, jnp.asarray([0.0, 2.5]), p)
         np.testing.assert_array_equal(s.pos, [3.875, 5.0])
         assert not bool(info.bumped) and int(s.bumps) == 1
+
+
+def test_map_bounds_clip_variant_stops_at_the_wall():
+    """env.map_bounds=clip (a named variant, not the default) stops a move at the arena edge."""
+    clip = env.make_env_params(map_bounds="clip")
+    state = env.reset(jax.random.PRNGKey(0), clip)._replace(pos=jnp.asarray([9.0, 7.5]))
+    new, info = env.step(jax.random.PRNGKey(1), state, jnp.asarray([2.5, 0.0]), clip)
+    np.testing.assert_allclose(np.asarray(new.pos), [10.0, 7.5], atol=1e-6)
+    assert bool(info.skipped_forward)
+    skip_state, _ = env.step(jax.random.PRNGKey(1), state, jnp.asarray([2.5, 0.0]), env.EnvParams())
+    np.testing.assert_allclose(np.asarray(skip_state.pos), [9.0, 7.5], atol=1e-6)
+    with pytest.raises(ValueError, match="env.map_bounds"):
+        env.make_env_params(map_bounds="wrap")
