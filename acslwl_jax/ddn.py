@@ -393,6 +393,73 @@ def predictive_joint(model: DDN, x, action) -> Array:
     return jnp.sum(per_h * _hv_weights(model, x), axis=-1)
 
 
+class StepTables(NamedTuple):
+    """Per-model tables for the step loop, computed once per epoch (the model is fixed in an epoch).
+
+    Gathering a contiguous row of these per step replaces contracting the CPT columns every step
+    (the same numbers: each entry is the same sum over x', only computed once).
+    """
+
+    depth: Array  # float[5, 5, 11, 2]   E[-2 D' | D_t=d, sf, sa, h]
+    heading: Array  # float[11, 5, 11, 2]  E[-|HA'-5| | HA_t=ha, sf, sa, h]
+    bt0: Array  # float[2, 5, 11, 2]   P(BT'=0 | BT_t=bt, sf, sa, h)
+    tvf1: Array  # float[2, 5, 11, 2]   P(TVF'=1 | TVF_t=tvf, sf, sa, h)
+    columns: tuple  # 4 arrays [n_X(prev), 5, 11, 2, n_X(next)]: cpts with x' moved last
+    hv: Array  # float[5, 11, 2, 2]   P(HV=1 | x_t)
+
+
+def step_tables(model: DDN) -> StepTables:
+    """Expected-utility terms and transposed CPTs of a model (SPEC §2 "MEU").
+
+    ``depth[d, a, h] = sum_{d'} -2 d' T_D[d', d, a, h]``,
+    ``heading[ha, a, h] = sum_{ha'} -|ha' - 5| T_HA[ha', ha, a, h]``,
+    ``bt0 = T_BT[0]``, ``tvf1 = T_TVF[1]``.
+
+    Args:
+      model: a ``DDN``.
+    Returns:
+      a :class:`StepTables`.
+    """
+    c_d, c_ha, c_bt, c_tvf = model.cpts
+    dt = c_d.dtype
+    w_d = (_u.W_DEPTH * jnp.arange(N_D, dtype=dt))[:, None, None, None, None]
+    w_ha = (_u.W_HEADING * jnp.abs(jnp.arange(N_HA, dtype=dt) - _u.HA_CENTRE))[:, None, None, None, None]
+    return StepTables(
+        depth=jnp.sum(w_d * c_d, axis=0), heading=jnp.sum(w_ha * c_ha, axis=0),
+        bt0=c_bt[0], tvf1=c_tvf[1],
+        columns=tuple(jnp.moveaxis(t, 0, -1) for t in model.cpts), hv=model.hv,
+    )
+
+
+def expected_utility_from_tables(tables: StepTables, x) -> Array:
+    """``EU[sf, sa]`` of the observed x_t from precomputed :class:`StepTables` (see
+    :func:`expected_utility` for the maths). float[5, 11]."""
+    x = jnp.asarray(x)
+    good = tables.depth[x[0]] + tables.heading[x[1]] + _u.W_TVF * tables.tvf1[x[3]]
+    p_bt0 = tables.bt0[x[2]]
+    eu_h = p_bt0 * good + (1.0 - p_bt0) * _u.BUMP_UTILITY  # (5, 11, 2) over (sf, sa, h)
+    ph = tables.hv[x[0], x[1], x[2], x[3]]
+    eu = eu_h[..., 0] * (1.0 - ph) + eu_h[..., 1] * ph
+    return eu - jnp.asarray(_u.ENERGY_TABLE, dtype=eu.dtype)
+
+
+def predictive_from_tables(tables: StepTables, x, action) -> tuple:
+    """Predictive marginals ``P(X' | x_t, a)`` from :class:`StepTables` (see :func:`predictive`)."""
+    x = jnp.asarray(x)
+    ph = tables.hv[x[0], x[1], x[2], x[3]]
+    return tuple(
+        c[x[i], action[0], action[1], 0] * (1.0 - ph) + c[x[i], action[0], action[1], 1] * ph
+        for i, c in enumerate(tables.columns)
+    )
+
+
+def predictive_by_hv_from_tables(tables: StepTables, x, action) -> tuple:
+    """Per-HV predictive columns ``T_X[:, x_X, a, h]`` as 4 arrays [2 (h), n_X] and ``P(HV=1|x)``."""
+    x = jnp.asarray(x)
+    ph = tables.hv[x[0], x[1], x[2], x[3]]
+    return tuple(c[x[i], action[0], action[1]] for i, c in enumerate(tables.columns)), ph
+
+
 def expected_utility(model: DDN, x) -> Array:
     """Expected utility of all 55 joint actions (paper §5.1.1 eq:MEU, SPEC §2), exact, factorised.
 
@@ -405,7 +472,8 @@ def expected_utility(model: DDN, x) -> Array:
 
     with every expectation taken under the CPT columns of x_t. This is exactly
     ``sum_{x'} P(x' | x_t, a) U(x', a)`` over the 220 outcomes without materialising the
-    220 x 55 joint (elementwise products and sums only: exact in the input dtype on every backend).
+    220 x 55 joint (elementwise products and sums only). In the step loop the per-variable
+    expectations are computed once per epoch (:func:`step_tables`).
 
     Args:
       model: a ``DDN``.
@@ -413,14 +481,7 @@ def expected_utility(model: DDN, x) -> Array:
     Returns:
       float[5, 11], ``EU[sf, sa]``.
     """
-    c_d, c_ha, c_bt, c_tvf = transition_columns(model, x)  # [n_X, 5, 11, 2]
-    dt = c_d.dtype
-    w_d = (_u.W_DEPTH * jnp.arange(N_D, dtype=dt))[:, None, None, None]  # (5, 1, 1, 1)
-    w_ha = (_u.W_HEADING * jnp.abs(jnp.arange(N_HA, dtype=dt) - _u.HA_CENTRE))[:, None, None, None]
-    good = jnp.sum(w_d * c_d, axis=0) + jnp.sum(w_ha * c_ha, axis=0) + _u.W_TVF * c_tvf[1]
-    eu_h = c_bt[0] * good + c_bt[1] * _u.BUMP_UTILITY  # (5, 11, 2) over (sf, sa, h)
-    eu = jnp.sum(eu_h * _hv_weights(model, x), axis=-1)  # (5, 11)
-    return eu - jnp.asarray(_u.ENERGY_TABLE, dtype=dt)
+    return expected_utility_from_tables(step_tables(model), x)
 
 
 def argmax_action(eu) -> tuple:

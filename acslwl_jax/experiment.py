@@ -256,13 +256,50 @@ def seed_keys(root_seed: int, start: int, stop: int) -> Array:
     return jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.arange(start, stop, dtype=jnp.uint32))
 
 
+LANES = 32  # seeds per vectorised block; fixed, so a seed's numbers never depend on the batch
+
+
+def blocked(fn: Callable) -> Callable:
+    """Apply a per-seed ``fn`` to ``n`` seeds as ``lax.map`` over blocks of :data:`LANES` vmapped seeds.
+
+    Every seed then runs through the same compiled block whatever ``n`` is, at lane
+    ``global_index % LANES`` (chunks start at multiples of LANES), so results are bit-identical for
+    any chunk size or device count: XLA's vectorised and scalar code paths (e.g. for ``log``) may
+    round differently, and a plain ``vmap`` over ``n`` would let ``n`` choose between them.
+    Blocks are also cache-friendlier than one wide vmap. Inputs with leading axis ``n``
+    (a multiple of LANES) are mapped; other arguments are broadcast.
+    """
+
+    def run(mapped, *shared):
+        def block(args):
+            return jax.vmap(lambda m: fn(*m, *shared))(args)
+
+        n = jax.tree.leaves(mapped)[0].shape[0]
+        if n % LANES:
+            raise ValueError(f"the seed axis ({n}) must be a multiple of LANES={LANES}")
+        split = jax.tree.map(lambda a: a.reshape((n // LANES, LANES) + a.shape[1:]), mapped)
+        out = jax.lax.map(block, split)
+        return jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), out)
+
+    return run
+
+
 def make_batched_epoch(static: Static) -> Callable:
-    """``jit(vmap(epoch_step))`` over seeds: (carry[n], key[n], epoch, params) -> (carry, summary, trace)."""
+    """Jitted epoch over seeds: (carry[n], key[n], epoch, params) -> (carry, summary, trace).
+
+    ``n`` must be a multiple of :data:`LANES` (see :func:`blocked`).
+    """
+    step = blocked(lambda carry, key, epoch, params: epoch_step(carry, key, epoch, params, static))
 
     def fn(carry, keys, epoch, params):
-        return jax.vmap(epoch_step, in_axes=(0, 0, None, None, None))(carry, keys, epoch, params, static)
+        return step((carry, keys), epoch, params)
 
-    return jax.jit(fn, donate_argnums=(0,))
+    return jax.jit(fn)
+
+
+def padded_size(n: int, multiple: int = LANES) -> int:
+    """Smallest multiple of ``multiple`` that is >= n."""
+    return -(-n // multiple) * multiple
 
 
 class BatchResult(NamedTuple):
@@ -292,7 +329,7 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
     if prior is None and priors_per_seed is None:
         prior = ddn_lib.paper_prior(cfg.agent.p)
     n_seeds = cfg.experiment.n_seeds
-    chunk = cfg.experiment.chunk_size or n_seeds
+    chunk = padded_size(cfg.experiment.chunk_size or n_seeds)
     n_traced = min(cfg.output.trace_seeds, n_seeds)
     batched = make_batched_epoch(static)
 

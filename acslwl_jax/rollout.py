@@ -83,12 +83,25 @@ def step_surprises(model: ddn_lib.DDN, x: Array, action: Array, x_next: Array,
       dict with utility, c_u, ip_hv, c_s float[4], s float[4], p_value float[4], reject bool[4],
       latent bool.
     """
+    return step_surprises_from_tables(ddn_lib.step_tables(model), x, action, x_next, meu, params)
+
+
+def step_surprises_from_tables(tables: ddn_lib.StepTables, x, action, x_next, meu, params):
+    """:func:`step_surprises` from the epoch's precomputed :class:`~acslwl_jax.ddn.StepTables`.
+
+    Per variable X: ``C_S(x'_X || P(X' | x_t, a))`` and the signed information ``s`` under the
+    HV-marginalised predictive marginal (eq:surprise_coefficient, eq:hypothesis test). Utility:
+    ``P_U = sum_h P(h | x_t) P_U(. | h)`` with ``P_U(. | h)`` the utility distribution of the
+    product of the per-h columns (the predictive joint is a mixture of two products), then
+    ``C_U`` (eq:Utility_surprise) and ``IP_HV`` (eq:probability_influence_HV).
+    """
     pf, vf = params.p_floor, params.v_floor
-    marginals = ddn_lib.predictive(model, x, action)
+    cols, ph = ddn_lib.predictive_by_hv_from_tables(tables, x, action)  # 4 x [2 (h), n_X]
+    marginals = [c[0] * (1.0 - ph) + c[1] * ph for c in cols]
     c_s = jnp.stack([surprise.surprise_coefficient(m, x_next[i], pf, vf) for i, m in enumerate(marginals)])
     s = jnp.stack([surprise.signed_information(m, x_next[i], pf, vf) for i, m in enumerate(marginals)])
-    joint = ddn_lib.predictive_joint(model, x, action)
-    p_u = utility.utility_distribution(joint)
+    p_u_h = utility.utility_distribution_factorised(*cols)  # [2 (h), G]
+    p_u = p_u_h[0] * (1.0 - ph) + p_u_h[1] * ph
     u = utility.utility(x_next, action)
     c_u = surprise.utility_surprise(p_u, utility.utility_group(x_next), u, meu, pf, vf)
     ip = surprise.influence_probability(c_u)
@@ -113,20 +126,21 @@ def rollout(key: Array, model: ddn_lib.DDN, params: RolloutParams, t_max: int) -
     """
     env_params = params.env
     state0 = env_lib.reset(key, env_params)
+    tables = ddn_lib.step_tables(model)  # the model is fixed during the epoch
 
     def body(state, t):
         key_act, key_env = jax.random.split(jax.random.fold_in(key, t))
         active = jnp.logical_not(state.done)
         x = spaces.discretize_observation(env_lib.observe(state, env_params), env_params)
-        action, meu = ddn_lib.select_action(model, x)
+        action, meu = ddn_lib.argmax_action(ddn_lib.expected_utility_from_tables(tables, x))
         value = spaces.action_to_continuous(key_act, action)
         new_state, info = env_lib.step(key_env, state, value, env_params)
         x_next = spaces.discretize_observation(env_lib.observe(new_state, env_params), env_params)
-        stats = step_surprises(model, x, action, x_next, meu, params)
+        stats = step_surprises_from_tables(tables, x, action, x_next, meu, params)
         out = Trace(
             pos=state.pos, pos_next=new_state.pos, x=x, x_next=x_next, action=action,
             action_value=value, bumped=info.bumped & active, utility=stats["utility"], meu=meu,
-            c_u=stats["c_u"], ip_hv=stats["ip_hv"], hv_prob=ddn_lib.hv_probability(model, x),
+            c_u=stats["c_u"], ip_hv=stats["ip_hv"], hv_prob=tables.hv[x[0], x[1], x[2], x[3]],
             c_s=stats["c_s"], s=stats["s"], p_value=stats["p_value"],
             reject=stats["reject"] & active, latent=stats["latent"] & active, active=active,
             reached=new_state.done,

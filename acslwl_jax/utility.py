@@ -176,3 +176,31 @@ def utility_distribution(joint):
     flat = joint.reshape(joint.shape[:-4] + (N_STATES, 1))  # (..., 220, 1)
     one_hot = jnp.asarray(_GROUP_ONE_HOT, dtype=joint.dtype)  # (220, G)
     return jnp.sum(flat * one_hot, axis=-2)
+
+
+def utility_distribution_factorised(p_d, p_ha, p_bt, p_tvf):
+    """``P_U`` of a product distribution ``P(D') P(HA') P(BT') P(TVF')`` without the 220-state joint.
+
+    Given BT' = 0 the base utility is ``10 TVF' - (2 D' + |HA' - 5|)``; its distribution is the
+    convolution of the three terms: ``q(s) = sum_{2d + m = s} P(D'=d) P(|HA'-5|=m)`` for
+    ``s in 0..13``, then shifted by 0 or 10 for TVF'. Every BT' = 1 outcome has base utility -10.
+    Equal to :func:`utility_distribution` of the product joint (``tests/test_utility.py``).
+
+    Args:
+      p_d: float[..., 5]; p_ha: float[..., 11]; p_bt: float[..., 2]; p_tvf: float[..., 2].
+    Returns:
+      float[..., G] in the order of ``UTILITY_VALUES`` (the integers -13..10).
+    """
+    centre = HA_CENTRE
+    p_m = jnp.concatenate(
+        [p_ha[..., centre:centre + 1]]
+        + [p_ha[..., centre - k:centre - k + 1] + p_ha[..., centre + k:centre + k + 1]
+           for k in range(1, centre + 1)], axis=-1)  # (..., 6): P(|HA'-5| = m)
+    lead = [(0, 0)] * (p_m.ndim - 1)
+    q = sum(jnp.pad(p_d[..., d:d + 1] * p_m, lead + [(2 * d, 8 - 2 * d)]) for d in range(5))  # (..., 14)
+    q_rev = q[..., ::-1]  # index 13 - s: utility -s (TVF'=0) at group 13 - s
+    free = (p_tvf[..., 0:1] * jnp.pad(q_rev, lead + [(0, 10)])
+            + p_tvf[..., 1:2] * jnp.pad(q_rev, lead + [(10, 0)]))  # (..., 24)
+    bump_group = int(np.searchsorted(UTILITY_VALUES, BUMP_UTILITY))
+    bump = jnp.zeros(free.shape[-1], free.dtype).at[bump_group].set(1.0)
+    return p_bt[..., 0:1] * free + p_bt[..., 1:2] * bump

@@ -59,3 +59,21 @@ def test_refuses_to_overwrite_without_resume(run_dir):
                            "output.resume=false"], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 2
     assert "refusing to overwrite" in proc.stderr
+
+
+def test_learned_initial_ddn_runs_phase1_then_phase2(tmp_path):
+    """agent.initial_ddn=learned: phase 1 (causal discovery) then phase 2, end to end."""
+    out = tmp_path / "learned"
+    proc = subprocess.run([sys.executable, "-m", "acslwl_jax.cli", *TINY, f"output.dir={out}",
+                           "agent.initial_ddn=learned", "phase1.steps=2000"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    edges = pd.read_parquet(out / "phase1_edges.parquet")
+    assert {"seed", "kind", "source", "target", "score"} <= set(edges.columns)
+    assert set(edges.seed) == set(range(6))
+    report = json.loads((out / "phase1.json").read_text())
+    assert report["n_seeds"] == 6
+    run = json.loads((out / "run.json").read_text())
+    assert "phase1" in run and run["phase1_wall_s"] > 0
+    cpts = np.load(out / "cpts.npz")
+    np.testing.assert_allclose(cpts["cpt_D"].sum(axis=1), 1.0, atol=1e-5)

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from acslwl_jax import ddn, env, rollout
+from acslwl_jax import ddn, env, experiment, rollout
 
 T_MAX = 40
 
@@ -15,7 +15,7 @@ T_MAX = 40
 def setup():
     params = rollout.make_rollout_params(env.EnvParams())
     model = ddn.paper_prior()
-    run = jax.jit(jax.vmap(lambda k: rollout.rollout(k, model, params, T_MAX)))
+    run = jax.jit(lambda k: experiment.blocked(lambda key: rollout.rollout(key, model, params, T_MAX))((k,)))
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(3), i))(jnp.arange(64))
     return params, model, run, keys
 
@@ -57,11 +57,13 @@ def test_masks_after_episode_end(setup):
 
 
 def test_seed_alone_equals_seed_in_batch(setup):
+    """A seed's block (its LANES-aligned neighbours only) gives the same bits as the batch of 64."""
     params, model, run, keys = setup
     batch = jax.device_get(run(keys))
-    alone = jax.device_get(run(keys[17:18]))
+    lanes = experiment.LANES
+    alone = jax.device_get(run(keys[lanes:2 * lanes]))
     for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(batch), strict=True):
-        np.testing.assert_array_equal(a[0], b[17])
+        np.testing.assert_array_equal(a[17], b[lanes + 17])
 
 
 def test_fence_blocks_straight_walk(setup):

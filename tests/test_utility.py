@@ -123,3 +123,14 @@ def test_utility_distribution_keeps_float64():
         out = u.utility_distribution(joint)
         assert out.dtype == jnp.float64
         np.testing.assert_allclose(float(out.sum()), 1.0, rtol=1e-14)
+
+
+def test_factorised_utility_distribution_equals_grouped_joint():
+    """P_U by convolution of the per-variable terms == the 220-state joint grouped by utility."""
+    keys = jax.random.split(jax.random.PRNGKey(11), 4 * 20).reshape(20, 4, -1)
+    for k in keys:
+        ps = [jax.random.dirichlet(k[i], jnp.full(n, 0.7)) for i, n in enumerate((5, 11, 2, 2))]
+        joint = (ps[0][:, None, None, None] * ps[1][None, :, None, None]
+                 * ps[2][None, None, :, None] * ps[3][None, None, None, :])
+        np.testing.assert_allclose(np.asarray(u.utility_distribution_factorised(*ps)),
+                                   np.asarray(u.utility_distribution(joint)), atol=1e-6)
