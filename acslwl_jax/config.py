@@ -17,7 +17,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-ENV_KINDS = ("detour",)
+ENV_KINDS = ("detour", "model_world")
+WORLD_SWITCHES = ("least_likely", "blocked")
 INITIAL_DDNS = ("paper", "learned", "file")
 TEST_MODES = ("per_step", "pooled")
 EM_METHODS = ("hard", "gradient")
@@ -66,6 +67,7 @@ class WorldConfig:
     parents: list[str] = field(default_factory=lambda: ["BT", "D"])  # parents of the latent L
     children: list[str] = field(default_factory=lambda: ["BT", "D"])  # children of L
     latent_rate: float = 0.5  # P(L=1 | parents) in the parent cells where L is active
+    switch: str = "least_likely"  # L=1 child columns: least_likely outcome of the prior | blocked (D'=D, HA'=HA, BT'=1, TVF'=0)
 
 
 @dataclass
@@ -241,6 +243,7 @@ def _validate(cfg: Config) -> None:
     world = cfg.world
     _interval("world.effect", world.effect, 0.0, 1.0)
     _interval("world.latent_rate", world.latent_rate, 0.0, 1.0)
+    _choice("world.switch", world.switch, WORLD_SWITCHES)
     names = ("D", "HA", "BT", "TVF")
     for key in ("parents", "children"):
         values = list(getattr(world, key))

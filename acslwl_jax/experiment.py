@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from acslwl_jax import ddn as ddn_lib
-from acslwl_jax import detection, em, rollout
+from acslwl_jax import detection, em, rollout, world
 from acslwl_jax.config import Config, detect_threshold
 from acslwl_jax.types import Array
 
@@ -52,6 +52,7 @@ class Static:
     em_data: str
     em_steps: int
     em_learning_rate: float
+    env_kind: str = "detour"  # detour | model_world (observations sampled from a known DDN)
 
     @property
     def n_data(self) -> int:
@@ -64,6 +65,7 @@ class PhaseParams(NamedTuple):
     rollout: rollout.RolloutParams
     em: em.EMParams
     epoch_tol: Array
+    world: world.WorldParams  # the model world (built for every kind, so the pytree is the same)
 
 
 class SeedCarry(NamedTuple):
@@ -115,6 +117,7 @@ def make_static(cfg: Config) -> Static:
         min_rejections=cfg.surprise.min_rejections, em_method=cfg.em.method, em_init=cfg.em.init,
         em_max_iters=cfg.em.max_iters, em_update_hv0=cfg.em.update_hv0, em_data=cfg.em.data,
         em_steps=cfg.em.gradient_steps, em_learning_rate=cfg.em.learning_rate,
+        env_kind=cfg.env.kind,
     )
 
 
@@ -138,7 +141,8 @@ def make_params(cfg: Config) -> PhaseParams:
     rp = rollout.make_rollout_params(make_env_params(cfg), s.p_floor, s.v_floor, s.alpha,
                                      detect_threshold(s))
     return PhaseParams(rp, em.EMParams(jnp.asarray(cfg.em.kappa, float), jnp.asarray(cfg.em.tol, float)),
-                       jnp.asarray(cfg.experiment.epoch_tol, float))
+                       jnp.asarray(cfg.experiment.epoch_tol, float),
+                       world.make_world_params(cfg, env_params=rp.env))
 
 
 def empty_transitions(n: int) -> em.Transitions:
@@ -207,7 +211,10 @@ def epoch_step(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, 
     """
     key_epoch = jax.random.fold_in(key, epoch)
     key_roll, key_em = jax.random.split(key_epoch)
-    trace = rollout.rollout(key_roll, carry.model, params.rollout, static.t_max)
+    if static.env_kind == "model_world":
+        trace = world.world_rollout(key_roll, carry.model, params.world, params.rollout, static.t_max)
+    else:
+        trace = rollout.rollout(key_roll, carry.model, params.rollout, static.t_max)
     related = detection.related_variables(trace.reject, trace.s, trace.latent, params.rollout.alpha,
                                           test=static.test, min_rejections=static.min_rejections)
     stats = summarise(trace, related)
@@ -369,5 +376,7 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
     summary = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *summaries)
     final = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *finals)
     trace = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *traces) if traces else None
-    return BatchResult(summary, final, trace, {"wall_s": wall, "first_call_s": compile_s or 0.0,
-                                               "n_chunks": n_chunks, "chunk_size": chunk})
+    timings = {"wall_s": wall, "first_call_s": compile_s or 0.0, "n_chunks": n_chunks,
+               "chunk_size": chunk,
+               "simulated_seed_steps": n_chunks * chunk * static.max_epochs * static.t_max}
+    return BatchResult(summary, final, trace, timings)

@@ -79,3 +79,16 @@ def test_chunk_size_does_not_change_results():
     chunked_cfg = dataclasses.replace(base, experiment=dataclasses.replace(base.experiment, chunk_size=4))
     chunked = results.seeds_table(experiment.run_phase2(chunked_cfg))
     pd.testing.assert_frame_equal(full, chunked)
+
+
+def test_model_world_kind_runs_through_the_same_loop():
+    """env.kind=model_world swaps the rollout for the known-DDN world; the rest is the same loop."""
+    cfg = load_config(overrides={"experiment.n_seeds": 8, "experiment.t_max": 30, "experiment.max_epochs": 2,
+                                 "env.kind": "model_world", "world.effect": 1.0, "em.max_iters": 10,
+                                 "output.trace_seeds": 2})
+    batch = experiment.run_phase2(cfg)
+    seeds = results.seeds_table(batch)
+    assert (seeds.bumps == 0).all()  # no fence in the model world
+    assert np.isfinite(seeds.select_dtypes("number").to_numpy(float)).all()
+    assert np.allclose(np.asarray(batch.traces.pos), 0.0)
+    assert seeds.detected.any()
