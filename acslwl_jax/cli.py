@@ -48,21 +48,38 @@ def run() -> None:
 
 
 def aggregate(argv: list[str] | None = None) -> None:
-    """Console script ``acslwl-aggregate DIR``: one table across a sweep directory."""
+    """Console script ``acslwl-aggregate DIR``: one table across a sweep directory.
+
+    Reads every finished job (``DONE``) under DIR, writes ``DIR/aggregate.parquet`` (one row per
+    job x epoch: the job's overrides as columns, rates with Wilson 95 % intervals, behaviour means)
+    and ``DIR/figures/detection_rate_vs_<key>.png`` for every swept numeric key, and prints a
+    summary. Unfinished jobs are skipped and listed. Exit status 2 when nothing can be aggregated.
+    """
     import argparse
 
     from acslwl_jax import aggregate as agg
 
-    parser = argparse.ArgumentParser(prog="acslwl-aggregate", description=aggregate.__doc__)
-    parser.add_argument("directory", help="a sweep directory (multirun/<study>/<timestamp>) or a run directory")
-    parser.add_argument("--out", default=None, help="output parquet (default: DIR/aggregate.parquet)")
+    parser = argparse.ArgumentParser(prog="acslwl-aggregate",
+                                     description=aggregate.__doc__.splitlines()[0])
+    parser.add_argument("directory",
+                        help="a sweep directory (multirun/<study>/<timestamp>), a directory of "
+                             "sweeps, or a run directory")
+    parser.add_argument("--out", default=None,
+                        help="output parquet (default: DIR/aggregate.parquet)")
+    parser.add_argument("--no-figures", action="store_true",
+                        help="do not draw the detection-rate figures")
     args = parser.parse_args(argv)
     try:
-        table = agg.aggregate_directory(pathlib.Path(args.directory), out=args.out)
+        table = agg.aggregate_directory(pathlib.Path(args.directory), out=args.out,
+                                        figures=not args.no_figures)
     except agg.AggregateError as err:
         print(f"acslwl-aggregate: error: {err}", file=sys.stderr)
         sys.exit(2)
     print(agg.format_table(table))
+    unfinished = table.attrs.get("unfinished") or []
+    if unfinished:
+        print(f"acslwl-aggregate: warning: {len(unfinished)} unfinished job(s) skipped (no DONE)",
+              file=sys.stderr)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -175,8 +175,9 @@ def run_job(cfg: Config, out_dir: pathlib.Path, overrides: list[str] | None = No
         "argv": sys.argv, "wall_time_s": wall, "phase2_wall_s": batch.timings["wall_s"],
         "first_call_s": batch.timings["first_call_s"], "phase1_wall_s": phase1_s,
         "n_chunks": batch.timings["n_chunks"], "chunk_size": batch.timings["chunk_size"],
-        "seed_steps_per_s": cfg.experiment.n_seeds * cfg.experiment.t_max * cfg.experiment.max_epochs
-        / max(batch.timings["wall_s"], 1e-9),
+        # Simulated seed-steps (padding lanes and masked steps included) per second of phase 2,
+        # the first call's compile included.
+        "seed_steps_per_s": batch.timings["simulated_seed_steps"] / max(batch.timings["wall_s"], 1e-9),
         **extra,
     }
     results.write_json(run_info, out_dir / "run.json")
@@ -218,7 +219,8 @@ def format_summary(summary: dict, run_info: dict, out_dir: pathlib.Path) -> str:
 
     lines = [f"acslwl-run: {summary['n_seeds']} seeds -> {out_dir}",
              f"  wall {run_info['wall_time_s']:.1f} s (first call incl. compile "
-             f"{run_info['first_call_s']:.1f} s), {run_info['seed_steps_per_s']:.3g} seed-steps/s",
+             f"{run_info['first_call_s']:.1f} s), {run_info['seed_steps_per_s']:.3g} seed-steps/s "
+             "incl. compile",
              f"  detection in epoch 0: {pct(summary['detection_rate_epoch0'])}",
              f"  hidden variable added: {pct(summary['hv_added_rate'])}"]
     sets = sorted(summary["structure_sets"].items(), key=lambda kv: -kv[1]["k"])[:5]

@@ -10,6 +10,16 @@ hydra:
   sweep:
     dir: multirun/${experiment.name}/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.override_dirname}
+  # After a sweep (-m): aggregate.parquet (+ figures) in hydra.sweep.dir; before it: thread caps
+  # for the joblib launcher. Failure of the aggregation: error on stderr and exit status 2.
+  # Switch off with hydra.callbacks.sweep.aggregate=false. See docs/sweeps.md.
+  callbacks:
+    sweep:
+      _target_: acslwl_jax.callbacks.SweepCallback
+      aggregate: true
+      figures: true
+      strict: true
+      limit_threads: true
   job:
     chdir: false
     config:
@@ -25,3 +35,4 @@ hydra:
           - output.figures
           - experiment.chunk_size
           - hydra.launcher.n_jobs
+          - sweep

@@ -1,0 +1,355 @@
+"""Aggregation across a sweep: every finished job's tables -> one tidy table of rates.
+
+``aggregate_directory(DIR)`` walks ``DIR`` (a sweep directory ``multirun/<study>/<timestamp>``, a
+study directory holding several timestamps, or one run directory) for *jobs*: directories holding
+``DONE`` are finished, directories that Hydra or a job started (``.hydra/``, ``run.json``,
+``seeds.parquet``, a temporary file, ...) without ``DONE`` are unfinished and are skipped (listed in
+``df.attrs["unfinished"]`` and by :func:`format_table`). It returns, and writes to
+``DIR/aggregate.parquet``, one row per (finished job, epoch):
+
+* ``job`` (the job's directory relative to ``DIR``), ``study`` (``experiment.name``), and one column
+  per Hydra task override of the job (``run.json`` ``"overrides"``; e.g. ``surprise.alpha``), parsed
+  with Hydra's override grammar (``null`` -> missing, a list -> its text);
+* ``epoch``, ``n_seeds`` (seeds of the job), ``n`` (seeds counted in the row's rates), ``n_active``
+  (seeds still learning in the epoch), ``n_hv_active`` (seeds playing the epoch with the HV);
+* for each rate NAME: ``k_NAME`` (count), ``rate_NAME`` = k / n and its Wilson 95 % interval
+  ``rate_NAME_lo``, ``rate_NAME_hi`` (:func:`acslwl_jax.results.wilson_interval`). NAME is
+  ``detected`` (at least one latent event in the epoch), ``hv_added`` (the HV was switched on at
+  the end of the epoch), ``hv_active``, ``reached``, ``reached_before`` (epoch 0),
+  ``related_<SET>`` (the epoch's related-variable set is exactly SET, e.g. ``related_D+BT``;
+  ``related_none``) and ``structure_<SET>`` (the seed's final HV parents = children, per job;
+  ``structure_none``: no HV); the SET columns are the union over all jobs, so every row has all;
+* behaviour means over the epoch's seeds ``bumps_mean``, ``steps_mean``, ``right_share_mean`` (with
+  ``_sem``, the standard error) and the same before learning, ``*_mean_before`` (epoch 0);
+* ``wall_time_s`` and ``seed_steps_per_s`` of the job (``run.json``).
+
+With ``figures=True`` (default) it also draws, for every swept numeric override column,
+``figures/detection_rate_vs_<column>.png`` next to the table
+(:func:`acslwl_jax.plots.aggregate_figure`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from acslwl_jax import results
+
+AGGREGATE_FILE = "aggregate.parquet"
+DONE = "DONE"
+# Files whose presence marks a directory as a job (finished or not).
+JOB_MARKERS = (".hydra", "run.json", "seeds.parquet", "steps.parquet", "summary.json", "cpts.npz")
+REQUIRED_SEED_COLUMNS = ("seed", "epoch", "epoch_active", "hv_active", "steps", "reached", "bumps",
+                         "right_share", "detected", "related_set", "hv_added", "structure_set")
+RATES = ("detected", "hv_added", "hv_active", "reached")
+BEHAVIOUR = ("bumps", "steps", "right_share")
+
+
+class AggregateError(RuntimeError):
+    """A sweep directory that cannot be aggregated (missing, empty, unreadable files)."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Finding jobs
+
+
+def find_jobs(root: os.PathLike) -> tuple[list[pathlib.Path], list[pathlib.Path]]:
+    """Finished and unfinished job directories under ``root`` (recursively, sorted).
+
+    A directory holding ``DONE`` is a finished job; one holding any of :data:`JOB_MARKERS` or a
+    temporary file of an atomic write but no ``DONE`` is unfinished. The walk does not descend into
+    a job, nor into hidden directories (``.submitit``, ``.hydra``).
+    """
+    root = pathlib.Path(root)
+    finished: list[pathlib.Path] = []
+    unfinished: list[pathlib.Path] = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        here = pathlib.Path(dirpath)
+        names = set(filenames) | set(dirnames)
+        if DONE in filenames:
+            finished.append(here)
+            dirnames[:] = []
+            continue
+        if any(m in names for m in JOB_MARKERS) or any(f.endswith(".tmp") for f in filenames):
+            unfinished.append(here)
+            dirnames[:] = []
+            continue
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith(".") and d != "figures")
+    return sorted(finished), sorted(unfinished)
+
+
+# ----------------------------------------------------------------------------------------------
+# Overrides -> columns
+
+
+def _value_of(override) -> Any:
+    if override.is_sweep_override():
+        return override.get_value_element_as_str()
+    value = override.value()
+    if isinstance(value, list | tuple | dict):
+        return override.get_value_element_as_str()
+    return value
+
+
+def parse_overrides(overrides: Iterable[str]) -> dict[str, Any]:
+    """Config-value overrides (``key=value`` strings) as ``{dotted key: value}``.
+
+    Values are parsed with Hydra's override grammar (``0.01`` -> float, ``true`` -> bool, ``null``
+    -> None, a list -> its text). Prefixes ``+``/``++`` are dropped; deletions (``~key``) and config
+    group selections (``+sweep=alpha``: keys without a dot) are left out.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser = OverridesParser.create()
+    out: dict[str, Any] = {}
+    for text in overrides:
+        try:
+            (ov,) = parser.parse_overrides([text])
+            key = ov.key_or_group
+            if ov.is_delete():
+                continue
+            value = _value_of(ov)
+        except Exception:  # noqa: BLE001 - keep an override the grammar rejects as raw text
+            key, _, value = text.lstrip("+~").partition("=")
+        if "." not in key or "/" in key:
+            continue
+        out[key] = value
+    return out
+
+
+def _normalise_column(values: list[Any]) -> pd.Series:
+    """One dtype per override column (parquet cannot hold mixed objects)."""
+    present = [v for v in values if v is not None]
+    if present and all(isinstance(v, bool) for v in present) and len(present) == len(values):
+        return pd.Series(values, dtype=bool)
+    if present and all(isinstance(v, int | float) and not isinstance(v, bool) for v in present):
+        if len(present) == len(values) and all(isinstance(v, int) for v in present):
+            return pd.Series(values, dtype="int64")
+        return pd.Series([math.nan if v is None else float(v) for v in values], dtype="float64")
+    return pd.Series([None if v is None else str(v) for v in values], dtype=object)
+
+
+def override_columns(df: pd.DataFrame) -> list[str]:
+    """The columns of an aggregate table that come from overrides (dotted config keys)."""
+    return [c for c in df.columns if "." in c]
+
+
+def swept_columns(df: pd.DataFrame) -> list[str]:
+    """Override columns that take more than one value across the table's jobs."""
+    return [c for c in override_columns(df) if df[c].astype(str).nunique(dropna=False) > 1]
+
+
+# ----------------------------------------------------------------------------------------------
+# One job
+
+
+def _read_job(path: pathlib.Path) -> tuple[pd.DataFrame, dict]:
+    seeds_file, run_file = path / "seeds.parquet", path / "run.json"
+    for f in (seeds_file, run_file):
+        if not f.is_file():
+            raise AggregateError(f"finished job {path} (DONE exists) has no {f.name}: "
+                                 "the directory is damaged; remove its DONE to re-run it")
+    try:
+        seeds = pd.read_parquet(seeds_file)
+    except Exception as err:  # noqa: BLE001 - any unreadable table is reported the same way
+        raise AggregateError(f"cannot read {seeds_file}: {type(err).__name__}: {err}") from None
+    try:
+        run = json.loads(run_file.read_text())
+        if not isinstance(run, dict):
+            raise ValueError("not a JSON object")
+    except Exception as err:  # noqa: BLE001
+        raise AggregateError(f"cannot read {run_file}: {type(err).__name__}: {err}") from None
+    missing = [c for c in REQUIRED_SEED_COLUMNS if c not in seeds.columns]
+    if missing:
+        raise AggregateError(f"{seeds_file} lacks the columns {', '.join(missing)}: "
+                             "not a seeds table written by acslwl-run")
+    if len(seeds) == 0:
+        raise AggregateError(f"{seeds_file} has no rows")
+    return seeds, run
+
+
+def _number(value) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _add_rate(row: dict, name: str, mask, n: int | None = None) -> None:
+    mask = np.asarray(mask, bool)
+    n = int(mask.size) if n is None else n
+    k = int(mask.sum())
+    lo, hi = results.wilson_interval(k, n)
+    row[f"k_{name}"] = k
+    row[f"rate_{name}"] = k / n if n else math.nan
+    row[f"rate_{name}_lo"] = lo
+    row[f"rate_{name}_hi"] = hi
+
+
+def _mean_sem(values) -> tuple[float, float]:
+    v = np.asarray(values, dtype=np.float64)
+    if v.size == 0:
+        return math.nan, math.nan
+    sem = float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else 0.0
+    return float(v.mean()), sem
+
+
+def job_rows(seeds: pd.DataFrame, related_sets: Sequence[str],
+             structure_sets: Sequence[str]) -> list[dict]:
+    """One dict per epoch of one job's seeds table (the aggregate columns except job metadata)."""
+    first = seeds[seeds.epoch == seeds.epoch.min()]
+    n_seeds = int(first.seed.nunique())
+    per_seed_structure = first.drop_duplicates("seed").structure_set.to_numpy()
+    before = {b: _mean_sem(first[b]) for b in BEHAVIOUR}
+    rows = []
+    for epoch, g in seeds.groupby("epoch", sort=True):
+        row: dict[str, Any] = {"epoch": int(epoch), "n_seeds": n_seeds, "n": int(len(g)),
+                               "n_active": int(g.epoch_active.sum()),
+                               "n_hv_active": int(g.hv_active.sum())}
+        for name in RATES:
+            _add_rate(row, name, g[name].to_numpy())
+        _add_rate(row, "reached_before", first.reached.to_numpy())
+        sets = g.related_set.to_numpy()
+        for s in related_sets:
+            _add_rate(row, f"related_{s}", sets == s)
+        for s in structure_sets:
+            _add_rate(row, f"structure_{s}", per_seed_structure == s)
+        for b in BEHAVIOUR:
+            row[f"{b}_mean"], row[f"{b}_sem"] = _mean_sem(g[b])
+            row[f"{b}_mean_before"], row[f"{b}_sem_before"] = before[b]
+        rows.append(row)
+    return rows
+
+
+# ----------------------------------------------------------------------------------------------
+# The directory
+
+
+def aggregate_directory(path: os.PathLike, out: os.PathLike | None = None,
+                        figures: bool = True) -> pd.DataFrame:
+    """Aggregate every finished job under ``path`` into one table (see the module docstring).
+
+    Args:
+      path: a sweep directory, a directory of sweeps, or one run directory.
+      out: the parquet file to write (default ``path/aggregate.parquet``).
+      figures: also write ``figures/detection_rate_vs_<column>.png`` next to ``out`` for every
+        swept numeric override column.
+
+    Returns:
+      the table, one row per (finished job, epoch); ``df.attrs`` holds ``"finished"`` and
+      ``"unfinished"`` (job directories relative to ``path``), ``"swept"`` (swept override columns),
+      ``"out"`` (the parquet written) and ``"figures"`` (the PNGs written).
+
+    Raises:
+      AggregateError: ``path`` is not a directory, holds no finished job, or a finished job's
+        ``seeds.parquet`` / ``run.json`` is missing or unreadable.
+    """
+    root = pathlib.Path(path)
+    if not root.exists():
+        raise AggregateError(f"{root} does not exist")
+    if not root.is_dir():
+        raise AggregateError(f"{root} is not a directory")
+    finished, unfinished = find_jobs(root)
+
+    def rel(p: pathlib.Path) -> str:
+        return p.relative_to(root).as_posix() or "."
+
+    if not finished:
+        extra = (f"; {len(unfinished)} unfinished job(s) without DONE: "
+                 + ", ".join(rel(p) for p in unfinished[:10])) if unfinished else ""
+        raise AggregateError(f"no finished job (a directory holding DONE) under {root}{extra}")
+
+    jobs = [(p, *_read_job(p)) for p in finished]
+    related_sets = sorted({s for _, seeds, _ in jobs for s in seeds.related_set.unique()})
+    structure_sets = sorted({s for _, seeds, _ in jobs for s in seeds.structure_set.unique()})
+    parsed = [parse_overrides(run.get("overrides") or []) for _, _, run in jobs]
+    keys = sorted({k for p in parsed for k in p})
+
+    rows: list[dict] = []
+    override_values: dict[str, list[Any]] = {k: [] for k in keys}
+    for (p, seeds, run), ov in zip(jobs, parsed, strict=True):
+        study = ((run.get("config") or {}).get("experiment") or {}).get("name")
+        meta = {"job": rel(p), "study": study, "wall_time_s": _number(run.get("wall_time_s")),
+                "seed_steps_per_s": _number(run.get("seed_steps_per_s"))}
+        for r in job_rows(seeds, related_sets, structure_sets):
+            rows.append({**meta, **r})
+            for k in keys:
+                override_values[k].append(ov.get(k))
+    df = pd.DataFrame(rows)
+    for i, k in enumerate(keys):
+        df.insert(2 + i, k, _normalise_column(override_values[k]).to_numpy())
+    tail = ["wall_time_s", "seed_steps_per_s"]
+    df = df[[c for c in df.columns if c not in tail] + tail]
+    df = df.sort_values(["job", "epoch"], kind="stable").reset_index(drop=True)
+
+    out_path = pathlib.Path(out) if out is not None else root / AGGREGATE_FILE
+    try:
+        results.write_parquet(df, out_path)
+    except Exception as err:  # noqa: BLE001
+        raise AggregateError(f"cannot write {out_path}: {type(err).__name__}: {err}") from None
+    swept = swept_columns(df)
+    written: list[str] = []
+    if figures:
+        from acslwl_jax import plots
+
+        for col in swept:
+            if not pd.api.types.is_numeric_dtype(df[col]) or pd.api.types.is_bool_dtype(df[col]):
+                continue
+            target = out_path.parent / "figures" / f"detection_rate_vs_{col}.png"
+            try:
+                plots.aggregate_figure(df, col, target)
+            except Exception as err:  # noqa: BLE001
+                raise AggregateError(f"cannot draw {target}: {type(err).__name__}: {err}") from None
+            written.append(str(target))
+    df.attrs.update(finished=[rel(p) for p in finished], unfinished=[rel(p) for p in unfinished],
+                    swept=swept, out=str(out_path), figures=written)
+    return df
+
+
+def _pct(rate: float, lo: float, hi: float) -> str:
+    if not math.isfinite(rate):
+        return "-"
+    return f"{100 * rate:5.1f} [{100 * lo:5.1f}, {100 * hi:5.1f}]"
+
+
+def format_table(df: pd.DataFrame) -> str:
+    """A human-readable summary of an aggregate table: one line per (job, epoch).
+
+    Shows the swept override columns (or the job directory when nothing is swept), the epoch, the
+    seeds, the detection / HV-added / reached rates in percent with their Wilson 95 % intervals, and
+    the mean bumps; then the table's location and the unfinished jobs that were skipped.
+    """
+    if len(df) == 0:
+        return "(empty aggregate table)"
+    swept = swept_columns(df)
+    keys = swept if swept else ["job"]
+    view = pd.DataFrame({k: df[k].astype(str) for k in keys})
+    view["epoch"] = df.epoch.astype(int)
+    view["n"] = df.n.astype(int)
+    for name, label in (("detected", "detected %"), ("hv_added", "HV added %"),
+                        ("reached", "reached %")):
+        view[label] = [_pct(r, lo, hi) for r, lo, hi in
+                       zip(df[f"rate_{name}"], df[f"rate_{name}_lo"], df[f"rate_{name}_hi"],
+                           strict=True)]
+    view["bumps"] = [f"{v:.2f}" for v in df.bumps_mean]
+    n_jobs = df.job.nunique()
+    lines = [f"{n_jobs} finished job(s), {len(df)} rows (job x epoch); rates in % with Wilson 95 % "
+             "intervals", view.to_string(index=False)]
+    attrs = df.attrs or {}
+    if attrs.get("out"):
+        lines.append(f"table: {attrs['out']}")
+    for fig in attrs.get("figures", []):
+        lines.append(f"figure: {fig}")
+    unfinished = attrs.get("unfinished") or []
+    if unfinished:
+        lines.append(f"{len(unfinished)} unfinished job(s) skipped (no DONE; re-launch the sweep "
+                     "with the same hydra.sweep.dir to finish them):")
+        lines.extend(f"  {u}" for u in unfinished)
+    return "\n".join(lines)

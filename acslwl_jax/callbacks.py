@@ -1,0 +1,134 @@
+"""Hydra callbacks of ``acslwl-run``: launcher environment before a sweep, aggregation after it.
+
+Registered in ``conf/config.yaml`` as ``hydra.callbacks.sweep``; Hydra instantiates it in the
+launching process of every run (single runs ignore it) and pickles it to the launcher's workers.
+
+* ``on_multirun_start`` (before any job is launched, in the launching process, whose environment
+  the joblib/loky workers inherit): refuses (exit 2) a sweep in which several jobs would share one
+  directory (their overrides differ only in keys that ``hydra.job.override_dirname`` leaves out,
+  such as ``experiment.seed``: the later jobs would be skipped as finished); sets
+  ``XLA_PYTHON_CLIENT_PREALLOCATE=false`` (several jobs may share one GPU) and, for the joblib
+  launcher, caps the BLAS/OpenMP thread pools of each worker at ``cpus // n_jobs``
+  (``OMP_NUM_THREADS``, ``OPENBLAS_NUM_THREADS``, ``MKL_NUM_THREADS``, ...). A variable that is
+  already set is left alone. XLA's own CPU thread pool has no such switch (docs/sweeps.md).
+* ``on_multirun_end`` (after the last job): :func:`acslwl_jax.aggregate.aggregate_directory` on
+  ``hydra.sweep.dir``, printing the table. Hydra wraps callbacks in ``except Exception`` and turns
+  an exception into a one-line *warning* with exit status 0, so a failure here is reported by this
+  callback itself: an ``acslwl-run: error: ...`` message on stderr, then ``SystemExit(2)`` (which
+  Hydra does not catch) when ``strict`` — the sweep command exits 2 although every job finished.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import sys
+from typing import Any
+
+from hydra.experimental.callback import Callback
+
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+               "BLIS_NUM_THREADS", "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+
+
+def parallel_jobs(n_jobs: Any, cpus: int) -> int:
+    """How many jobs joblib runs at once for ``n_jobs`` (joblib's rule: -1 = all CPUs, -2 = all
+    but one, ...; None = 1)."""
+    if n_jobs is None:
+        return 1
+    n = int(n_jobs)
+    if n < 0:
+        n = cpus + 1 + n
+    return max(1, n)
+
+
+def colliding_job_dirs(config) -> dict[str, int]:
+    """Job directory names that several jobs of a basic-sweeper sweep would share.
+
+    Only with the default ``hydra.sweep.subdir`` (``${hydra.job.override_dirname}``), whose
+    ``exclude_keys`` (``experiment.seed``, ``output.*`` flags, ...) can map different jobs to one
+    name. Returns ``{name: number of jobs}`` for the names used more than once (empty if none, or
+    when the sweep cannot be expanded here).
+    """
+    from omegaconf import OmegaConf
+
+    try:
+        from hydra._internal.config_loader_impl import get_overrides_dirname
+        from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+        from hydra.core.override_parser.overrides_parser import OverridesParser
+
+        hydra_cfg = config.hydra
+        subdir = OmegaConf.to_container(hydra_cfg.sweep, resolve=False).get("subdir")
+        if subdir != "${hydra.job.override_dirname}" or \
+                not str(hydra_cfg.sweeper.get("_target_", "")).endswith("BasicSweeper"):
+            return {}
+        params = [f"{k}={v}" for k, v in (hydra_cfg.sweeper.get("params") or {}).items()]
+        params += list(hydra_cfg.overrides.task)
+        parser = OverridesParser.create()
+        jobs = BasicSweeper.split_arguments(parser.parse_overrides(params), None)[0]
+        opts = hydra_cfg.job.config.override_dirname
+        exclude = list(opts.exclude_keys)
+        names: dict[str, int] = {}
+        for job in jobs:
+            name = get_overrides_dirname(parser.parse_overrides(job), exclude, opts.item_sep,
+                                         opts.kv_sep)
+            names[name] = names.get(name, 0) + 1
+    except Exception:  # noqa: BLE001 - a check that cannot run must not block the sweep
+        return {}
+    return {k: v for k, v in names.items() if v > 1}
+
+
+class SweepCallback(Callback):
+    """Launcher environment before a sweep and aggregation of its directory after it.
+
+    Args:
+      aggregate: run the aggregation on ``hydra.sweep.dir`` when the sweep ends.
+      figures: let the aggregation draw ``figures/detection_rate_vs_<column>.png``.
+      strict: exit with status 2 when the aggregation fails (else: the error message only).
+      limit_threads: cap each joblib worker's BLAS/OpenMP threads at ``cpus // n_jobs``.
+    """
+
+    def __init__(self, aggregate: bool = True, figures: bool = True, strict: bool = True,
+                 limit_threads: bool = True) -> None:
+        self.aggregate = bool(aggregate)
+        self.figures = bool(figures)
+        self.strict = bool(strict)
+        self.limit_threads = bool(limit_threads)
+
+    def on_multirun_start(self, config, **kwargs: Any) -> None:
+        clashes = colliding_job_dirs(config)
+        if clashes:
+            name, n = next(iter(clashes.items()))
+            print(f"acslwl-run: error: {n} jobs of this sweep would share the directory "
+                  f"{config.hydra.sweep.dir}/{name} (their overrides differ only in keys left out "
+                  "of hydra.job.override_dirname, e.g. experiment.seed): the later ones would be "
+                  "skipped as finished or overwrite each other. Name the key in the job "
+                  "directories, e.g. "
+                  "'hydra.sweep.subdir=${hydra.job.override_dirname}_seed${experiment.seed}'",
+                  file=sys.stderr, flush=True)
+            raise SystemExit(2)
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+        launcher = config.hydra.launcher
+        target = str(launcher.get("_target_", ""))
+        if self.limit_threads and "joblib" in target.lower():
+            cpus = os.cpu_count() or 1
+            threads = max(1, cpus // parallel_jobs(launcher.get("n_jobs", -1), cpus))
+            for var in THREAD_VARS:
+                os.environ.setdefault(var, str(threads))
+
+    def on_multirun_end(self, config, **kwargs: Any) -> None:
+        if not self.aggregate:
+            return
+        sweep_dir = pathlib.Path(str(config.hydra.sweep.dir))
+        try:
+            from acslwl_jax import aggregate as agg
+
+            table = agg.aggregate_directory(sweep_dir, figures=self.figures)
+            print(agg.format_table(table), flush=True)
+        except Exception as err:  # noqa: BLE001 - every failure must be reported, loudly
+            print(f"acslwl-run: error: the sweep's jobs ran, but aggregating {sweep_dir} failed: "
+                  f"{type(err).__name__}: {err}\n"
+                  f"acslwl-run: fix the cause and run: acslwl-aggregate {sweep_dir}",
+                  file=sys.stderr, flush=True)
+            if self.strict:
+                raise SystemExit(2) from None
