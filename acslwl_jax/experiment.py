@@ -291,17 +291,30 @@ def blocked(fn: Callable) -> Callable:
     return run
 
 
-def make_batched_epoch(static: Static) -> Callable:
+def make_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None = None) -> Callable:
     """Jitted epoch over seeds: (carry[n], key[n], epoch, params) -> (carry, summary, trace).
 
-    ``n`` must be a multiple of :data:`LANES` (see :func:`blocked`).
+    ``n`` must be a multiple of :data:`LANES` (see :func:`blocked`). With a 1-D ``mesh`` (axis
+    ``"seeds"``) the seed axis is split over its devices with ``jax.shard_map``: each device runs
+    its own blocks, so ``n`` must be a multiple of ``LANES * mesh.size`` and every seed gives the
+    same bits as on one device.
     """
     step = blocked(lambda carry, key, epoch, params: epoch_step(carry, key, epoch, params, static))
 
     def fn(carry, keys, epoch, params):
         return step((carry, keys), epoch, params)
 
+    if mesh is not None:
+        from jax.sharding import PartitionSpec as P
+
+        fn = jax.shard_map(fn, mesh=mesh, in_specs=(P("seeds"), P("seeds"), P(), P()),
+                           out_specs=P("seeds"), check_vma=False)
     return jax.jit(fn)
+
+
+def seed_mesh() -> jax.sharding.Mesh:
+    """A 1-D mesh named ``"seeds"`` over all devices (all hosts' after ``jax.distributed``)."""
+    return jax.sharding.Mesh(np.array(jax.devices()), ("seeds",))
 
 
 def padded_size(n: int, multiple: int = LANES) -> int:
@@ -336,9 +349,19 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
     if prior is None and priors_per_seed is None:
         prior = ddn_lib.paper_prior(cfg.agent.p)
     n_seeds = cfg.experiment.n_seeds
-    chunk = padded_size(cfg.experiment.chunk_size or n_seeds)
+    mesh = seed_mesh() if cfg.experiment.shard and jax.device_count() > 1 else None
+    n_dev = 1 if mesh is None else mesh.size
+    chunk = padded_size(cfg.experiment.chunk_size or n_seeds, LANES * n_dev)
     n_traced = min(cfg.output.trace_seeds, n_seeds)
-    batched = make_batched_epoch(static)
+    batched = make_batched_epoch(static, mesh)
+    if mesh is not None:
+        from jax.sharding import NamedSharding
+        from jax.sharding import PartitionSpec as P
+
+        params = jax.device_put(params, NamedSharding(mesh, P()))
+        put = lambda tree: jax.device_put(tree, NamedSharding(mesh, P("seeds")))  # noqa: E731
+    else:
+        put = lambda tree: tree  # noqa: E731
 
     summaries, finals, traces = [], [], []
     compile_s, t0 = None, time.perf_counter()
@@ -355,6 +378,7 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
             carry = jax.vmap(init_carry, in_axes=(0, None))(chunk_prior, static)
         else:
             carry = jax.vmap(lambda _: init_carry(prior, static))(jnp.arange(chunk))
+        keys, carry = put(keys), put(carry)
         per_epoch, trace_epochs = [], []
         for e in range(static.max_epochs):
             t_call = time.perf_counter()
