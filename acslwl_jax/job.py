@@ -52,10 +52,16 @@ def _git_revision() -> str | None:
 
 
 def set_precision(cfg: Config) -> None:
-    """Enable float64 when asked (must happen before any array is created)."""
+    """Enable float64 when asked (must happen before any array is created), and turn on JAX's
+    persistent compilation cache (``ACSLWL_CACHE_DIR``, default ``~/.cache/acslwl-jax/xla``;
+    ``ACSLWL_CACHE_DIR=off`` disables it), so the jobs of a sweep compile each shape once."""
     import jax
 
     jax.config.update("jax_enable_x64", cfg.experiment.precision == "float64")
+    cache = os.environ.get("ACSLWL_CACHE_DIR", str(pathlib.Path.home() / ".cache" / "acslwl-jax" / "xla"))
+    if cache != "off" and not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 def load_prior_file(path: str):
