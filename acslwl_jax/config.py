@@ -67,7 +67,7 @@ class WorldConfig:
     parents: list[str] = field(default_factory=lambda: ["BT", "D"])  # parents of the latent L
     children: list[str] = field(default_factory=lambda: ["BT", "D"])  # children of L
     latent_rate: float = 0.5  # P(L=1 | parents) in the parent cells where L is active
-    switch: str = "least_likely"  # L=1 child columns: least_likely outcome of the prior | blocked (D'=D, HA'=HA, BT'=1, TVF'=0)
+    switch: str = "least_likely"  # L=1 child columns: least_likely (prior's least likely outcome) | blocked
 
 
 @dataclass

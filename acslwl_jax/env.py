@@ -166,7 +166,7 @@ class EnvParams:
     tactile_range: Array = _scalar(2.0)  # float[]  BT threshold, inf-norm (env.tactile_range)
     visual_range: Array = _scalar(2.0)  # float[]  TVF depth threshold     (env.visual_range)
     reach_radius: Array = _scalar(0.5)  # float[]  episode ends at D <= this (env.reach_radius)
-    bounds_clip: Array = _scalar(0.0)  # float[]  0 = MapBounds skips the move (SPEC), 1 = clips it to the arena (env.map_bounds)
+    bounds_clip: Array = _scalar(0.0)  # float[]  0 = MapBounds skips (SPEC), 1 = clips (env.map_bounds)
 
     @property
     def num_spikes(self) -> int:

@@ -374,7 +374,7 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
         keys = seed_keys(cfg.experiment.seed, lo, lo + chunk)
         if priors_per_seed is not None:
             idx = np.minimum(np.arange(lo, lo + chunk), n_seeds - 1)
-            chunk_prior = jax.tree.map(lambda a: a[idx], priors_per_seed)
+            chunk_prior = jax.tree.map(lambda a, idx=idx: a[idx], priors_per_seed)
             carry = jax.vmap(init_carry, in_axes=(0, None))(chunk_prior, static)
         else:
             carry = jax.vmap(lambda _: init_carry(prior, static))(jnp.arange(chunk))
@@ -383,17 +383,18 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
         for e in range(static.max_epochs):
             t_call = time.perf_counter()
             carry, summary, trace = batched(carry, keys, jnp.asarray(e, jnp.int32), params)
-            summary = jax.device_get(jax.tree.map(lambda a: a[: hi - lo], summary))
+            summary = jax.device_get(jax.tree.map(lambda a, k=hi - lo: a[:k], summary))
             if compile_s is None:
                 compile_s = time.perf_counter() - t_call
             per_epoch.append(summary)
             if lo < n_traced:
-                trace_epochs.append(jax.device_get(jax.tree.map(lambda a: a[: min(n_traced, hi) - lo], trace)))
+                n_keep = min(n_traced, hi) - lo
+                trace_epochs.append(jax.device_get(jax.tree.map(lambda a, k=n_keep: a[:k], trace)))
             if progress is not None:
                 progress(c * static.max_epochs + e + 1, total_units,
                          f"seeds {lo}-{hi - 1} epoch {e + 1}/{static.max_epochs}")
         summaries.append(jax.tree.map(lambda *a: np.stack(a, axis=1), *per_epoch))
-        finals.append(jax.device_get(jax.tree.map(lambda a: a[: hi - lo], carry._replace(data=None))))
+        finals.append(jax.device_get(jax.tree.map(lambda a, k=hi - lo: a[:k], carry._replace(data=None))))
         if trace_epochs:
             traces.append(jax.tree.map(lambda *a: np.stack(a, axis=1), *trace_epochs))
     wall = time.perf_counter() - t0

@@ -19,9 +19,8 @@ import jax
 import jax.numpy as jnp
 
 from acslwl_jax import ddn as ddn_lib
-from acslwl_jax import detection
+from acslwl_jax import detection, spaces, surprise, utility
 from acslwl_jax import env as env_lib
-from acslwl_jax import spaces, surprise, utility
 from acslwl_jax.types import Array
 
 OBS_NAMES = ("D", "HA", "BT", "TVF")

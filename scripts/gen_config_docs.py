@@ -103,6 +103,7 @@ ALLOWED: dict[str, Allowed] = {
     "world.children": Allowed("distinct names among `D`, `HA`, `BT`, `TVF`; at least one when "
                               "`world.effect` > 0", bad=(["X"], ["BT", "BT"]), good=(["HA"],)),
     "world.latent_rate": _interval("[0, 1]", [-0.1, 1.5], [0.0, 1.0]),
+    "world.switch": choice("WORLD_SWITCHES"),
     # agent
     "agent.p": _interval("[0, 1]", [-0.1, 1.1], [0.0, 1.0]),
     "agent.initial_ddn": choice("INITIAL_DDNS", context=(("agent.cpt_file", "prior.npz"),)),

@@ -3,8 +3,9 @@
 import os
 import pathlib
 
-import acslwl_jax  # noqa: F401  (pins the XLA CPU ISA before the backend starts)
 import jax
+
+import acslwl_jax  # noqa: F401  (pins the XLA CPU ISA before the backend starts)
 
 _CACHE = pathlib.Path(os.environ.get("ACSLWL_TEST_CACHE", pathlib.Path.home() / ".cache" / "acslwl-jax-tests"))
 _CACHE.mkdir(parents=True, exist_ok=True)

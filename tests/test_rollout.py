@@ -51,7 +51,8 @@ def test_masks_after_episode_end(setup):
         end = int(np.argmax(tr.reached[i]))
         assert tr.active[i, : end + 1].all()
         assert not tr.active[i, end + 1 :].any()
-        np.testing.assert_allclose(tr.pos[i, end + 1 :], np.broadcast_to(tr.pos_next[i, end], tr.pos[i, end + 1 :].shape))
+        frozen = np.broadcast_to(tr.pos_next[i, end], tr.pos[i, end + 1 :].shape)
+        np.testing.assert_allclose(tr.pos[i, end + 1 :], frozen)
         assert not tr.bumped[i, end + 1 :].any()
         assert not tr.latent[i, end + 1 :].any()
 
@@ -71,7 +72,7 @@ def test_fence_blocks_straight_walk(setup):
     _, _, run, keys = setup
     tr = jax.device_get(run(keys))
     assert tr.bumped.any()
-    # the agent square never overlaps the fence: centres strictly between the spike rows and x in (3.875, 5.125) are impossible
+    # the agent square never overlaps the fence: no centre with x in (3.875, 5.125) above y = 1.125
     x, y = tr.pos_next[..., 0], tr.pos_next[..., 1]
     inside = (x > 3.875 + 1e-5) & (x < 5.125 - 1e-5) & (y > 1.125 + 1e-5)
     assert not inside.any()
