@@ -243,10 +243,10 @@ def _with_table(model, i, table):
 
 
 def test_check_ddn_accepts_valid(prior, rand_model):
-    ddn.check_ddn(prior)
-    ddn.check_ddn(rand_model)
+    """Valid models (single and stacked) pass: check_ddn returns None without raising."""
     stacked = jax.tree.map(lambda *a: jnp.stack(a), prior, ddn.paper_prior(0.5))
-    ddn.check_ddn(stacked)
+    for model in (prior, rand_model, stacked):
+        assert ddn.check_ddn(model) is None
 
 
 def test_check_ddn_rejects_bad_column(prior):
