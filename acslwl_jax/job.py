@@ -238,4 +238,8 @@ def format_summary(summary: dict, run_info: dict, out_dir: pathlib.Path) -> str:
         lines.append(f"  last epoch with HV ({summary['after_n_seeds']} seeds): bumps "
                      f"{a['bumps']['mean']:.2f}, steps {a['steps']['mean']:.1f}, reached "
                      f"{100 * a['reached']['rate']:.1f}%")
+    per_epoch = summary.get("per_epoch") or {}
+    if per_epoch:
+        lines.append("  bumps per epoch: " + ", ".join(
+            f"{e}: {v['bumps']['mean']:.2f}" for e, v in sorted(per_epoch.items())))
     return "\n".join(lines)

@@ -200,6 +200,10 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
     out["before"] = _behaviour(first)
     out["after"] = _behaviour(after) if len(after) else None
     out["after_n_seeds"] = int(len(after))
+    # Every epoch played with the HV (the last epoch alone can sit on one phase of an oscillation).
+    with_hv = seeds[seeds.hv_active.to_numpy()]
+    out["with_hv_all_epochs"] = _behaviour(with_hv) if len(with_hv) else None
+    out["per_epoch"] = {int(e): _behaviour(df) for e, df in seeds.groupby("epoch")}
     return out
 
 

@@ -31,10 +31,13 @@ def test_end_to_end_default_config(default64):
     final = batch.final
     structure = np.asarray(final.related) & np.asarray(final.hv_on)[:, None]
     summary = results.summarise_run(seeds, np.asarray(final.model.hv), np.asarray(final.model.cpts[2]), structure)
-    for key in ("detection_rate_epoch0", "hv_added_rate", "structure_sets", "hv_table_bt_d", "before"):
+    for key in ("detection_rate_epoch0", "hv_added_rate", "structure_sets", "hv_table_bt_d", "before",
+                "with_hv_all_epochs", "per_epoch"):
         assert key in summary
     r = summary["detection_rate_epoch0"]
     assert r["lo"] <= r["rate"] <= r["hi"]
+    assert sorted(summary["per_epoch"]) == list(range(cfg.experiment.max_epochs))
+    assert summary["per_epoch"][0]["bumps"]["mean"] == summary["before"]["bumps"]["mean"]
 
 
 def test_learned_cpts_are_column_stochastic(default64):
