@@ -1,0 +1,1333 @@
+"""Reproduction study of the paper's learning-to-detour claims (paper §5.3-5.4, SPEC §7).
+
+For every configuration below the script runs ``acslwl-run`` (the CLI, as a subprocess, so every
+number comes from the same code path as a user's run) with 1,024 seeds and every seed traced, then
+measures each claim of the paper from the run's files (``seeds.parquet``, ``steps.parquet``,
+``cpts.npz``, ``summary.json``) and writes
+
+* the tables of ``docs/reproduction.md`` between its ``<!-- BEGIN GENERATED: name -->`` /
+  ``<!-- END GENERATED: name -->`` markers (the prose around them is left alone; nothing in a
+  table is typed by hand);
+* long-format CSVs and PNG figures into ``docs/reproduction/``.
+
+Usage::
+
+    python scripts/reproduction.py                  # the full study (~10 min on 2 CPU cores)
+    python scripts/reproduction.py --tiny --out /tmp/r --doc /tmp/r/doc.md --assets /tmp/r/assets
+    python scripts/reproduction.py --only faithful,clip   # a subset (tables of the others kept out)
+
+Runs are kept in ``--out`` (default ``outputs/reproduction``, git-ignored) and a finished run (``DONE``) is not run
+again (``acslwl-run``'s resume), so re-generating the tables after editing the prose is cheap.
+
+"Before" is epoch 0 (the paper prior, no hidden variable). "After" is the first epoch played with
+the hidden variable (the epoch after the first EM, the paper's "after learning"), and, as a check
+of stability, the last epoch (``experiment.max_epochs - 1``). Rates carry Wilson 95 % intervals;
+means carry their standard error; before/after differences are paired over the seeds that have a
+hidden variable.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import re
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+OBS = ("D", "HA", "BT", "TVF")
+Z95 = 1.959963984540054
+
+# The paper's printed values (§5.3, Tables "Learned CPT of HV" and "Marginalized CPT of BT_{t+1}").
+PAPER_HV = {  # P(HV = 1 | BT_t = bt, D_t = d), [bt][d]
+    0: [0.185, 0.297, 0.750, 0.500, 0.500],
+    1: [0.500, 0.917, 0.889, 0.500, 0.500],
+}
+PAPER_BT = {  # P(BT_{t+1} = 1 | HV = h, BT_t = bt), (h, bt)
+    (0, 0): 0.046,
+    (0, 1): 0.327,
+    (1, 0): 0.138,
+    (1, 1): 0.704,
+}
+FENCE_X = 4.5  # the barrier's x; an agent centre left of it has not passed the fence yet
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """One configuration of the study."""
+
+    name: str
+    overrides: tuple[str, ...]
+    role: str  # faithful | learned | variant | control
+    about: str
+    tiny: bool = True  # part of the --tiny study (the test)
+
+
+CONFIGS = (
+    RunSpec("faithful", (), "faithful", "SPEC defaults, the paper's prior DDN (`acslwl-run` defaults)"),
+    RunSpec(
+        "learned",
+        ("agent.initial_ddn=learned",),
+        "learned",
+        "phase 1 (causal discovery without the fence) learns the initial DDN",
+    ),
+    RunSpec("clip", ("+variant=clip",), "variant", "MapBounds clips a move at the wall"),
+    RunSpec("pooled", ("+variant=pooled",), "variant", "pooled surprise test over the latent events", tiny=False),
+    RunSpec("cumulative", ("+variant=cumulative",), "variant", "EM on all epochs' transitions", tiny=False),
+    RunSpec("update_hv0", ("+variant=update_hv0",), "variant", "EM also re-estimates the HV = 0 slice", tiny=False),
+    RunSpec("kappa10", ("em.kappa=10",), "variant", "MAP prior weight 10 instead of 1", tiny=False),
+    RunSpec("alpha01", ("surprise.alpha=0.1",), "variant", "test level 0.1 instead of 0.05", tiny=False),
+    RunSpec(
+        "sidestep",
+        ("+variant=sidestep",),
+        "variant",
+        "the prior's HA transition weighs Step Aside more (agent.p 0.8, not the paper's 0.2)",
+        tiny=False,
+    ),
+    RunSpec(
+        "no_fence",
+        ("env.barrier=false", "experiment.max_epochs=1"),
+        "control",
+        "control: the paper prior without the fence (one epoch)",
+        tiny=False,
+    ),
+)
+
+FULL_SIZE = ("experiment.n_seeds=1024", "output.trace_seeds=1024")
+TINY_SIZE = (
+    "experiment.n_seeds=6",
+    "output.trace_seeds=6",
+    "experiment.t_max=30",
+    "experiment.max_epochs=2",
+    "em.max_iters=5",
+    "phase1.steps=500",
+)
+COMMON = ("output.progress=false",)
+
+
+# ----------------------------------------------------------------------------------------------
+# Running
+
+
+def cli_args(spec: RunSpec, size: tuple[str, ...], out_dir: pathlib.Path) -> list[str]:
+    """The ``acslwl-run`` arguments of one configuration (the same list the docs print)."""
+    # A run's own overrides come after the size, so that a configuration may shorten the run
+    # (the no-fence control plays one epoch).
+    return [*size, *spec.overrides, *COMMON, f"output.dir={out_dir}", f"hydra.run.dir={out_dir}"]
+
+
+def command_text(spec: RunSpec, size: tuple[str, ...], out_root: str = "outputs/reproduction") -> str:
+    """The shell command that regenerates one configuration's run."""
+    args = [*size, *spec.overrides, f"output.dir={out_root}/{spec.name}"]
+    quoted = [f'"{a}"' if any(c in a for c in "[],") else a for a in args]
+    return "acslwl-run " + " ".join(quoted)
+
+
+def _env() -> dict:
+    env = dict(os.environ)
+    cache = env.get("ACSLWL_REPRO_CACHE", str(pathlib.Path.home() / ".cache" / "acslwl-jax-repro"))
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", cache)
+    env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+    env.setdefault("HYDRA_FULL_ERROR", "1")
+    return env
+
+
+def run_config(spec: RunSpec, size: tuple[str, ...], out_root: pathlib.Path, log=print) -> pathlib.Path:
+    """Run one configuration with ``python -m acslwl_jax.cli`` unless its run is finished."""
+    out_dir = out_root / spec.name
+    if (out_dir / "DONE").exists():
+        log(f"[reproduction] {spec.name}: finished run in {out_dir} (kept)")
+        return out_dir
+    args = [sys.executable, "-m", "acslwl_jax.cli", *cli_args(spec, size, out_dir)]
+    log(f"[reproduction] {spec.name}: {' '.join(args[3:])}")
+    t0 = time.perf_counter()
+    proc = subprocess.run(args, cwd=out_root, env=_env(), capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"acslwl-run failed for {spec.name} (exit {proc.returncode}):\n{proc.stderr[-4000:]}")
+    log(f"[reproduction] {spec.name}: done in {time.perf_counter() - t0:.0f} s")
+    return out_dir
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading a run
+
+
+@dataclasses.dataclass
+class Run:
+    """A finished run's tables, the per-step arrays of its traced seeds and its CPTs."""
+
+    name: str
+    path: pathlib.Path
+    seeds: pd.DataFrame
+    steps: pd.DataFrame
+    cpts: dict
+    summary: dict
+    info: dict
+    arrays: dict  # name -> array [n_traced, n_epochs, t_max]
+
+    @property
+    def n_seeds(self) -> int:
+        return int(self.seeds.seed.nunique())
+
+    @property
+    def n_epochs(self) -> int:
+        return int(self.seeds.epoch.max()) + 1
+
+    @property
+    def t_max(self) -> int:
+        return int(self.info["config"]["experiment"]["t_max"])
+
+
+STEP_ARRAYS = (
+    "active",
+    "x",
+    "y",
+    "x_next",
+    "y_next",
+    "sf",
+    "sa",
+    "bumped",
+    "D",
+    "BT",
+    "D_next",
+    "BT_next",
+    "c_u",
+    "cs_D",
+    "cs_BT",
+    "reject_D",
+    "reject_BT",
+    "latent",
+    "reached",
+)
+
+
+def load_run(name: str, path: pathlib.Path) -> Run:
+    """Read one run directory."""
+    path = pathlib.Path(path)
+    seeds = pd.read_parquet(path / "seeds.parquet").sort_values(["seed", "epoch"])
+    steps = pd.read_parquet(path / "steps.parquet", columns=["seed", "epoch", "t", *STEP_ARRAYS])
+    steps = steps.sort_values(["seed", "epoch", "t"]).reset_index(drop=True)
+    cpts = dict(np.load(path / "cpts.npz"))
+    summary = json.loads((path / "summary.json").read_text())
+    info = json.loads((path / "run.json").read_text())
+    n_tr = int(steps.seed.nunique()) if len(steps) else 0
+    n_ep = int(seeds.epoch.max()) + 1
+    t_max = int(info["config"]["experiment"]["t_max"])
+    arrays = {c: steps[c].to_numpy().reshape(n_tr, n_ep, t_max) for c in STEP_ARRAYS} if n_tr else {}
+    return Run(name, path, seeds, steps, cpts, summary, info, arrays)
+
+
+# ----------------------------------------------------------------------------------------------
+# Statistics
+
+
+def wilson(k: int, n: int) -> tuple[float, float]:
+    from acslwl_jax.results import wilson_interval
+
+    return wilson_interval(k, n)
+
+
+def rate_of(mask) -> dict:
+    mask = np.asarray(mask, bool)
+    n, k = int(mask.size), int(mask.sum())
+    lo, hi = wilson(k, n)
+    return {"value": k / n if n else math.nan, "lo": lo, "hi": hi, "k": k, "n": n, "kind": "rate"}
+
+
+def mean_of(values) -> dict:
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    n = int(v.size)
+    if n == 0:
+        return {"value": math.nan, "sem": math.nan, "lo": math.nan, "hi": math.nan, "n": 0, "kind": "mean"}
+    sem = float(v.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+    m = float(v.mean())
+    return {"value": m, "sem": sem, "lo": m - Z95 * sem, "hi": m + Z95 * sem, "n": n, "kind": "mean"}
+
+
+def fmt(stat: dict | None, digits: int = 3, pct: bool | None = None) -> str:
+    """A rate as ``12.3% [10.1, 14.8]`` (Wilson), a mean as ``1.234 ± 0.012`` (SEM)."""
+    if stat is None or not math.isfinite(stat.get("value", math.nan)):
+        return "–"
+    if stat["kind"] == "rate" if pct is None else pct:
+        return f"{100 * stat['value']:.1f}% [{100 * stat['lo']:.1f}, {100 * stat['hi']:.1f}] ({stat['k']}/{stat['n']})"
+    v, s = stat["value"], stat["sem"]
+    big = abs(v) >= 1e4
+    if big:
+        return f"{v:.3g} ± {s:.2g}"
+    return f"{v:.{digits}f} ± {s:.{digits}f}"
+
+
+# ----------------------------------------------------------------------------------------------
+# Per-seed measurements
+
+
+def after_epochs(run: Run) -> dict[str, np.ndarray]:
+    """Per seed: the epoch index of 'before' (0), 'first' (first epoch with the HV) and 'last'.
+
+    -1 where the seed has no such epoch (no hidden variable, or it was added at the last epoch).
+    """
+    first = run.seeds[run.seeds.epoch == 0].sort_values("seed")
+    detect = first.detect_epoch.to_numpy()
+    n_ep = run.n_epochs
+    after_first = np.where((detect >= 0) & (detect + 1 < n_ep), detect + 1, -1)
+    last_hv = run.seeds[run.seeds.epoch == n_ep - 1].sort_values("seed").hv_active.to_numpy(bool)
+    after_last = np.where(last_hv, n_ep - 1, -1)
+    return {"before": np.zeros_like(detect), "first": after_first, "last": after_last}
+
+
+def _pick(per_epoch: np.ndarray, epochs: np.ndarray) -> np.ndarray:
+    """per_epoch[seed, epoch] at epochs[seed]; NaN where epochs is -1."""
+    idx = np.clip(epochs, 0, per_epoch.shape[1] - 1)
+    out = np.take_along_axis(per_epoch.astype(np.float64), idx[:, None], axis=1)[:, 0]
+    return np.where(epochs >= 0, out, np.nan)
+
+
+def seed_epoch_matrix(run: Run, column: str) -> np.ndarray:
+    """A seeds-table column as [n_seeds, n_epochs]."""
+    s = run.seeds.sort_values(["seed", "epoch"])
+    return s[column].to_numpy().reshape(run.n_seeds, run.n_epochs)
+
+
+def step_measures(run: Run) -> dict[str, np.ndarray]:
+    """Per (traced seed, epoch) quantities computed from the steps: [n_traced, n_epochs]."""
+    a = run.arrays
+    act = a["active"].astype(bool)
+    t = np.arange(run.t_max)[None, None, :]
+    right = act & (a["sa"] > 5)
+    first_right = np.where(right.any(-1), np.where(right, t, run.t_max).min(-1), np.nan)
+    fence = act & (a["x"] < FENCE_X)
+    out = {"first_right_t": first_right.astype(np.float64)}
+    for name, values in (("cs_BT", a["cs_BT"]), ("cs_D", a["cs_D"]), ("abs_cu", np.abs(a["c_u"]))):
+        v = values.astype(np.float64)
+        with np.errstate(invalid="ignore"):
+            out[f"median_{name}"] = np.nanmedian(np.where(act, v, np.nan), axis=-1)
+            n_f = fence.sum(-1)
+            out[f"fence_{name}"] = np.where(n_f > 0, np.where(fence, v, 0).sum(-1) / np.maximum(n_f, 1), np.nan)
+    out["fence_steps"] = fence.sum(-1).astype(np.float64)
+    bump = act & a["bumped"].astype(bool)
+    n_b = bump.sum(-1)
+    for name in ("cs_BT", "cs_D"):
+        v = a[name].astype(np.float64)
+        out[f"bump_{name}"] = np.where(n_b > 0, np.where(bump, v, 0).sum(-1) / np.maximum(n_b, 1), np.nan)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Claims
+
+
+def claim_detection(run: Run) -> dict:
+    first = run.seeds[run.seeds.epoch == 0].sort_values("seed")
+    structure = first.structure_set.to_numpy()
+    out = {"detected_epoch0": rate_of(first.detected), "hv_added": rate_of(structure != "none")}
+    if run.arrays:
+        a = run.arrays
+        lat = a["latent"][:, 0].astype(bool)
+        has = lat.any(-1)
+        t0 = np.where(has, lat.argmax(-1), -1)
+        bumped_then = np.where(
+            has, np.take_along_axis(a["bumped"][:, 0], np.maximum(t0, 0)[:, None], axis=1)[:, 0], False
+        )
+        bt_on = np.where(
+            has, np.take_along_axis(a["BT_next"][:, 0] > a["BT"][:, 0], np.maximum(t0, 0)[:, None], axis=1)[:, 0], False
+        )
+        out["first_latent_at_step0"] = rate_of(t0[has] == 0) if has.any() else None
+        out["first_latent_is_bump"] = rate_of(bumped_then[has]) if has.any() else None
+        out["first_latent_bt_switch_on"] = rate_of(bt_on[has]) if has.any() else None
+    return out
+
+
+def claim_related(run: Run) -> dict:
+    first = run.seeds[run.seeds.epoch == 0].sort_values("seed")
+    rel = first.related_set.to_numpy()
+    struct = first.structure_set.to_numpy()
+    out = {
+        "related_D+BT": rate_of(rel == "D+BT"),
+        "related_BT": rate_of(rel == "BT"),
+        "related_other": rate_of(~np.isin(rel, ["D+BT", "BT"])),
+        "BT_related": rate_of(first.related_BT),
+        "D_related": rate_of(first.related_D),
+        "structure_D+BT": rate_of(struct == "D+BT"),
+    }
+    out["sets_epoch0"] = {k: rate_of(rel == k) for k in pd.Series(rel).value_counts().index[:6]}
+    counts = pd.Series(struct).value_counts()
+    out["structure_sets"] = {k: rate_of(struct == k) for k in counts.index[:6]}
+    return out
+
+
+def _last_em_epoch(run: Run) -> np.ndarray:
+    em = seed_epoch_matrix(run, "em_ran").astype(bool)
+    e = np.where(em, np.arange(run.n_epochs)[None, :], -1).max(1)
+    return e
+
+
+def claim_hv_table(run: Run) -> dict:
+    """Learned P(HV=1 | BT_t, D_t) over the seeds whose structure is exactly {D, BT}."""
+    struct = run.cpts["structure"].astype(bool)
+    exact = struct[:, 0] & struct[:, 2] & ~struct[:, 1] & ~struct[:, 3]
+    hv = run.cpts["hv"][:, :, 0, :, 0]  # [n, d, bt]
+    cells = {}
+    visited = None
+    if run.arrays and em_data(run) == "epoch":
+        # The cells of the data the last EM saw (em.data=epoch: that epoch's executed steps).
+        e = _last_em_epoch(run)
+        a = run.arrays
+        n_tr = a["active"].shape[0]
+        visited = np.zeros((n_tr, 5, 2), bool)
+        for i in range(n_tr):
+            if e[i] < 0:
+                continue
+            act = a["active"][i, e[i]].astype(bool)
+            visited[i, a["D"][i, e[i]][act], a["BT"][i, e[i]][act]] = True
+    elif run.arrays:
+        a = run.arrays
+        act = a["active"].astype(bool)
+        n_tr = act.shape[0]
+        visited = np.zeros((n_tr, 5, 2), bool)
+        for i in range(n_tr):
+            visited[i, a["D"][i][act[i]], a["BT"][i][act[i]]] = True
+    for bt in (0, 1):
+        for d in range(5):
+            v = hv[exact, d, bt].astype(np.float64)
+            cell = {"paper": PAPER_HV[bt][d], "n": int(v.size)}
+            if v.size:
+                cell.update(
+                    mean=float(v.mean()),
+                    q05=float(np.quantile(v, 0.05)),
+                    q95=float(np.quantile(v, 0.95)),
+                    above_half=rate_of(v > 0.5 + 1e-6),
+                    exactly_half=rate_of(np.abs(v - 0.5) < 1e-6),
+                )
+                if visited is not None:
+                    vis = (
+                        visited[: hv.shape[0]][exact[: visited.shape[0]], d, bt]
+                        if visited.shape[0] == hv.shape[0]
+                        else None
+                    )
+                    if vis is not None:
+                        cell["visited"] = rate_of(vis)
+                        cell["unvisited_is_half"] = rate_of(np.abs(v[~vis] - 0.5) < 1e-6) if (~vis).any() else None
+                        cell["visited_above_half"] = rate_of(v[vis] > 0.5 + 1e-6) if vis.any() else None
+            cells[(bt, d)] = cell
+    return {"n_exact": int(exact.sum()), "cells": cells}
+
+
+def em_data(run: Run) -> str:
+    return run.info["config"]["em"]["data"]
+
+
+def claim_bt_table(run: Run) -> dict:
+    """Action-marginalised P(BT_{t+1}=1 | HV, BT_t): uniform over the 55 actions (SPEC §7) and
+    weighted by the seed's own action frequencies at BT_t (all its epochs)."""
+    from acslwl_jax.results import marginal_bt_table
+
+    struct = run.cpts["structure"].astype(bool)
+    with_bt = struct[:, 2]
+    cpt = run.cpts["cpt_BT"].astype(np.float64)  # [n, bt', bt, sf, sa, h]
+    uni = marginal_bt_table(cpt)  # [n, h, bt, bt']
+    out = {"n_bt": int(with_bt.sum()), "uniform": {}, "weighted": {}}
+    weighted = None
+    if run.arrays and run.arrays["active"].shape[0] == cpt.shape[0]:
+        a = run.arrays
+        act = a["active"].astype(bool)
+        n = act.shape[0]
+        counts = np.zeros((n, 2, 5, 11))
+        for b in (0, 1):
+            m = act & (a["BT"] == b)
+            for i in range(n):
+                np.add.at(counts[i, b], (a["sf"][i][m[i]], a["sa"][i][m[i]]), 1.0)
+        w = counts / np.maximum(counts.sum((-2, -1), keepdims=True), 1.0)
+        w = np.where(counts.sum((-2, -1), keepdims=True) > 0, w, 1.0 / 55)
+        # P(bt'=1 | h, bt) = sum_a w[bt, a] T[1, bt, a, h]
+        weighted = np.einsum("nbfs,nbfsh->nhb", w, cpt[:, 1])
+    for h in (0, 1):
+        for b in (0, 1):
+            vals = uni[with_bt, h, b, 1]
+            out["uniform"][(h, b)] = mean_of(vals)
+            if weighted is not None:
+                out["weighted"][(h, b)] = mean_of(weighted[with_bt, h, b])
+    for b in (0, 1):
+        out[f"uniform_more_bt1_bt{b}"] = rate_of(uni[with_bt, 1, b, 1] > uni[with_bt, 0, b, 1] + 1e-6)
+        if weighted is not None:
+            out[f"weighted_more_bt1_bt{b}"] = rate_of(weighted[with_bt, 1, b] > weighted[with_bt, 0, b] + 1e-6)
+    out["before_uniform_bt0_stay0"] = float(uni[:, 0, 0, 0].mean())
+    out["before_uniform_bt1_to0"] = float(uni[:, 0, 1, 0].mean())
+    return out
+
+
+def paired(run: Run, before: np.ndarray, after: np.ndarray) -> dict:
+    """before / after per seed (NaN where absent) -> means, paired difference, share that dropped.
+
+    A change smaller than 1e-6 (relative) counts as no change (float32 round-off).
+    """
+    ok = np.isfinite(before) & np.isfinite(after)
+    b, a = before[ok], after[ok]
+    tol = 1e-6 * np.maximum(1.0, np.abs(b))
+    return {
+        "before": mean_of(before[np.isfinite(before)]),
+        "after": mean_of(a),
+        "diff": mean_of(a - b),
+        "dropped": rate_of(a < b - tol),
+        "rose": rate_of(a > b + tol),
+    }
+
+
+def claim_before_after(run: Run) -> dict:
+    """Surprise (claim 5), behaviour (claim 6) and reaching the target (claim 7)."""
+    ep = after_epochs(run)
+    out: dict = {}
+    seed_cols = {
+        "mean_cs_BT": "mean C_S(BT) per step",
+        "mean_cs_D": "mean C_S(D) per step",
+        "mean_abs_cu": "mean |C_U| per step",
+        "bumps": "bumps per epoch",
+        "right_share": "share of steps with Step Aside right",
+        "mean_forward": "mean Step Forward category",
+        "steps": "steps per epoch",
+    }
+    mats = {c: seed_epoch_matrix(run, c).astype(np.float64) for c in seed_cols}
+    sm = step_measures(run) if run.arrays else {}
+    traced = run.arrays["active"].shape[0] if run.arrays else 0
+    for window in ("first", "last"):
+        res = {}
+        for c, m in mats.items():
+            res[c] = paired(run, _pick(m, ep["before"]), _pick(m, ep[window]))
+        for c, m in sm.items():
+            e_b, e_a = ep["before"][:traced], ep[window][:traced]
+            res[c] = paired(run, _pick(m, e_b), _pick(m, e_a))
+        reached = seed_epoch_matrix(run, "reached").astype(bool)
+        has = ep[window] >= 0
+        res["reached_before"] = rate_of(reached[:, 0])
+        res["reached_after"] = rate_of(_pick(reached, ep[window])[has] > 0.5) if has.any() else None
+        out[window] = res
+    return out
+
+
+def learned_action_share(run: Run) -> dict:
+    """Share of the first HV epoch's BT_t = 1 steps whose (BT_t, SF, SA) is in the EM's data.
+
+    A CPT column without data keeps the prior (SPEC §5), so an action the EM never saw at the
+    fence is still predicted by the prior after learning.
+    """
+    a = run.arrays
+    ep = after_epochs(run)["first"][: a["active"].shape[0]]
+    cumulative = em_data(run) == "cumulative"
+    shares, changed = [], []
+    for i in np.flatnonzero(ep >= 0):
+        e = int(ep[i])
+        prev = range(e) if cumulative else [e - 1]
+        seen = set()
+        for q in prev:
+            m = a["active"][i, q].astype(bool)
+            seen |= set(
+                zip(a["BT"][i, q][m].tolist(), a["sf"][i, q][m].tolist(), a["sa"][i, q][m].tolist(), strict=True)
+            )
+        m = a["active"][i, e].astype(bool) & (a["BT"][i, e] == 1)
+        if not m.any():
+            continue
+        trip = zip(a["BT"][i, e][m].tolist(), a["sf"][i, e][m].tolist(), a["sa"][i, e][m].tolist(), strict=True)
+        hits = [t in seen for t in trip]
+        shares.append(float(np.mean(hits)))
+        changed.append(not all(hits))
+    return {"share": mean_of(shares), "seeds_with_unseen": rate_of(changed)}
+
+
+def per_epoch(run: Run) -> dict:
+    g = run.seeds.groupby("epoch")
+    return {
+        "bumps": g.bumps.mean().tolist(),
+        "reached": g.reached.mean().tolist(),
+        "cpt_change": g.cpt_change.mean().tolist(),
+        "stopped": g.stopped.mean().tolist(),
+        "hv_active": g.hv_active.mean().tolist(),
+    }
+
+
+def final_positions(run: Run, epoch: int = 0) -> dict:
+    """Where the agents are at the end of an epoch (quantiles of x and y) and how far from the target."""
+    a = run.arrays
+    act = a["active"][:, epoch].astype(bool)
+    last = np.where(act.any(-1), run.t_max - 1 - np.argmax(act[:, ::-1], axis=-1), 0)
+    x = np.take_along_axis(a["x_next"][:, epoch], last[:, None], axis=1)[:, 0]
+    y = np.take_along_axis(a["y_next"][:, epoch], last[:, None], axis=1)[:, 0]
+    target = run.info["config"]["env"]["target"]
+    dist = np.hypot(target[0] - x, target[1] - y)
+    q = (0.05, 0.5, 0.95)
+    # "Stuck": the agent's position did not change in x over the last 20 executed steps.
+    tail = slice(max(run.t_max - 20, 0), run.t_max)
+    xs = a["x_next"][:, epoch, tail]
+    stuck_x = (np.ptp(xs, axis=-1) < 1e-6) & ~a["reached"][:, epoch].any(-1)
+    return {
+        "x": np.quantile(x, q).tolist(),
+        "y": np.quantile(y, q).tolist(),
+        "dist": np.quantile(dist, q).tolist(),
+        "below_fence": rate_of(y < 1.5),
+        "x_frozen_last20": rate_of(stuck_x),
+        "at_right_wall": rate_of(x >= 10.0 - 1e-6),
+    }
+
+
+def measure(run: Run) -> dict:
+    out = {
+        "name": run.name,
+        "n_seeds": run.n_seeds,
+        "n_epochs": run.n_epochs,
+        "traced": int(run.arrays["active"].shape[0]) if run.arrays else 0,
+        "wall_s": float(run.info.get("wall_time_s", math.nan)),
+        "detection": claim_detection(run),
+        "related": claim_related(run),
+    }
+    if run.cpts["structure"].any():
+        out["hv_table"] = claim_hv_table(run)
+        out["bt_table"] = claim_bt_table(run)
+    out["before_after"] = claim_before_after(run)
+    out["per_epoch"] = per_epoch(run)
+    if run.arrays and run.cpts["structure"].any():
+        out["learned_actions"] = learned_action_share(run)
+    if run.arrays:
+        out["positions"] = final_positions(run, 0)
+        out["positions_last"] = final_positions(run, run.n_epochs - 1)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Facts computed from the model itself (no run needed)
+
+
+def binary_reach_table() -> pd.DataFrame:
+    """The largest C_S a single observation can produce in the prior's cells, vs z_{0.975}.
+
+    For a binary prediction (1 - q, q) the surprise coefficient of the rare outcome is
+    sqrt((1 - q) / q) and of the common one sqrt(q / (1 - q)), so no single observation can reach
+    z = 1.96 when q > 1 / (1 + 1.96^2) = 0.2066.
+    """
+    import jax.numpy as jnp
+
+    from acslwl_jax import ddn, surprise
+
+    prior = ddn.paper_prior()
+    bt = np.asarray(prior.cpts[2])[..., 0]
+    d = np.asarray(prior.cpts[0])[..., 0]
+    rows = []
+
+    def cs(p, i):
+        return float(surprise.surprise_coefficient(jnp.asarray(p, jnp.float32), i))
+
+    for b, sa, label in (
+        (0, 5, "BT_t=0, SA=5 (C=0.99)"),
+        (0, 6, "BT_t=0, SA!=5 (C=0.95)"),
+        (1, 4, "BT_t=1, SA<5 (L=0.5)"),
+        (1, 5, "BT_t=1, SA=5 (L=0.6)"),
+        (1, 6, "BT_t=1, SA>5 (L=0.65)"),
+    ):
+        p = bt[:, b, 4, sa]
+        rows.append(
+            {
+                "cell": f"BT_t+1 | {label}",
+                "prediction": f"[{p[0]:.2f}, {p[1]:.2f}]",
+                "C_S(outcome 0)": cs(p, 0),
+                "C_S(outcome 1)": cs(p, 1),
+            }
+        )
+    for sf in (1, 2, 4):
+        p = d[:, 2, sf, 5]
+        rows.append(
+            {
+                "cell": f"D_t+1 | D_t=2, SF={sf}",
+                "prediction": f"stay {p[2]:.3f}, one bin closer {p[1]:.3f}",
+                "C_S(outcome 0)": cs(p, 2),
+                "C_S(outcome 1)": cs(p, 1),
+            }
+        )
+    df = pd.DataFrame(rows).rename(
+        columns={"C_S(outcome 0)": "C_S(BT'=0 / D stays)", "C_S(outcome 1)": "C_S(BT'=1 / D one bin closer)"}
+    )
+    df["can reject at alpha=0.05"] = (df.iloc[:, 2:4].max(axis=1) >= Z95).map({True: "yes", False: "no"})
+    return df
+
+
+def prior_side_step_facts() -> dict:
+    """Does the paper prior ever choose a Step Aside when BT_t = 0? (why it cannot climb back)."""
+    import jax.numpy as jnp
+
+    from acslwl_jax import ddn
+
+    prior = ddn.paper_prior()
+    straight, gaps = 0, []
+    total = 0
+    for dd in range(5):
+        for ha in range(11):
+            for tvf in (0, 1):
+                eu = np.asarray(ddn.expected_utility(prior, jnp.array([dd, ha, 0, tvf])))
+                total += 1
+                best = np.unravel_index(np.argmax(eu), eu.shape)
+                straight += int(best[1] == 5)
+                side = np.delete(eu, 5, axis=1).max()
+                gaps.append(float(eu.max() - side))
+    return {"states": total, "straight": straight, "min_gap": min(gaps), "max_gap": max(gaps)}
+
+
+# ----------------------------------------------------------------------------------------------
+# Tables
+
+
+def _names(results: dict) -> list[str]:
+    return [s.name for s in CONFIGS if s.name in results]
+
+
+def _spec(name: str) -> RunSpec:
+    return next(s for s in CONFIGS if s.name == name)
+
+
+def _cell(value) -> str:
+    return str(value).replace("|", "\\|").replace("\n", " ")
+
+
+def md_table(df: pd.DataFrame) -> str:
+    """A GitHub markdown table (``|`` inside a cell escaped)."""
+    cols = list(df.columns)
+    lines = ["| " + " | ".join(_cell(c) for c in cols) + " |", "|" + "---|" * len(cols)]
+    for _, row in df.iterrows():
+        lines.append("| " + " | ".join(_cell(v) for v in row.tolist()) + " |")
+    return "\n".join(lines)
+
+
+def table_configs(results: dict, size: tuple[str, ...]) -> pd.DataFrame:
+    rows = []
+    for name in _names(results):
+        s, r = _spec(name), results[name]
+        rows.append(
+            {
+                "configuration": f"`{name}`",
+                "what differs from SPEC": s.about,
+                "seeds": r["n_seeds"],
+                "epochs": r["n_epochs"],
+                "wall (s)": f"{r['wall_s']:.0f}",
+                "command": f"`{command_text(s, size)}`",
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def _verdict(ok: bool | None) -> str:
+    return "–" if ok is None else ("holds" if ok else "fails")
+
+
+def verdicts(r: dict) -> dict[int, tuple[str, bool | None]]:
+    """One headline number and a verdict per claim (criteria in docs/reproduction.md)."""
+    out: dict[int, tuple[str, bool | None]] = {}
+    det = r["detection"]["detected_epoch0"]
+    out[1] = (fmt(det), det["lo"] > 0.5)
+    rel = r["related"]["structure_D+BT"]
+    out[2] = (fmt(rel), rel["lo"] > 0.5)
+    hv = r.get("hv_table")
+    if hv and hv["n_exact"]:
+        c1, c2 = hv["cells"][(1, 1)], hv["cells"][(1, 2)]
+        unv = [c.get("unvisited_is_half") for c in hv["cells"].values() if c.get("unvisited_is_half")]
+        half_ok = all(u["value"] == 1.0 for u in unv) if unv else None
+        ok = c1["above_half"]["lo"] > 0.5 and c2["above_half"]["lo"] > 0.5 and half_ok is not False
+        out[3] = (f"P(HV=1|BT=1,D=1) {c1['mean']:.3f}, D=2 {c2['mean']:.3f}", ok)
+    else:
+        out[3] = ("no seed with structure D+BT", None)
+    bt = r.get("bt_table")
+    if bt and bt["n_bt"]:
+        m0, m1 = bt["uniform_more_bt1_bt0"], bt["uniform_more_bt1_bt1"]
+        out[4] = (
+            f"P(BT'=1|HV=1,BT=1) {bt['uniform'][(1, 1)]['value']:.3f} vs HV=0 {bt['uniform'][(0, 1)]['value']:.3f}",
+            m0["lo"] > 0.5 and m1["lo"] > 0.5,
+        )
+    else:
+        out[4] = ("no seed with BT in the structure", None)
+    ba = r["before_after"]["first"]
+    for key, cols in (
+        (5, ("mean_cs_BT", "mean_cs_D", "mean_abs_cu")),
+        ("5b", ("median_cs_BT", "median_cs_D", "median_abs_cu")),
+    ):
+        drops = [ba.get(c, {}).get("diff") for c in cols]
+        if all(d and d["n"] for d in drops):
+            out[key] = (
+                "Δ C_S(BT) {:+.3f}, Δ C_S(D) {:+.3g}, Δ abs C_U {:+.3f}".format(*(d["value"] for d in drops)),
+                all(d["hi"] < 0 for d in drops),
+            )
+        else:
+            out[key] = ("no seed with a hidden variable", None)
+    b, fs = ba["bumps"]["diff"], ba.get("fence_steps", {}).get("diff")
+    if b["n"] and fs and fs["n"]:
+        out[6] = (
+            f"Δ bumps {b['value']:+.2f}, Δ steps to pass the fence {fs['value']:+.2f}",
+            b["hi"] < 0 and fs["hi"] < 0,
+        )
+    else:
+        out[6] = ("–", None)
+    rb, ra = ba["reached_before"], ba["reached_after"]
+    out[7] = (
+        f"{100 * rb['value']:.1f}% before, " + (f"{100 * ra['value']:.1f}% after" if ra else "–"),
+        rb["lo"] > 0.5 and (ra is not None and ra["lo"] > 0.5),
+    )
+    return out
+
+
+CLAIMS: dict = {
+    1: "a latent variable is detected (epoch 0)",
+    2: "the related variables are BT and D",
+    3: "P(HV=1|BT,D) high at the fence (BT=1, D in {1,2}), 0.5 where unvisited",
+    4: "marginal P(BT'|HV,BT): more BT'=1 with HV=1",
+    5: "BT, D and utility surprises drop after learning (epoch means)",
+    "5b": "the same, per-seed medians of the per-step coefficients",
+    6: "fewer bumps, the fence passed sooner (earlier right Step Aside) after learning",
+    7: "the target is reached before and after",
+}
+
+
+def table_verdicts(results: dict) -> pd.DataFrame:
+    names = [n for n in _names(results) if _spec(n).role != "control"]
+    v = {n: verdicts(results[n]) for n in names}
+    rows = []
+    for c, text in CLAIMS.items():
+        row = {"claim": f"({c}) {text}"}
+        for n in names:
+            num, ok = v[n][c]
+            row[f"`{n}`"] = f"**{_verdict(ok)}**: {num}"
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def table_detection(results: dict) -> pd.DataFrame:
+    rows = []
+    for n in _names(results):
+        d, rel = results[n]["detection"], results[n]["related"]
+        rows.append(
+            {
+                "configuration": f"`{n}`",
+                "detected in epoch 0": fmt(d["detected_epoch0"]),
+                "HV added": fmt(d["hv_added"]),
+                "first latent event at step 0": fmt(d.get("first_latent_at_step0")),
+                "… is a BT switch-on (0 → 1)": fmt(d.get("first_latent_bt_switch_on")),
+                "… is a bump": fmt(d.get("first_latent_is_bump")),
+                "related = D+BT (epoch 0)": fmt(rel["related_D+BT"]),
+                "related = BT only": fmt(rel["related_BT"]),
+                "other sets": fmt(rel["related_other"]),
+                "most common set": max(rel["sets_epoch0"].items(), key=lambda kv: kv[1]["k"])[0],
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def table_hv(results: dict, names: list[str]) -> pd.DataFrame:
+    rows = []
+    for bt in (0, 1):
+        for d in range(5):
+            row = {"BT_t": bt, "D_t": d, "paper": f"{PAPER_HV[bt][d]:.3f}"}
+            for n in names:
+                hv = results[n].get("hv_table")
+                c = hv["cells"][(bt, d)] if hv else None
+                if not c or not c.get("n"):
+                    row[f"`{n}`"] = "–"
+                    continue
+                vis = c.get("visited")
+                extra = f"; visited {100 * vis['value']:.0f}%" if vis else ""
+                row[f"`{n}`"] = (
+                    f"{c['mean']:.3f} [{c['q05']:.3f}, {c['q95']:.3f}]; "
+                    f">½ {100 * c['above_half']['value']:.0f}%, "
+                    f"=½ {100 * c['exactly_half']['value']:.0f}%{extra}"
+                )
+            rows.append(row)
+    row = {"BT_t": "all", "D_t": "mean abs diff", "paper": "0"}
+    for n in names:
+        hv = results[n].get("hv_table")
+        if hv and hv["n_exact"]:
+            diffs = [abs(c["mean"] - c["paper"]) for c in hv["cells"].values()]
+            row[f"`{n}`"] = f"{np.mean(diffs):.3f} ({hv['n_exact']} seeds)"
+        else:
+            row[f"`{n}`"] = "–"
+    rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def table_bt(results: dict, names: list[str]) -> pd.DataFrame:
+    rows = []
+    for h in (0, 1):
+        for b in (0, 1):
+            row = {"HV": h, "BT_t": b, "paper P(BT'=1)": f"{PAPER_BT[(h, b)]:.3f}"}
+            for n in names:
+                bt = results[n].get("bt_table")
+                if not bt or not bt["n_bt"]:
+                    row[f"`{n}` uniform"] = row[f"`{n}` visit-weighted"] = "–"
+                    continue
+                row[f"`{n}` uniform"] = fmt(bt["uniform"][(h, b)])
+                row[f"`{n}` visit-weighted"] = fmt(bt["weighted"].get((h, b)))
+            rows.append(row)
+    for b in (0, 1):
+        row = {"HV": "1 vs 0", "BT_t": b, "paper P(BT'=1)": "more with HV=1"}
+        for n in names:
+            bt = results[n].get("bt_table")
+            if not bt or not bt["n_bt"]:
+                row[f"`{n}` uniform"] = row[f"`{n}` visit-weighted"] = "–"
+                continue
+            row[f"`{n}` uniform"] = "seeds with more: " + fmt(bt[f"uniform_more_bt1_bt{b}"])
+            row[f"`{n}` visit-weighted"] = "seeds with more: " + fmt(bt.get(f"weighted_more_bt1_bt{b}"))
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+BA_ROWS = (
+    ("mean_cs_BT", "C_S(BT), epoch mean", 5),
+    ("median_cs_BT", "C_S(BT), epoch median", 5),
+    ("fence_cs_BT", "C_S(BT), mean before passing the fence", 5),
+    ("mean_cs_D", "C_S(D), epoch mean", 5),
+    ("median_cs_D", "C_S(D), epoch median", 5),
+    ("fence_cs_D", "C_S(D), mean before passing the fence", 5),
+    ("bump_cs_BT", "C_S(BT), mean at bump steps", 5),
+    ("bump_cs_D", "C_S(D), mean at bump steps", 5),
+    ("mean_abs_cu", "abs C_U, epoch mean", 5),
+    ("median_abs_cu", "abs C_U, epoch median", 5),
+    ("fence_abs_cu", "abs C_U, mean before passing the fence", 5),
+    ("bumps", "bumps", 6),
+    ("first_right_t", "step of the first right Step Aside", 6),
+    ("fence_steps", "steps before passing the fence", 6),
+    ("right_share", "share of right Step Aside", 6),
+    ("mean_forward", "mean SF category", 6),
+    ("steps", "steps in the epoch", 7),
+)
+
+
+def table_before_after(r: dict, claims: tuple[int, ...]) -> pd.DataFrame:
+    rows = []
+    for key, label, claim in BA_ROWS:
+        if claim not in claims:
+            continue
+        f, last = r["before_after"]["first"].get(key), r["before_after"]["last"].get(key)
+        if f is None:
+            continue
+        rows.append(
+            {
+                "quantity": label,
+                "before (epoch 0)": fmt(f["before"]),
+                "after (first HV epoch)": fmt(f["after"]),
+                "paired Δ (first)": fmt(f["diff"]),
+                "seeds with a drop (first)": fmt(f["dropped"]),
+                "after (last epoch)": fmt(last["after"]),
+                "paired Δ (last)": fmt(last["diff"]),
+            }
+        )
+    if 7 in claims:
+        f, last = r["before_after"]["first"], r["before_after"]["last"]
+        rows.append(
+            {
+                "quantity": "target reached",
+                "before (epoch 0)": fmt(f["reached_before"]),
+                "after (first HV epoch)": fmt(f["reached_after"]),
+                "paired Δ (first)": "",
+                "seeds with a drop (first)": "",
+                "after (last epoch)": fmt(last["reached_after"]),
+                "paired Δ (last)": "",
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def table_summary_all(results: dict) -> pd.DataFrame:
+    """Claims 5-7 across every configuration, first HV epoch vs epoch 0."""
+    rows = []
+    for n in _names(results):
+        ba = results[n]["before_after"]["first"]
+        if _spec(n).role == "control":
+            rows.append(
+                {
+                    "configuration": f"`{n}`",
+                    "Δ C_S(BT)": "–",
+                    "Δ median C_S(D)": "–",
+                    "Δ abs C_U": "–",
+                    "bumps before → after": fmt(ba["bumps"]["before"]),
+                    "Δ first right step": "–",
+                    "reached before": fmt(ba["reached_before"]),
+                    "reached after": "–",
+                }
+            )
+            continue
+        rows.append(
+            {
+                "configuration": f"`{n}`",
+                "Δ C_S(BT)": fmt(ba["mean_cs_BT"]["diff"]),
+                "Δ median C_S(D)": fmt(ba.get("median_cs_D", {}).get("diff")),
+                "Δ abs C_U": fmt(ba["mean_abs_cu"]["diff"]),
+                "bumps before → after": f"{ba['bumps']['before']['value']:.2f} → {ba['bumps']['after']['value']:.2f}",
+                "Δ first right step": fmt(ba.get("first_right_t", {}).get("diff")),
+                "reached before": fmt(ba["reached_before"]),
+                "reached after": fmt(ba["reached_after"]),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def table_epochs(results: dict) -> pd.DataFrame:
+    rows = []
+    for n in _names(results):
+        pe, la = results[n]["per_epoch"], results[n].get("learned_actions")
+        j = lambda v, f="{:.2f}": " / ".join(f.format(x) for x in v)  # noqa: E731
+        rows.append(
+            {
+                "configuration": f"`{n}`",
+                "mean bumps per epoch (0 / 1 / ...)": j(pe["bumps"]),
+                "reached per epoch": j(pe["reached"], "{:.3f}"),
+                "largest CPT change after the epoch, mean": j(pe["cpt_change"]),
+                "seeds stopped (converged) at the end": f"{100 * pe['stopped'][-1]:.1f}%",
+                "first HV epoch: share of BT=1 steps with an action the EM saw": fmt(la["share"]) if la else "–",
+                "seeds using an unseen action at BT=1": fmt(la["seeds_with_unseen"]) if la else "–",
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def table_positions(results: dict) -> pd.DataFrame:
+    rows = []
+    for n in _names(results):
+        p = results[n].get("positions")
+        if not p:
+            continue
+        q = lambda v: f"{v[1]:.2f} [{v[0]:.2f}, {v[2]:.2f}]"  # noqa: E731
+        rows.append(
+            {
+                "configuration": f"`{n}`",
+                "final x (epoch 0)": q(p["x"]),
+                "final y": q(p["y"]),
+                "distance to target": q(p["dist"]),
+                "ends below the fence (y < 1.5)": fmt(p["below_fence"]),
+                "x frozen over the last 20 steps": fmt(p["x_frozen_last20"]),
+                "at the right wall (x = 10)": fmt(p["at_right_wall"]),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def table_facts(results: dict) -> pd.DataFrame:
+    df = binary_reach_table()
+    for c in df.columns[2:4]:
+        df[c] = df[c].map(lambda v: f"{v:.3f}" if v < 1e3 else f"{v:.3g}")
+    return df
+
+
+def table_bt_before(results: dict) -> pd.DataFrame:
+    from acslwl_jax import ddn
+    from acslwl_jax.results import marginal_bt_table
+
+    prior = np.asarray(ddn.paper_prior().cpts[2])
+    m = marginal_bt_table(prior)  # [h, bt, bt']
+    bt1 = prior[0, 1, 0, :, 0]  # L over SA
+    rows = [
+        {
+            "quantity": "P(BT'=0 | BT=0), uniform over the 55 actions",
+            "paper": "0.954",
+            "engine (paper prior)": f"{m[0, 0, 0]:.4f}",
+            "possible range over action weightings": f"[{prior[0, 0].min():.2f}, {prior[0, 0].max():.2f}]",
+        },
+        {
+            "quantity": "P(BT'=0 | BT=1), uniform over the 55 actions",
+            "paper": "0.673",
+            "engine (paper prior)": f"{m[0, 1, 0]:.4f}",
+            "possible range over action weightings": f"[{bt1.min():.2f}, {bt1.max():.2f}] (L)",
+        },
+    ]
+    f = results.get("faithful")
+    if f and f.get("bt_table"):
+        w = f["bt_table"]["weighted"].get((0, 1))
+        if w:
+            rows.append(
+                {
+                    "quantity": "P(BT'=0 | BT=1), weighted by the faithful agents' actions",
+                    "paper": "0.673",
+                    "engine (paper prior)": f"{1 - w['value']:.4f}",
+                    "possible range over action weightings": f"[{bt1.min():.2f}, {bt1.max():.2f}]",
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def table_side_step() -> pd.DataFrame:
+    f = prior_side_step_facts()
+    return pd.DataFrame(
+        [
+            {
+                "observation states with BT_t = 0": f["states"],
+                "MEU action without Step Aside (SA = 5)": f["straight"],
+                "EU margin of SA = 5 over the best side step": f"[{f['min_gap']:.3f}, {f['max_gap']:.3f}]",
+            }
+        ]
+    )
+
+
+def d_rejection_facts(results: dict) -> pd.DataFrame:
+    """Where the D test rejects in epoch 0: at bumps (the paper's mechanism) or elsewhere."""
+    rows = []
+    cols = ["epoch", "active", "bumped", "x", "D", "D_next", "reject_D", "latent", "cs_D"]
+    for n in _names(results):
+        steps = pd.read_parquet(results[n]["_path"] / "steps.parquet", columns=cols)
+        s = steps[(steps.epoch == 0) & steps.active]
+        bump = s[s.bumped]
+        rej = s[s.reject_D]
+        at_latent = rej[rej.latent]
+        rows.append(
+            {
+                "configuration": f"`{n}`",
+                "bump steps with D unchanged": fmt(rate_of(bump.D_next == bump.D)),
+                "bump steps where the D test rejects": fmt(rate_of(bump.reject_D)),
+                "largest C_S(D) at a bump with D unchanged": f"{bump[bump.D_next == bump.D].cs_D.max():.3f}"
+                if len(bump)
+                else "–",
+                "D rejections with D moving away (prior P = 0)": fmt(rate_of(rej.D_next > rej.D)),
+                "D rejections at latent events": f"{len(at_latent)}",
+                "… with the agent past the fence (x > 4.5)": fmt(rate_of(at_latent.x > FENCE_X)),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+# ----------------------------------------------------------------------------------------------
+# CSV and figures
+
+
+def long_rows(results: dict) -> pd.DataFrame:
+    """Every measured number, long format (configuration, claim, quantity, window, stat)."""
+    rows = []
+
+    def add(cfg, claim, quantity, window, stat):
+        if stat is None:
+            return
+        rows.append(
+            {
+                "configuration": cfg,
+                "claim": claim,
+                "quantity": quantity,
+                "window": window,
+                "kind": stat["kind"],
+                "value": stat["value"],
+                "lo": stat["lo"],
+                "hi": stat["hi"],
+                "n": stat["n"],
+                "sem": stat.get("sem", math.nan),
+                "k": stat.get("k", math.nan),
+            }
+        )
+
+    for n in _names(results):
+        r = results[n]
+        for k, v in r["detection"].items():
+            add(n, 1, k, "epoch0", v)
+        for k, v in r["related"].items():
+            if k not in ("structure_sets", "sets_epoch0"):
+                add(n, 2, k, "epoch0", v)
+        if r.get("hv_table"):
+            for (bt, d), c in r["hv_table"]["cells"].items():
+                for k in ("above_half", "exactly_half", "visited", "unvisited_is_half"):
+                    add(n, 3, f"hv_bt{bt}_d{d}_{k}", "final", c.get(k))
+        if r.get("bt_table"):
+            for kind in ("uniform", "weighted"):
+                for (h, b), v in r["bt_table"][kind].items():
+                    add(n, 4, f"bt_{kind}_hv{h}_bt{b}_p1", "final", v)
+        for window in ("first", "last"):
+            for k, v in r["before_after"][window].items():
+                if isinstance(v, dict) and "before" in v:
+                    for part in ("before", "after", "diff", "dropped"):
+                        add(n, 5 if "cs" in k or "cu" in k else 6, f"{k}_{part}", window, v[part])
+                elif isinstance(v, dict):
+                    add(n, 7, k, window, v)
+    return pd.DataFrame(rows)
+
+
+def hv_rows(results: dict) -> pd.DataFrame:
+    rows = []
+    for n in _names(results):
+        hv = results[n].get("hv_table")
+        if not hv:
+            continue
+        for (bt, d), c in hv["cells"].items():
+            rows.append(
+                {
+                    "configuration": n,
+                    "BT_t": bt,
+                    "D_t": d,
+                    "paper": c["paper"],
+                    "n_seeds": c["n"],
+                    "mean": c.get("mean"),
+                    "q05": c.get("q05"),
+                    "q95": c.get("q95"),
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def figures(runs: dict[str, Run], assets: pathlib.Path) -> list[pathlib.Path]:
+    from acslwl_jax import plots
+    from acslwl_jax.config import load_config
+
+    written = []
+    for name, run in runs.items():
+        if _spec(name).role == "control" or not run.arrays:
+            continue
+        cfg = load_config(run.info["config"])
+        ep = after_epochs(run)["first"]
+        show = list(range(min(6, run.arrays["active"].shape[0])))
+        after = int(ep[0]) if ep[0] >= 0 else None
+        for label, epoch in (("before", 0), ("after", after)):
+            if epoch is None:
+                continue
+            fig = plots.trajectory_figure(run.steps, cfg, epoch=epoch, seeds=show)
+            fig.axes[0].set_title(f"{name}: epoch {epoch} ({label} learning), seeds {show[0]}-{show[-1]}")
+            written.append(plots.save_png(fig, assets / f"{name}_trajectories_{label}.png"))
+        written.append(surprise_population_figure(run, assets / f"{name}_surprise_before_after.png"))
+    return written
+
+
+def surprise_population_figure(run: Run, out: pathlib.Path) -> pathlib.Path:
+    """Median over seeds of C_S(BT), C_S(D) and abs C_U at each step, before vs the first HV epoch."""
+    from acslwl_jax import plots
+
+    ep = after_epochs(run)["first"][: run.arrays["active"].shape[0]]
+    fig = plots._figure(7.0, 7.0)
+    axes = fig.subplots(3, 1, sharex=True)
+    a = run.arrays
+    t = np.arange(run.t_max)
+    for ax, (key, label) in zip(axes, (("cs_BT", "C_S(BT)"), ("cs_D", "C_S(D)"), ("c_u", "|C_U|")), strict=True):
+        for which, colour in (("before", "tab:blue"), ("after", "tab:orange")):
+            epochs = np.zeros_like(ep) if which == "before" else ep
+            ok = epochs >= 0
+            if not ok.any():
+                continue
+            vals = np.abs(a[key][ok, epochs[ok]].astype(np.float64))
+            act = a["active"][ok, epochs[ok]].astype(bool)
+            vals = np.where(act, vals, np.nan)
+            with np.errstate(all="ignore"):
+                med = np.nanmedian(vals, axis=0)
+                q75 = np.nanquantile(vals, 0.75, axis=0)
+            ax.plot(t, med, color=colour, label=f"{which} (median over seeds)")
+            ax.fill_between(t, np.nanquantile(vals, 0.25, axis=0), q75, color=colour, alpha=0.2)
+        ax.set_ylabel(label)
+        ax.set_yscale("symlog", linthresh=1.0)
+    axes[0].legend(fontsize=8)
+    axes[-1].set_xlabel("step t")
+    fig.suptitle(f"{run.name}: surprise per step, epoch 0 vs the first epoch with the HV")
+    return plots.save_png(fig, out)
+
+
+# ----------------------------------------------------------------------------------------------
+# The document
+
+
+BLOCK = re.compile(
+    r"(<!-- BEGIN GENERATED: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- END GENERATED: "
+    r"(?P=name) -->)",
+    re.S,
+)
+
+
+def write_blocks(doc: pathlib.Path, blocks: dict[str, str]) -> None:
+    """Replace every generated block of ``doc``; blocks the doc lacks are appended at its end."""
+    text = doc.read_text() if doc.exists() else "# Reproduction study (generated tables)\n"
+    seen = set()
+
+    def sub(m):
+        name = m.group("name")
+        if name not in blocks:
+            return m.group(0)
+        seen.add(name)
+        return f"{m.group(1)}{blocks[name].rstrip()}\n{m.group(4)}"
+
+    text = BLOCK.sub(sub, text)
+    for name, body in blocks.items():
+        if name not in seen:
+            text += f"\n<!-- BEGIN GENERATED: {name} -->\n{body.rstrip()}\n<!-- END GENERATED: {name} -->\n"
+    doc.parent.mkdir(parents=True, exist_ok=True)
+    doc.write_text(text)
+
+
+def build_blocks(results: dict, size: tuple[str, ...], tiny: bool) -> dict[str, str]:
+    names = _names(results)
+    main = [n for n in names if _spec(n).role in ("faithful", "learned")]
+    best = [n for n in names if n in RECOMMENDED]
+    shown = list(dict.fromkeys(main + best))
+    blocks = {
+        "meta": (
+            f"Generated by `python scripts/reproduction.py{' --tiny' if tiny else ''}` "
+            f"from {len(names)} runs of {results[names[0]]['n_seeds']} seeds each "
+            f"({', '.join(f'`{n}`' for n in names)}); sizes `{' '.join(size)}`."
+        ),
+        "configs": md_table(table_configs(results, size)),
+        "verdicts": md_table(table_verdicts(results)),
+        "detection": md_table(table_detection(results)),
+        "hv-table": md_table(table_hv(results, shown)),
+        "bt-table": md_table(table_bt(results, shown)),
+        "bt-before": md_table(table_bt_before(results)),
+        "single-step": md_table(table_facts(results)),
+        "d-rejections": md_table(d_rejection_facts(results)),
+        "summary-all": md_table(table_summary_all(results)),
+        "positions": md_table(table_positions(results)),
+        "epochs": md_table(table_epochs(results)),
+        "side-step": md_table(table_side_step()),
+    }
+    for n in shown:
+        blocks[f"before-after-{n}"] = md_table(table_before_after(results[n], (5, 6, 7)))
+    return blocks
+
+
+RECOMMENDED = ("clip", "cumulative", "sidestep")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--tiny", action="store_true", help="a few seeds and steps (tests)")
+    parser.add_argument(
+        "--out", default=str(ROOT / "outputs" / "reproduction"), help="directory of the runs (kept between invocations)"
+    )
+    parser.add_argument("--doc", default=str(ROOT / "docs" / "reproduction.md"))
+    parser.add_argument("--assets", default=str(ROOT / "docs" / "reproduction"))
+    parser.add_argument("--only", default=None, help="comma-separated configuration names")
+    parser.add_argument("--no-figures", action="store_true")
+    args = parser.parse_args(argv)
+
+    size = TINY_SIZE if args.tiny else FULL_SIZE
+    chosen = [s for s in CONFIGS if (not args.tiny or s.tiny)]
+    if args.only:
+        wanted = set(args.only.split(","))
+        unknown = wanted - {s.name for s in CONFIGS}
+        if unknown:
+            parser.error(f"unknown configuration(s): {', '.join(sorted(unknown))}")
+        chosen = [s for s in chosen if s.name in wanted]
+    out_root = pathlib.Path(args.out).resolve()
+    out_root.mkdir(parents=True, exist_ok=True)
+    assets = pathlib.Path(args.assets)
+    assets.mkdir(parents=True, exist_ok=True)
+
+    t0 = time.perf_counter()
+    runs: dict[str, Run] = {}
+    results: dict[str, dict] = {}
+    for spec in chosen:
+        path = run_config(spec, size, out_root)
+        run = load_run(spec.name, path)
+        runs[spec.name] = run
+        results[spec.name] = measure(run)
+        results[spec.name]["_path"] = path
+    blocks = build_blocks(results, size, args.tiny)
+    write_blocks(pathlib.Path(args.doc), blocks)
+    long_rows(results).to_csv(assets / "claims.csv", index=False)
+    hv_rows(results).to_csv(assets / "hv_table.csv", index=False)
+    table_verdicts(results).to_csv(assets / "verdicts.csv", index=False)
+    if not args.no_figures:
+        figures({n: r for n, r in runs.items() if n in ("faithful", "learned", *RECOMMENDED)}, assets)
+    print(
+        f"[reproduction] {len(results)} configurations, tables -> {args.doc}, "
+        f"CSV/PNG -> {assets} ({time.perf_counter() - t0:.0f} s)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
