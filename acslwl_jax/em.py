@@ -204,9 +204,18 @@ def _scores_from_logs(log_hv0, log_hv1, log_cpts, children, data: Transitions):
 
 
 def _scores(model: DDN, data: Transitions):
-    """Per-transition log joint of (HV = h, children's outcomes), float[N, 2]."""
-    log_hv0, log_hv1, log_cpts = _log_tables(model)
-    return _scores_from_logs(log_hv0, log_hv1, log_cpts, model.children, data)
+    """Per-transition log joint of (HV = h, children's outcomes), float[N, 2].
+
+    The same numbers as ``_scores_from_logs(*_log_tables(model), ...)``, but the entries are
+    gathered before the log, so a call costs O(N) logs instead of one per table entry.
+    """
+    x, xn, sf, sa = data.x, data.x_next, data.action[:, 0], data.action[:, 1]
+    p1 = model.hv[x[:, 0], x[:, 1], x[:, 2], x[:, 3]]
+    s = jnp.stack([_log(1.0 - p1), _log(p1)], axis=-1)  # (N, 2)
+    for c, t in enumerate(model.cpts):
+        col = _log(t[xn[:, c], x[:, c], sf, sa, :])  # (N, 2)
+        s = s + jnp.where(model.children[c], col, jnp.zeros_like(col))
+    return s
 
 
 def _log_prior_from_logs(log_hv0, log_hv1, log_cpts, prior: DDN, parents, children, kappa,
@@ -429,7 +438,8 @@ def _start(key, prior, data, parents, children, kappa, init, update_hv0):
 
 
 def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMParams, *,
-             init: str = "threshold", max_iters: int = 100, update_hv0=False):
+             init: str = "threshold", max_iters: int = 100, update_hv0=False,
+             track_objective: bool = True):
     """Hard weighted EM (Algorithm 1, SPEC §5) in one ``lax.while_loop``.
 
     E-step 0 from IP_HV (``init``), M-step 0; then, while the largest absolute parameter change of
@@ -443,15 +453,23 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
       data: Transitions [N]; parents, children: bool[4]; params: EMParams (kappa, tol);
       init: "threshold" | "sample" (static); max_iters: static int >= 0;
       update_hv0: learn the h = 0 slices of the children too.
+      track_objective: static; also record the MAP objective per iteration (it needs a log of
+        every table entry, the costliest part of an iteration). Without it
+        ``EMResult.objective`` equals ``loglik`` (the pseudo-count term left out).
     Returns:
       ``(model, EMResult)``; ``EMResult.loglik`` / ``objective`` are float[max_iters + 1].
     """
+    def prior_term(model):
+        if not track_objective:
+            return jnp.zeros((), dtype)
+        return log_prior(model, prior, kappa, update_hv0)
+
     dtype = _float_dtype(prior)
     kappa = jnp.asarray(params.kappa, dtype)
     tol = jnp.asarray(params.tol, dtype)
     weights, z0, m0 = _start(key, prior, data, parents, children, kappa, init, update_hv0)
     ll0 = complete_loglik(m0, data, weights, z0)
-    obj0 = ll0 + log_prior(m0, prior, kappa, update_hv0)
+    obj0 = ll0 + prior_term(m0)
     steps = jnp.arange(max_iters + 1)
 
     carry = _HardCarry(
@@ -470,7 +488,7 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
         change = max_parameter_change(model, c.model)
         it = c.iterations + 1
         ll = complete_loglik(model, data, weights, z)
-        obj = ll + log_prior(model, prior, kappa, update_hv0)
+        obj = ll + prior_term(model)
         new = _HardCarry(
             model=model,
             hv_assign=z,
@@ -617,7 +635,7 @@ def fit_gradient(key, prior: DDN, data: Transitions, parents, children, params: 
 
 def fit(key, prior: DDN, data: Transitions, parents, children, params: EMParams, *,
         method: str = "hard", init: str = "threshold", max_iters: int = 100, update_hv0=False,
-        steps: int = 200, learning_rate=0.05):
+        steps: int = 200, learning_rate=0.05, track_objective: bool = True):
     """CPT estimation by the static ``method``: "hard" (fit_hard) | "gradient" (fit_gradient).
 
     Returns:
@@ -625,7 +643,8 @@ def fit(key, prior: DDN, data: Transitions, parents, children, params: EMParams,
     """
     if method == "hard":
         return fit_hard(key, prior, data, parents, children, params, init=init,
-                        max_iters=max_iters, update_hv0=update_hv0)
+                        max_iters=max_iters, update_hv0=update_hv0,
+                        track_objective=track_objective)
     if method == "gradient":
         return fit_gradient(key, prior, data, parents, children, params, init=init, steps=steps,
                             learning_rate=learning_rate, update_hv0=update_hv0)

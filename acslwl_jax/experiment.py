@@ -237,7 +237,7 @@ def epoch_step(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, 
     fitted, result = em.fit(key_em, carry.prior, data, mask, mask, params.em, method=static.em_method,
                             init=static.em_init, max_iters=static.em_max_iters,
                             update_hv0=static.em_update_hv0, steps=static.em_steps,
-                            learning_rate=static.em_learning_rate)
+                            learning_rate=static.em_learning_rate, track_objective=False)
     run_em = learning & hv_on
     model = jax.tree.map(lambda a, b: jnp.where(run_em, a, b), fitted, carry.model)
     change = jnp.where(run_em, em.max_parameter_change(model, carry.model), 0.0)

@@ -521,3 +521,17 @@ def test_fit_dispatch(prior):
     assert jaxpr(em.fit, method="hard") != jaxpr(em.fit, method="gradient")
     with pytest.raises(ValueError):
         em.fit(*args, method="soft")
+
+
+def test_untracked_objective_gives_the_same_fit(scripted, prior, hard_fit):
+    """track_objective=False (the engine's setting) gives the same fit (to float rounding: the two
+    programs are compiled differently) and the same iteration count."""
+    _, _, data = scripted
+    fit = jax.jit(lambda d: em.fit_hard(jax.random.key(0), prior, d, BT_D, BT_D, params(0.01),
+                                        track_objective=False))
+    model, result = fit(data)
+    ref_model, ref_result = hard_fit
+    for a, b in zip(jax.tree.leaves(model), jax.tree.leaves(ref_model), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(result.loglik), np.asarray(ref_result.loglik), rtol=1e-5)
+    assert int(result.iterations) == int(ref_result.iterations)
