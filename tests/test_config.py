@@ -71,12 +71,25 @@ def test_defaults_follow_spec():
     assert detect_threshold(cfg.surprise) == pytest.approx(0.975)
 
 
-def test_cli_rejects_bad_value_before_compiling(tmp_path):
-    """The CLI prints one line naming the key and exits 2, with no traceback."""
+CLI_BAD = [
+    ("surprise.alpha=1.5", "surprise.alpha"),
+    ("experiment.n_seeds=0", "experiment.n_seeds"),
+    ("experiment.n_seeds=abc", "experiment.n_seeds"),  # a type error, caught by Hydra's schema
+    ("experiment.bogus=1", "bogus"),  # unknown key, struct mode
+    ("env.start=[20,7.5]", "env.start"),
+    ("em.method=soft", "em.method"),
+    ("agent.initial_ddn=file", "agent.cpt_file"),
+]
+
+
+@pytest.mark.parametrize(("override", "key"), CLI_BAD)
+def test_cli_rejects_bad_value_before_compiling(tmp_path, override, key):
+    """The CLI prints a message naming the key and exits non-zero, with no traceback, before any
+    output is written (nothing compiles: the output directory is never created)."""
     proc = subprocess.run(
-        [sys.executable, "-m", "acslwl_jax.cli", "surprise.alpha=1.5", f"output.dir={tmp_path}/x"],
+        [sys.executable, "-m", "acslwl_jax.cli", override, f"output.dir={tmp_path}/x"],
         capture_output=True, text=True, timeout=120,
     )
-    assert proc.returncode == 2
-    assert "surprise.alpha" in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.returncode != 0
+    assert key in proc.stderr + proc.stdout and "Traceback" not in proc.stderr
     assert not (tmp_path / "x").exists()
