@@ -422,10 +422,14 @@ def step_tables(model: DDN) -> StepTables:
     """
     c_d, c_ha, c_bt, c_tvf = model.cpts
     dt = c_d.dtype
-    w_d = (_u.W_DEPTH * jnp.arange(N_D, dtype=dt))[:, None, None, None, None]
-    w_ha = (_u.W_HEADING * jnp.abs(jnp.arange(N_HA, dtype=dt) - _u.HA_CENTRE))[:, None, None, None, None]
+    w_d = _u.W_DEPTH * np.arange(N_D)
+    w_ha = _u.W_HEADING * np.abs(np.arange(N_HA) - _u.HA_CENTRE)
+    # Sums over x' (the major axis) as unrolled multiply-adds of contiguous slices: XLA:CPU emits a
+    # major-axis reduction as a strided scalar loop (96 vs 7.8 us per seed-epoch, docs/performance.md).
+    depth = sum(jnp.asarray(w_d[i], dt) * c_d[i] for i in range(N_D))
+    heading = sum(jnp.asarray(w_ha[i], dt) * c_ha[i] for i in range(N_HA))
     return StepTables(
-        depth=jnp.sum(w_d * c_d, axis=0), heading=jnp.sum(w_ha * c_ha, axis=0),
+        depth=depth, heading=heading,
         bt0=c_bt[0], tvf1=c_tvf[1],
         columns=tuple(jnp.moveaxis(t, 0, -1) for t in model.cpts), hv=model.hv,
     )

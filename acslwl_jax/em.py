@@ -227,9 +227,8 @@ def _log_prior_from_logs(log_hv0, log_hv1, log_cpts, prior: DDN, parents, childr
     child_term = jnp.zeros((), dtype)
     for c, lt in enumerate(log_cpts):
         p0 = prior.cpts[c][..., 0]
-        per_h = jnp.sum(p0[..., None] * lt, axis=0)  # (x, sf, sa, h): sum_{x'} T0 log T
-        h1 = jnp.sum(per_h[..., 1])
-        h0 = jnp.sum(per_h[..., 0])
+        h1 = jnp.sum(p0 * lt[..., 1])  # sum over (x', x, sf, sa) of T0 log T, h = 1
+        h0 = jnp.sum(p0 * lt[..., 0])
         term = h1 + jnp.where(update_hv0, h0, jnp.zeros_like(h0))
         child_term = child_term + jnp.where(children[c], term, jnp.zeros_like(term))
     return jnp.asarray(kappa, dtype) * (hv_term + child_term)
