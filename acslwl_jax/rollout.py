@@ -97,8 +97,8 @@ def step_surprises_from_tables(tables: ddn_lib.StepTables, x, action, x_next, me
     pf, vf = params.p_floor, params.v_floor
     cols, ph = ddn_lib.predictive_by_hv_from_tables(tables, x, action)  # 4 x [2 (h), n_X]
     marginals = [c[0] * (1.0 - ph) + c[1] * ph for c in cols]
-    c_s = jnp.stack([surprise.surprise_coefficient(m, x_next[i], pf, vf) for i, m in enumerate(marginals)])
     s = jnp.stack([surprise.signed_information(m, x_next[i], pf, vf) for i, m in enumerate(marginals)])
+    c_s = jnp.abs(s)  # C_S = |s| (eq:surprise_coefficient), computed once
     p_u_h = utility.utility_distribution_factorised(*cols)  # [2 (h), G]
     p_u = p_u_h[0] * (1.0 - ph) + p_u_h[1] * ph
     u = utility.utility(x_next, action)

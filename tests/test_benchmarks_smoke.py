@@ -1,0 +1,84 @@
+"""benchmarks/throughput.py --smoke runs end to end and writes the documented JSON (no speed).
+
+The fields checked here are the ones documented in benchmarks/README.md ("JSON fields").
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+CACHE = os.environ.get("ACSLWL_TEST_CACHE",
+                       str(pathlib.Path.home() / ".cache" / "acslwl-jax-tests"))
+
+TOP = {"schema", "command", "smoke", "complete", "machine", "settings", "runs", "reference", "targets",
+       "peak_rss_mb", "wall_s"}
+MACHINE = {"python", "platform", "cpu_count", "jax", "numpy", "backend", "device", "loadavg_start",
+           "loadavg_end"}
+SETTINGS = {"sizes", "reps", "t_max", "ref_seeds", "em_seeds", "em_ref_seeds", "pipeline_seeds",
+            "profile_seeds", "layouts", "skip", "ablation", "compilation_cache", "model", "dtype"}
+RUN = {"isa", "xla_flags", "deterministic", "backend", "device_kind", "step", "em", "pipeline",
+       "profile", "ablation", "peak_rss_mb"}
+STEP = {"n_seeds", "layout", "t_max", "lower_s", "compile_s", "warmup_s", "times_s", "median_s",
+        "min_s", "seed_steps_per_s", "best_seed_steps_per_s", "active_fraction", "bump_rate",
+        "peak_rss_mb", "device_peak_bytes", "compiled_bytes", "ratio_vs_numpy"}
+EM = {"n_seeds", "layout", "n_transitions", "track_objective", "compile_s", "times_s", "median_s",
+      "min_s", "per_seed_s", "seeds_per_s", "iterations_max", "iterations_mean", "peak_rss_mb", "ratio_vs_numpy",
+      "ratio_vs_literal"}
+PIPELINE = {"n_seeds", "t_max", "lower_s", "compile_s", "lower_compile_s", "first_execute_s",
+            "first_call_s", "second_call_s", "peak_rss_mb"}
+PARTS = {"tables", "meu", "env", "surprises", "p_u", "rollout"}
+REF_STEP = {"n_seeds", "t_max", "executed_steps", "wall_s", "seed_steps_per_s"}
+REF_EM = {"n_seeds", "wall_s", "per_seed_s", "extrapolated_s", "extrapolated_n_seeds",
+          "iterations_mean", "literal"}
+TARGETS = {"step_seed_steps_per_s_4096", "step_ratio_vs_numpy_4096", "pipeline_compile_s",
+           "em_ratio_vs_numpy"}
+
+
+def _has(d: dict, keys: set, where: str) -> None:
+    missing = keys - set(d)
+    assert not missing, f"{where}: missing {sorted(missing)}"
+
+
+def test_smoke_json_has_documented_fields(tmp_path):
+    out = tmp_path / "throughput.json"
+    env = dict(os.environ)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "throughput.py"), "--smoke", "--out", str(out),
+         "--cache-dir", CACHE],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    res = json.loads(out.read_text())
+    _has(res, TOP, "top level")
+    assert res["schema"] == "acslwl-throughput/1" and res["smoke"] is True and res["complete"]
+    _has(res["machine"], MACHINE, "machine")
+    _has(res["settings"], SETTINGS, "settings")
+    # Two rows: the AVX pin of acslwl_jax (this process) and ACSLWL_DETERMINISTIC=0 (subprocess).
+    assert [r["deterministic"] for r in res["runs"]] == [True, False]
+    assert "--xla_cpu_max_isa=AVX" in res["runs"][0]["xla_flags"]
+    assert "--xla_cpu_max_isa" not in res["runs"][1]["xla_flags"]
+    for run in res["runs"]:
+        _has(run, RUN, "run")
+        assert sorted({r["n_seeds"] for r in run["step"]}) == sorted(res["settings"]["sizes"])
+        for row in run["step"]:
+            _has(row, STEP, "step row")
+            assert row["seed_steps_per_s"] > 0 and len(row["times_s"]) == res["settings"]["reps"]
+        assert run["em"], "at least one EM row"
+        for row in run["em"]:
+            _has(row, EM, "em row")
+        _has(run["pipeline"], PIPELINE, "pipeline")
+    _has(res["runs"][0]["profile"], {"n_seeds", "t_max", "layout", "step_tables", "parts"},
+         "profile")
+    _has(res["runs"][0]["profile"]["parts"], PARTS, "profile parts")
+    assert res["runs"][1]["profile"] is None  # the smoke run profiles the pinned row only
+    _has(res["reference"]["step"], REF_STEP, "reference step")
+    _has(res["reference"]["em"], REF_EM, "reference em")
+    for isa in (r["isa"] for r in res["runs"]):
+        _has(res["targets"][isa], TARGETS | {"step_layout"}, f"targets {isa}")
+        for key in TARGETS:
+            _has(res["targets"][isa][key], {"target", "value", "reached"}, "target")
+    assert "Phase-2 step" in proc.stdout and "NumPy reference" in proc.stdout

@@ -1,0 +1,154 @@
+"""Per-seed results do not depend on the chunk size nor on how many devices the seed axis spans.
+
+* chunk sizes 7, 64 and all 70 seeds at once: identical ``seeds_table`` frames;
+* 1 vs 4 host devices: a subprocess with ``--xla_force_host_platform_device_count=4`` (appended to
+  ``XLA_FLAGS``, so the AVX pin of ``acslwl_jax`` stays) puts the keys and the carry on
+  ``NamedSharding(mesh, P("seeds"))`` of a 1-D mesh and runs ``experiment.make_batched_epoch``
+  (a) as is (GSPMD propagates the sharding) and (b) inside ``jax.shard_map`` (each device runs
+  its own blocks of seeds); both tables equal the unsharded one exactly. When
+  ``experiment.run_phase2`` implements ``experiment.shard`` the config path is checked too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+
+from acslwl_jax import experiment, results
+from acslwl_jax.config import load_config
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+CACHE = os.environ.get("ACSLWL_TEST_CACHE",
+                       str(pathlib.Path.home() / ".cache" / "acslwl-jax-tests"))
+OVERRIDES = {"experiment.n_seeds": 70, "experiment.t_max": 12, "experiment.max_epochs": 2,
+             "em.max_iters": 10, "output.trace_seeds": 3}
+N_DEVICES = 4
+SHARD_SUPPORTED = "shard" in inspect.getsource(experiment.run_phase2)
+
+# Runs in a fresh interpreter with 4 host devices: argv = overrides (JSON), output folder, modes.
+HELPER = r'''
+import json, pathlib, sys
+import acslwl_jax  # noqa: F401  (keeps the AVX pin: XLA_FLAGS already holds it)
+import jax, jax.numpy as jnp, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from acslwl_jax import ddn, experiment, results
+from acslwl_jax.config import load_config
+
+overrides, out, modes = json.loads(sys.argv[1]), pathlib.Path(sys.argv[2]), sys.argv[3].split(",")
+cfg = load_config(overrides=overrides)
+n, n_dev = cfg.experiment.n_seeds, jax.device_count()
+mesh = Mesh(np.array(jax.devices()), ("seeds",))
+seeds, replicated = NamedSharding(mesh, P("seeds")), NamedSharding(mesh, P())
+static = experiment.make_static(cfg)
+prior = ddn.paper_prior(cfg.agent.p)
+lanes = getattr(experiment, "LANES", 1)
+n_pad = -(-n // (lanes * n_dev)) * lanes * n_dev  # whole blocks of seeds on every device
+n_traced = min(cfg.output.trace_seeds, n)
+info = {"n_devices": n_dev, "n_pad": n_pad, "xla_flags": __import__("os").environ["XLA_FLAGS"]}
+
+
+def run(fn):
+    """run_phase2's epoch loop for one chunk of n_pad seeds, inputs sharded over the mesh."""
+    keys = jax.device_put(experiment.seed_keys(cfg.experiment.seed, 0, n_pad), seeds)
+    carry = jax.vmap(lambda _: experiment.init_carry(prior, static))(jnp.arange(n_pad))
+    carry = jax.device_put(carry, seeds)
+    params = jax.device_put(experiment.make_params(cfg), replicated)
+    summaries, traces = [], []
+    for e in range(static.max_epochs):
+        carry, summary, trace = fn(carry, keys, jnp.asarray(e, jnp.int32), params)
+        summaries.append(jax.device_get(jax.tree.map(lambda a: a[:n], summary)))
+        traces.append(jax.device_get(jax.tree.map(lambda a: a[:n_traced], trace)))
+    stack = lambda xs: jax.tree.map(lambda *a: np.stack(a, axis=1), *xs)  # noqa: E731
+    final = jax.device_get(jax.tree.map(lambda a: a[:n], carry._replace(data=None)))
+    batch = experiment.BatchResult(stack(summaries), final, stack(traces), {})
+    return results.seeds_table(batch), summary.steps.sharding
+
+
+for mode in modes:
+    if mode == "config":
+        cfg_shard = load_config(overrides={**overrides, "experiment.shard": True})
+        table, sharding = results.seeds_table(experiment.run_phase2(cfg_shard)), None
+    else:
+        batched = experiment.make_batched_epoch(static)
+        if mode == "shard_map":
+            batched = jax.jit(jax.shard_map(batched, mesh=mesh, check_vma=False,
+                                            in_specs=(P("seeds"), P("seeds"), P(), P()),
+                                            out_specs=P("seeds")), donate_argnums=(0,))
+        table, sharding = run(batched)
+    table.to_pickle(out / f"{mode}.pkl")
+    info[mode] = {"devices": None if sharding is None else len(sharding.device_set),
+                  "spec": None if sharding is None else str(getattr(sharding, "spec", sharding))}
+(out / "info.json").write_text(json.dumps(info))
+'''
+
+
+def _cfg(**experiment_fields):
+    cfg = load_config(overrides=OVERRIDES)
+    return dataclasses.replace(cfg, experiment=dataclasses.replace(cfg.experiment,
+                                                                   **experiment_fields))
+
+
+@pytest.fixture(scope="module")
+def sharded(tmp_path_factory):
+    """Start the 4-device subprocess; it runs while the in-process tests compile."""
+    out = tmp_path_factory.mktemp("sharded")
+    (out / "helper.py").write_text(HELPER)
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "")
+                        + f" --xla_force_host_platform_device_count={N_DEVICES}").strip()
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", CACHE)
+    env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+    modes = ["gspmd", "shard_map"] + (["config"] if SHARD_SUPPORTED else [])
+    proc = subprocess.Popen(
+        [sys.executable, str(out / "helper.py"), json.dumps(OVERRIDES), str(out), ",".join(modes)],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    yield proc, out, modes
+    if proc.poll() is None:
+        proc.kill()
+
+
+@pytest.fixture(scope="module")
+def unsharded(sharded):  # noqa: ARG001  (requested first so that the subprocess starts early)
+    return results.seeds_table(experiment.run_phase2(_cfg(chunk_size=0)))
+
+
+@pytest.fixture(scope="module")
+def sharded_tables(sharded):
+    proc, out, modes = sharded
+    log, _ = proc.communicate(timeout=240)
+    assert proc.returncode == 0, log[-4000:]
+    info = json.loads((out / "info.json").read_text())
+    return info, {m: pd.read_pickle(out / f"{m}.pkl") for m in modes}
+
+
+@pytest.mark.parametrize("chunk", [7, 64])
+def test_chunk_size_does_not_change_results(unsharded, chunk):
+    table = results.seeds_table(experiment.run_phase2(_cfg(chunk_size=chunk)))
+    pd.testing.assert_frame_equal(table, unsharded, check_exact=True)
+
+
+def test_sharded_run_used_four_devices(sharded_tables):
+    info, _ = sharded_tables
+    assert info["n_devices"] == N_DEVICES
+    assert "--xla_cpu_max_isa=AVX" in info["xla_flags"] or os.environ.get(
+        "ACSLWL_DETERMINISTIC") == "0"
+    # shard_map keeps the seed axis split over the 4 devices.
+    assert info["shard_map"]["devices"] == N_DEVICES
+    assert "seeds" in info["shard_map"]["spec"]
+
+
+@pytest.mark.parametrize("mode", ["gspmd", "shard_map", "config"])
+def test_sharded_equals_unsharded(sharded_tables, unsharded, mode):
+    _, tables = sharded_tables
+    if mode not in tables:
+        pytest.skip("experiment.run_phase2 does not implement experiment.shard yet")
+    pd.testing.assert_frame_equal(tables[mode], unsharded, check_exact=True)
+    assert len(unsharded) == OVERRIDES["experiment.n_seeds"] * OVERRIDES["experiment.max_epochs"]
