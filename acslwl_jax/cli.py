@@ -57,7 +57,7 @@ def aggregate(argv: list[str] | None = None) -> None:
     """
     import argparse
 
-    from acslwl_jax import aggregate as agg
+    from acslwl_jax.output import aggregate as agg
 
     parser = argparse.ArgumentParser(prog="acslwl-aggregate",
                                      description=aggregate.__doc__.splitlines()[0])

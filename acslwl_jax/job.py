@@ -23,6 +23,7 @@ from importlib import metadata
 import numpy as np
 
 from acslwl_jax.config import Config, config_to_dict
+from acslwl_jax.output import store
 
 DONE = "DONE"
 
@@ -73,8 +74,8 @@ def load_prior_file(path: str):
     """
     import jax.numpy as jnp
 
-    from acslwl_jax import ddn as ddn_lib
     from acslwl_jax.config import ConfigError
+    from acslwl_jax.model import ddn as ddn_lib
 
     key = "agent.cpt_file"
     p = pathlib.Path(path)
@@ -137,8 +138,9 @@ def run_job(cfg: Config, out_dir: pathlib.Path, overrides: list[str] | None = No
         prior = load_prior_file(cfg.agent.cpt_file)  # validated before anything compiles
     import jax
 
-    from acslwl_jax import ddn as ddn_lib
-    from acslwl_jax import experiment, results
+    from acslwl_jax.engine import experiment
+    from acslwl_jax.model import ddn as ddn_lib
+    from acslwl_jax.output import tables
 
     t_start = time.perf_counter()
     bar = _progress_bar(cfg, quiet)
@@ -146,34 +148,34 @@ def run_job(cfg: Config, out_dir: pathlib.Path, overrides: list[str] | None = No
     priors = None
     phase1_s = 0.0
     if cfg.agent.initial_ddn == "learned":
-        from acslwl_jax import discovery
+        from acslwl_jax.model import discovery
 
         t1 = time.perf_counter()
         learned = discovery.run_phase1(cfg)
         phase1_s = time.perf_counter() - t1
         priors = learned.priors
-        results.write_parquet(learned.edges, out_dir / "phase1_edges.parquet")
+        store.write_parquet(learned.edges, out_dir / "phase1_edges.parquet")
         extra["phase1"] = learned.report
-        results.write_json(learned.report, out_dir / "phase1.json")
+        store.write_json(learned.report, out_dir / "phase1.json")
         prior = None
     elif cfg.agent.initial_ddn == "paper":
         prior = ddn_lib.paper_prior(cfg.agent.p)
     batch = experiment.run_phase2(cfg, prior=prior, priors_per_seed=priors, progress=bar)
     if bar is not None:
         bar(None, None, None)
-    seeds = results.seeds_table(batch)
-    steps = results.steps_table(batch)
+    seeds = tables.seeds_table(batch)
+    steps = tables.steps_table(batch)
     final = batch.final
     structure = np.asarray(final.related) & np.asarray(final.hv_on)[:, None]
-    summary = results.summarise_run(seeds, np.asarray(final.model.hv), np.asarray(final.model.cpts[2]),
+    summary = tables.summarise_run(seeds, np.asarray(final.model.hv), np.asarray(final.model.cpts[2]),
                                     structure)
-    results.write_parquet(seeds, out_dir / "seeds.parquet")
-    results.write_parquet(steps, out_dir / "steps.parquet")
-    results.write_npz(out_dir / "cpts.npz", hv=np.asarray(final.model.hv),
+    store.write_parquet(seeds, out_dir / "seeds.parquet")
+    store.write_parquet(steps, out_dir / "steps.parquet")
+    store.write_npz(out_dir / "cpts.npz", hv=np.asarray(final.model.hv),
                       cpt_D=np.asarray(final.model.cpts[0]), cpt_HA=np.asarray(final.model.cpts[1]),
                       cpt_BT=np.asarray(final.model.cpts[2]), cpt_TVF=np.asarray(final.model.cpts[3]),
                       structure=structure, detect_epoch=np.asarray(final.detect_epoch))
-    results.write_json(summary, out_dir / "summary.json")
+    store.write_json(summary, out_dir / "summary.json")
     wall = time.perf_counter() - t_start
     run_info = {
         "config": config_to_dict(cfg), "overrides": overrides or [], "versions": _versions(),
@@ -186,12 +188,12 @@ def run_job(cfg: Config, out_dir: pathlib.Path, overrides: list[str] | None = No
         "seed_steps_per_s": batch.timings["simulated_seed_steps"] / max(batch.timings["wall_s"], 1e-9),
         **extra,
     }
-    results.write_json(run_info, out_dir / "run.json")
+    store.write_json(run_info, out_dir / "run.json")
     if cfg.output.figures:
-        from acslwl_jax import plots
+        from acslwl_jax.output import plots
 
         plots.run_figures(out_dir, seeds, steps, cfg)
-    results.atomic_write_bytes(out_dir / DONE, json.dumps({"finished": time.time()}).encode())
+    store.atomic_write_bytes(out_dir / DONE, json.dumps({"finished": time.time()}).encode())
     if not quiet:
         print(format_summary(summary, run_info, out_dir))
     return summary

@@ -11,7 +11,7 @@ two is evidence that both follow the specification:
   touching the spike) and MapBounds (a move that leaves the arena is skipped);
 * observations and their discretisation (§1);
 * the DDN with a hidden variable (§2): ``cpts[X][x', x, sf, sa, h]`` and ``hv[d, ha, bt, tvf]`` =
-  ``P(HV=1 | x)``, the layout of ``acslwl_jax.ddn.DDN``; MEU by enumerating the 220 outcomes of
+  ``P(HV=1 | x)``, the layout of ``acslwl_jax.model.ddn.DDN``; MEU by enumerating the 220 outcomes of
   each of the 55 actions with the HV marginalised;
 * surprises (§3): ``C_S`` and ``s`` per observation variable, the utility distribution ``P_U``,
   ``C_U``, ``IP_HV``, p-values and the per-step test;
@@ -19,7 +19,7 @@ two is evidence that both follow the specification:
   iterations and seeds.
 
 A "model" is any object with attributes ``cpts`` (4 arrays) and ``hv`` (e.g. an
-``acslwl_jax.ddn.DDN``); it is converted to float64 NumPy once by :func:`as_model`.
+``acslwl_jax.model.ddn.DDN``); it is converted to float64 NumPy once by :func:`as_model`.
 """
 
 from __future__ import annotations
@@ -192,7 +192,7 @@ def draw_action_value(rng, sf, sa):
 
 
 class Model(NamedTuple):
-    """The DDN in the layout of ``acslwl_jax.ddn.DDN``, float64."""
+    """The DDN in the layout of ``acslwl_jax.model.ddn.DDN``, float64."""
 
     cpts: tuple  # 4 arrays [x', x, sf, sa, h]
     hv: np.ndarray  # [5, 11, 2, 2] P(HV=1 | x)
@@ -445,7 +445,7 @@ def em_fit_seeds(prior0, data, parents, children, kappa=1.0, tol=1e-6, max_iters
                  update_hv0=False):
     """Algorithm 1 for every seed of a batch, one after the other.
 
-    ``data``: a mapping (or NamedTuple such as ``acslwl_jax.em.Transitions``) of arrays with a
+    ``data``: a mapping (or NamedTuple such as ``acslwl_jax.model.em.Transitions``) of arrays with a
     leading seed axis: x, x_next, action, ip_hv, utility, valid, first.
     """
     get = (lambda k: data[k]) if isinstance(data, dict) else (lambda k: getattr(data, k))

@@ -52,8 +52,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import acslwl_jax  # noqa: E402,F401  (pins the CPU ISA unless ACSLWL_DETERMINISTIC=0)
-from acslwl_jax import ddn, em, env, experiment, rollout, spaces  # noqa: E402
 from acslwl_jax.config import load_config  # noqa: E402
+from acslwl_jax.engine import experiment, rollout  # noqa: E402
+from acslwl_jax.model import ddn, em, env, spaces  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -308,7 +309,7 @@ def bench_profile(n: int, t_max: int, reps: int, layout: str, step_rows=()) -> d
     ``rollout``: the whole step loop (from ``step_rows`` when it holds this size and layout).
     Without step tables in the engine, ``meu`` and ``surprises`` use the model directly.
     """
-    from acslwl_jax import utility
+    from acslwl_jax.model import utility
 
     params = rollout.make_rollout_params(env.EnvParams())
     ep = params.env
@@ -417,7 +418,7 @@ def patched(replacements):
 def tables_major_axis_sums(model: ddn.DDN) -> ddn.StepTables:
     """ddn.step_tables before commit 43776e0: the sums over x' as ``jnp.sum(w * T, axis=0)``, a
     reduction over the tables' major axis (XLA:CPU: a strided scalar loop). Same maths."""
-    from acslwl_jax import utility
+    from acslwl_jax.model import utility
 
     c_d, c_ha, c_bt, c_tvf = model.cpts
     dt = c_d.dtype
@@ -447,7 +448,7 @@ def log_prior_two_stage(model, prior, kappa, update_hv0=False):
 
 def _stand_ins():
     """Same-shape, nearly free replacements of the step's parts (for the ablation)."""
-    from acslwl_jax import utility
+    from acslwl_jax.model import utility
 
     def tables(m):  # slices and reshapes of the CPTs: no reductions, no transposes
         c = m.cpts

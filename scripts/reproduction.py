@@ -230,7 +230,7 @@ def load_run(name: str, path: pathlib.Path) -> Run:
 
 
 def wilson(k: int, n: int) -> tuple[float, float]:
-    from acslwl_jax.results import wilson_interval
+    from acslwl_jax.output.stats import wilson_interval
 
     return wilson_interval(k, n)
 
@@ -428,7 +428,7 @@ def em_data(run: Run) -> str:
 def claim_bt_table(run: Run) -> dict:
     """Action-marginalised P(BT_{t+1}=1 | HV, BT_t): uniform over the 55 actions (SPEC §7) and
     weighted by the seed's own action frequencies at BT_t (all its epochs)."""
-    from acslwl_jax.results import marginal_bt_table
+    from acslwl_jax.output.tables import marginal_bt_table
 
     struct = run.cpts["structure"].astype(bool)
     with_bt = struct[:, 2]
@@ -612,7 +612,7 @@ def binary_reach_table() -> pd.DataFrame:
     """
     import jax.numpy as jnp
 
-    from acslwl_jax import ddn, surprise
+    from acslwl_jax.model import ddn, surprise
 
     prior = ddn.paper_prior()
     bt = np.asarray(prior.cpts[2])[..., 0]
@@ -659,7 +659,7 @@ def prior_side_step_facts() -> dict:
     """Does the paper prior ever choose a Step Aside when BT_t = 0? (why it cannot climb back)."""
     import jax.numpy as jnp
 
-    from acslwl_jax import ddn
+    from acslwl_jax.model import ddn
 
     prior = ddn.paper_prior()
     straight, gaps = 0, []
@@ -1017,8 +1017,8 @@ def table_facts(results: dict) -> pd.DataFrame:
 
 
 def table_bt_before(results: dict) -> pd.DataFrame:
-    from acslwl_jax import ddn
-    from acslwl_jax.results import marginal_bt_table
+    from acslwl_jax.model import ddn
+    from acslwl_jax.output.tables import marginal_bt_table
 
     prior = np.asarray(ddn.paper_prior().cpts[2])
     m = marginal_bt_table(prior)  # [h, bt, bt']
@@ -1166,8 +1166,8 @@ def hv_rows(results: dict) -> pd.DataFrame:
 
 
 def figures(runs: dict[str, Run], assets: pathlib.Path) -> list[pathlib.Path]:
-    from acslwl_jax import plots
     from acslwl_jax.config import load_config
+    from acslwl_jax.output import plots
 
     written = []
     for name, run in runs.items():
@@ -1189,7 +1189,7 @@ def figures(runs: dict[str, Run], assets: pathlib.Path) -> list[pathlib.Path]:
 
 def surprise_population_figure(run: Run, out: pathlib.Path) -> pathlib.Path:
     """Median over seeds of C_S(BT), C_S(D) and abs C_U at each step, before vs the first HV epoch."""
-    from acslwl_jax import plots
+    from acslwl_jax.output import plots
 
     ep = after_epochs(run)["first"][: run.arrays["active"].shape[0]]
     fig = plots._figure(7.0, 7.0)

@@ -34,8 +34,10 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from acslwl_jax import ddn, detection, em, env, experiment, results, rollout, surprise
-from acslwl_jax import world as W
+from acslwl_jax.engine import experiment, rollout
+from acslwl_jax.engine import world as W
+from acslwl_jax.model import ddn, detection, em, env, surprise
+from acslwl_jax.output import stats
 
 OBS = ddn.OBS_NAMES
 ALPHAS = (0.01, 0.05, 0.1, 0.2)
@@ -53,7 +55,7 @@ def set_label(names) -> str:
 
 
 def ci(k: int, n: int) -> dict:
-    lo, hi = results.wilson_interval(k, n)
+    lo, hi = stats.wilson_interval(k, n)
     return {"rate": k / n if n else float("nan"), "lo": lo, "hi": hi, "k": int(k), "n": int(n)}
 
 

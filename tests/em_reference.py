@@ -1,6 +1,6 @@
 """Plain NumPy / Python-loop reference of Algorithm 1 (hard weighted EM), SPEC §5.
 
-Written independently of ``acslwl_jax.em`` (no JAX, explicit loops over transitions and cells) so
+Written independently of ``acslwl_jax.model.em`` (no JAX, explicit loops over transitions and cells) so
 that the tests can compare the vectorised engine with a literal reading of the specification:
 
 * ``w_0 = 1``, ``w_i = 1 + |U_{i-1} - U_i|``; 1 at the first transition of an epoch (or after an

@@ -10,15 +10,16 @@ import pandas as pd
 import pytest
 from omegaconf import OmegaConf
 
-from acslwl_jax import aggregate, cli
+from acslwl_jax import cli
 from acslwl_jax.callbacks import SweepCallback, colliding_job_dirs, parallel_jobs
-from acslwl_jax.results import SEED_COLUMNS
+from acslwl_jax.output import aggregate
+from acslwl_jax.output.tables import SEED_COLUMNS
 
 Z = 1.959963984540054
 
 
 def hand_wilson(k, n):
-    """Wilson score interval, written out independently of acslwl_jax.results."""
+    """Wilson score interval, written out independently of acslwl_jax.output.tables."""
     p = k / n
     centre = (p + Z * Z / (2 * n)) / (1 + Z * Z / n)
     half = Z / (1 + Z * Z / n) * math.sqrt(p * (1 - p) / n + Z * Z / (4 * n * n))

@@ -7,7 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from acslwl_jax import aggregate, plots, results
+from acslwl_jax.output import aggregate, plots, store
 
 
 class Crash(RuntimeError):
@@ -23,10 +23,10 @@ def _leftovers(directory):
 
 
 WRITERS = {
-    "bytes": (lambda p: results.atomic_write_bytes(p, b"new contents"), "out.bin"),
-    "parquet": (lambda p: results.write_parquet(pd.DataFrame({"a": [9, 9]}), p), "t.parquet"),
-    "json": (lambda p: results.write_json({"new": True}, p), "s.json"),
-    "npz": (lambda p: results.write_npz(p, x=np.ones(3)), "c.npz"),
+    "bytes": (lambda p: store.atomic_write_bytes(p, b"new contents"), "out.bin"),
+    "parquet": (lambda p: store.write_parquet(pd.DataFrame({"a": [9, 9]}), p), "t.parquet"),
+    "json": (lambda p: store.write_json({"new": True}, p), "s.json"),
+    "npz": (lambda p: store.write_npz(p, x=np.ones(3)), "c.npz"),
 }
 
 
@@ -46,13 +46,13 @@ def test_crash_before_rename_keeps_the_previous_file(kind, tmp_path, monkeypatch
 def test_crash_of_a_first_write_leaves_nothing(tmp_path, monkeypatch):
     monkeypatch.setattr(os, "replace", _boom)
     with pytest.raises(Crash):
-        results.write_json({"a": 1}, tmp_path / "run.json")
+        store.write_json({"a": 1}, tmp_path / "run.json")
     assert list(tmp_path.iterdir()) == []
 
 
 def test_interrupt_during_the_write_keeps_the_previous_file(tmp_path, monkeypatch):
     path = tmp_path / "DONE"
-    results.atomic_write_bytes(path, b"old")
+    store.atomic_write_bytes(path, b"old")
     real_fdopen = os.fdopen
 
     class Interrupted:
@@ -71,15 +71,15 @@ def test_interrupt_during_the_write_keeps_the_previous_file(tmp_path, monkeypatc
 
     monkeypatch.setattr(os, "fdopen", Interrupted)
     with pytest.raises(KeyboardInterrupt):
-        results.atomic_write_bytes(path, b"new contents")
+        store.atomic_write_bytes(path, b"new contents")
     assert path.read_bytes() == b"old"
     assert _leftovers(tmp_path) == []
 
 
 def test_a_successful_write_replaces_the_file(tmp_path):
     path = tmp_path / "summary.json"
-    results.write_json({"v": 1}, path)
-    results.write_json({"v": 2, "nan": float("nan")}, path)
+    store.write_json({"v": 1}, path)
+    store.write_json({"v": 2, "nan": float("nan")}, path)
     assert json.loads(path.read_text()) == {"v": 2, "nan": None}
     assert _leftovers(tmp_path) == []
 

@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from acslwl_jax.results import SEED_COLUMNS, STEP_COLUMNS
+from acslwl_jax.output.tables import SEED_COLUMNS, STEP_COLUMNS
 
 TINY = ["experiment.n_seeds=6", "experiment.t_max=25", "experiment.max_epochs=2",
         "output.trace_seeds=2", "em.max_iters=5", "output.progress=false"]

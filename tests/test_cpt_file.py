@@ -4,8 +4,9 @@ error naming agent.cpt_file, and a valid file gives the same DDN as the paper pr
 import numpy as np
 import pytest
 
-from acslwl_jax import ddn, job
+from acslwl_jax import job
 from acslwl_jax.config import ConfigError
+from acslwl_jax.model import ddn
 
 
 def _write(path, **arrays):

@@ -1,4 +1,4 @@
-"""Tests of acslwl_jax.ddn: paper prior, validation, predictive distributions, exact MEU."""
+"""Tests of acslwl_jax.model.ddn: paper prior, validation, predictive distributions, exact MEU."""
 
 import itertools
 import math
@@ -11,8 +11,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from acslwl_jax import ddn
-from acslwl_jax.ddn import DDN
+from acslwl_jax.model import ddn
+from acslwl_jax.model.ddn import DDN
 
 CARDS = (5, 11, 2, 2)
 STATES = np.array(list(itertools.product(*(range(n) for n in CARDS))), np.int32)  # (220, 4)

@@ -12,11 +12,11 @@ import scipy.stats
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from acslwl_jax import ddn as ddn_lib
-from acslwl_jax import discovery as disc
-from acslwl_jax import env as env_lib
-from acslwl_jax import spaces
 from acslwl_jax.config import load_config
+from acslwl_jax.model import ddn as ddn_lib
+from acslwl_jax.model import discovery as disc
+from acslwl_jax.model import env as env_lib
+from acslwl_jax.model import spaces
 
 # --------------------------------------------------------------------------------------------
 # NumPy references

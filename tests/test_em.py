@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from acslwl_jax import ddn, em
+from acslwl_jax.model import ddn, em
 
 CARDS = (5, 11, 2, 2)
 BT_D = np.array([True, False, True, False])  # the paper's related set {D, BT}

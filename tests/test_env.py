@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from acslwl_jax import env, spaces
+from acslwl_jax.model import env, spaces
 
 KEY = jax.random.key(0)
 P = env.EnvParams()

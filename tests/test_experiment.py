@@ -6,8 +6,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from acslwl_jax import experiment, results
 from acslwl_jax.config import load_config
+from acslwl_jax.engine import experiment
+from acslwl_jax.output import tables
 
 
 @pytest.fixture(scope="module")
@@ -19,18 +20,18 @@ def default64():
 
 def test_end_to_end_default_config(default64):
     cfg, batch = default64
-    seeds = results.seeds_table(batch)
-    assert list(seeds.columns) == list(results.SEED_COLUMNS)
+    seeds = tables.seeds_table(batch)
+    assert list(seeds.columns) == list(tables.SEED_COLUMNS)
     assert len(seeds) == 64 * cfg.experiment.max_epochs
     assert seeds.detected.any(), "at least one of 64 seeds detects a latent variable"
     assert not seeds.select_dtypes("number").isna().any().any()
     assert np.isfinite(seeds.select_dtypes("number").to_numpy(float)).all()
-    steps = results.steps_table(batch)
-    assert list(steps.columns) == list(results.STEP_COLUMNS)
+    steps = tables.steps_table(batch)
+    assert list(steps.columns) == list(tables.STEP_COLUMNS)
     assert len(steps) == 4 * cfg.experiment.max_epochs * cfg.experiment.t_max
     final = batch.final
     structure = np.asarray(final.related) & np.asarray(final.hv_on)[:, None]
-    summary = results.summarise_run(seeds, np.asarray(final.model.hv), np.asarray(final.model.cpts[2]), structure)
+    summary = tables.summarise_run(seeds, np.asarray(final.model.hv), np.asarray(final.model.cpts[2]), structure)
     for key in ("detection_rate_epoch0", "hv_added_rate", "structure_sets", "hv_table_bt_d", "before",
                 "with_hv_all_epochs", "per_epoch"):
         assert key in summary
@@ -78,9 +79,9 @@ def test_stopped_seeds_no_longer_change(default64):
 def test_chunk_size_does_not_change_results():
     base = load_config(overrides={"experiment.n_seeds": 10, "experiment.t_max": 30,
                                   "experiment.max_epochs": 2, "em.max_iters": 10, "output.trace_seeds": 3})
-    full = results.seeds_table(experiment.run_phase2(base))
+    full = tables.seeds_table(experiment.run_phase2(base))
     chunked_cfg = dataclasses.replace(base, experiment=dataclasses.replace(base.experiment, chunk_size=4))
-    chunked = results.seeds_table(experiment.run_phase2(chunked_cfg))
+    chunked = tables.seeds_table(experiment.run_phase2(chunked_cfg))
     pd.testing.assert_frame_equal(full, chunked)
 
 
@@ -90,7 +91,7 @@ def test_model_world_kind_runs_through_the_same_loop():
                                  "env.kind": "model_world", "world.effect": 1.0, "em.max_iters": 10,
                                  "output.trace_seeds": 2})
     batch = experiment.run_phase2(cfg)
-    seeds = results.seeds_table(batch)
+    seeds = tables.seeds_table(batch)
     assert (seeds.bumps == 0).all()  # no fence in the model world
     assert np.isfinite(seeds.select_dtypes("number").to_numpy(float)).all()
     assert np.allclose(np.asarray(batch.traces.pos), 0.0)

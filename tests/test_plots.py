@@ -9,9 +9,9 @@ import pandas as pd
 import pytest
 from PIL import Image
 
-from acslwl_jax import plots
 from acslwl_jax.config import load_config
-from acslwl_jax.results import OBS, STEP_COLUMNS
+from acslwl_jax.output import plots
+from acslwl_jax.output.tables import OBS, STEP_COLUMNS
 
 TINY = {"experiment.n_seeds": 4, "experiment.t_max": 15, "experiment.max_epochs": 2,
         "em.max_iters": 3, "output.trace_seeds": 2, "output.progress": False,
@@ -98,7 +98,7 @@ def test_surprise_figure_marks_rejections_red_and_others_green():
 
 
 def test_trajectory_figure_draws_every_spike():
-    from acslwl_jax import env
+    from acslwl_jax.model import env
 
     cfg = load_config()
     fig = plots.trajectory_figure(steps_frame(), cfg, epoch=1)

@@ -17,7 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from acslwl_jax import ddn, em, env, rollout, spaces
+from acslwl_jax.engine import rollout
+from acslwl_jax.model import ddn, em, env, spaces
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
 import reference_numpy as ref  # noqa: E402

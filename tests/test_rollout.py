@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from acslwl_jax import ddn, env, experiment, rollout
+from acslwl_jax.engine import experiment, rollout
+from acslwl_jax.model import ddn, env
 
 T_MAX = 40
 

@@ -22,8 +22,9 @@ import sys
 import pandas as pd
 import pytest
 
-from acslwl_jax import experiment, results
 from acslwl_jax.config import load_config
+from acslwl_jax.engine import experiment
+from acslwl_jax.output import tables
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 CACHE = os.environ.get("ACSLWL_TEST_CACHE",
@@ -39,7 +40,9 @@ import json, pathlib, sys
 import acslwl_jax  # noqa: F401  (keeps the AVX pin: XLA_FLAGS already holds it)
 import jax, jax.numpy as jnp, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-from acslwl_jax import ddn, experiment, results
+from acslwl_jax.model import ddn
+from acslwl_jax.engine import experiment
+from acslwl_jax.output import tables
 from acslwl_jax.config import load_config
 
 overrides, out, modes = json.loads(sys.argv[1]), pathlib.Path(sys.argv[2]), sys.argv[3].split(",")
@@ -69,13 +72,13 @@ def run(fn):
     stack = lambda xs: jax.tree.map(lambda *a: np.stack(a, axis=1), *xs)  # noqa: E731
     final = jax.device_get(jax.tree.map(lambda a: a[:n], carry._replace(data=None)))
     batch = experiment.BatchResult(stack(summaries), final, stack(traces), {})
-    return results.seeds_table(batch), summary.steps.sharding
+    return tables.seeds_table(batch), summary.steps.sharding
 
 
 for mode in modes:
     if mode == "config":
         cfg_shard = load_config(overrides={**overrides, "experiment.shard": True})
-        table, sharding = results.seeds_table(experiment.run_phase2(cfg_shard)), None
+        table, sharding = tables.seeds_table(experiment.run_phase2(cfg_shard)), None
     else:
         batched = experiment.make_batched_epoch(static)
         if mode == "shard_map":
@@ -117,7 +120,7 @@ def sharded(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def unsharded(sharded):  # noqa: ARG001  (requested first so that the subprocess starts early)
-    return results.seeds_table(experiment.run_phase2(_cfg(chunk_size=0)))
+    return tables.seeds_table(experiment.run_phase2(_cfg(chunk_size=0)))
 
 
 @pytest.fixture(scope="module")
@@ -131,7 +134,7 @@ def sharded_tables(sharded):
 
 @pytest.mark.parametrize("chunk", [7, 64])
 def test_chunk_size_does_not_change_results(unsharded, chunk):
-    table = results.seeds_table(experiment.run_phase2(_cfg(chunk_size=chunk)))
+    table = tables.seeds_table(experiment.run_phase2(_cfg(chunk_size=chunk)))
     pd.testing.assert_frame_equal(table, unsharded, check_exact=True)
 
 

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from acslwl_jax import env, spaces
+from acslwl_jax.model import env, spaces
 
 P = env.EnvParams()
 DTYPE = jnp.result_type(float)

@@ -1,4 +1,4 @@
-"""Tests for acslwl_jax.surprise (SPEC §3; paper §4.2-4.3, §5.1).
+"""Tests for acslwl_jax.model.surprise (SPEC §3; paper §4.2-4.3, §5.1).
 
 Oracles are scipy.stats and hand-written float64 NumPy formulas; statistical checks use fixed PRNG
 keys and state their tolerances.
@@ -15,7 +15,7 @@ import scipy.stats
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from acslwl_jax import surprise as S
+from acslwl_jax.model import surprise as S
 
 HYP = settings(max_examples=40, deadline=None, database=None)
 

@@ -258,7 +258,7 @@ def test_resume_runs_only_the_unfinished_job(sweep, tmp_path):
     (killed / "seeds.parquet").unlink()
     mtimes = {j: (j / "seeds.parquet").stat().st_mtime_ns for j in jobs if j != killed}
 
-    from acslwl_jax.aggregate import aggregate_directory
+    from acslwl_jax.output.aggregate import aggregate_directory
 
     partial = aggregate_directory(sweep_dir, out=tmp_path / "partial.parquet", figures=False)
     assert partial.job.nunique() == 3 and partial.attrs["unfinished"] == [killed.name]

@@ -1,4 +1,4 @@
-"""Tests of acslwl_jax.utility: utility formula, energy, static grouping by utility value."""
+"""Tests of acslwl_jax.model.utility: utility formula, energy, static grouping by utility value."""
 
 import itertools
 import math
@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from acslwl_jax import utility as u
+from acslwl_jax.model import utility as u
 
 STATES = np.array(list(itertools.product(range(5), range(11), range(2), range(2))), np.int32)
 ACTIONS = np.array(list(itertools.product(range(5), range(11))), np.int32)

@@ -1,4 +1,4 @@
-"""The model world (acslwl_jax.world): a ground truth for the surprise tests and EM.
+"""The model world (acslwl_jax.engine.world): a ground truth for the surprise tests and EM.
 
 Statistical checks use fixed keys and state their tolerances: binomial counts within 4 standard
 deviations of their exact expectation; sample means within 4 standard errors.
@@ -11,8 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from acslwl_jax import config, ddn, detection, em, env, experiment, rollout, surprise
-from acslwl_jax import world as W
+from acslwl_jax import config
+from acslwl_jax.engine import experiment, rollout
+from acslwl_jax.engine import world as W
+from acslwl_jax.model import ddn, detection, em, env, surprise
 
 PRIOR = ddn.paper_prior(0.2)
 RP = rollout.make_rollout_params(env.EnvParams(), alpha=0.05)

@@ -18,12 +18,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from acslwl_jax import ddn as ddn_lib
-from acslwl_jax import detection, spaces, surprise, utility
-from acslwl_jax import env as env_lib
+from acslwl_jax.model import ddn as ddn_lib
+from acslwl_jax.model import detection, spaces, surprise, utility
+from acslwl_jax.model import env as env_lib
 from acslwl_jax.types import Array
-
-OBS_NAMES = ("D", "HA", "BT", "TVF")
+from acslwl_jax.vocab import OBS_NAMES  # noqa: F401
 
 
 class RolloutParams(NamedTuple):
@@ -86,7 +85,7 @@ def step_surprises(model: ddn_lib.DDN, x: Array, action: Array, x_next: Array,
 
 
 def step_surprises_from_tables(tables: ddn_lib.StepTables, x, action, x_next, meu, params):
-    """:func:`step_surprises` from the epoch's precomputed :class:`~acslwl_jax.ddn.StepTables`.
+    """:func:`step_surprises` from the epoch's precomputed :class:`~acslwl_jax.model.ddn.StepTables`.
 
     Per variable X: ``C_S(x'_X || P(X' | x_t, a))`` and the signed information ``s`` under the
     HV-marginalised predictive marginal (eq:surprise_coefficient, eq:hypothesis test). Utility:

@@ -29,12 +29,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from acslwl_jax import ddn as ddn_lib
-from acslwl_jax import detection, em, rollout, world
 from acslwl_jax.config import Config, detect_threshold
+from acslwl_jax.engine import rollout, world
+from acslwl_jax.model import ddn as ddn_lib
+from acslwl_jax.model import detection, em
 from acslwl_jax.types import Array
-
-SA_STRAIGHT = 5  # the Step Aside category of no sideways move
+from acslwl_jax.vocab import SA_STRAIGHT
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,7 +123,7 @@ def make_static(cfg: Config) -> Static:
 
 def make_env_params(cfg: Config):
     """EnvParams of the configured world (host side)."""
-    from acslwl_jax import env as env_lib
+    from acslwl_jax.model import env as env_lib
 
     e = cfg.env
     return env_lib.make_env_params(

@@ -11,19 +11,14 @@ Tables (DESIGN "Results are tidy tables"):
 
 from __future__ import annotations
 
-import io
-import json
 import math
-import os
-import pathlib
-import tempfile
 from collections.abc import Iterable
 
 import numpy as np
 import pandas as pd
 
-OBS = ("D", "HA", "BT", "TVF")
-Z95 = 1.959963984540054
+from acslwl_jax.output.stats import rate
+from acslwl_jax.vocab import OBS_NAMES as OBS
 
 SEED_COLUMNS = (
     ["seed", "epoch", "epoch_active", "hv_active", "steps", "reached", "bumps", "right_share",
@@ -49,30 +44,8 @@ def set_name(mask: Iterable[bool]) -> str:
     return "+".join(names) if names else "none"
 
 
-def wilson_interval(successes, n, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion (z = 1.96 for 95 %); (nan, nan) when n = 0.
-
-    ``(p + z^2/2n -+ z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n)`` with ``p = successes / n``.
-    """
-    if n <= 0:
-        return (math.nan, math.nan)
-    p = successes / n
-    denom = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
-
-
-def rate(mask) -> dict:
-    """Proportion of True in ``mask`` with its Wilson 95 % interval."""
-    mask = np.asarray(mask, bool)
-    n, k = int(mask.size), int(mask.sum())
-    lo, hi = wilson_interval(k, n)
-    return {"rate": (k / n) if n else math.nan, "lo": lo, "hi": hi, "k": k, "n": n}
-
-
 def seeds_table(result, seed_offset: int = 0) -> pd.DataFrame:
-    """One row per (seed, epoch) from a :class:`~acslwl_jax.experiment.BatchResult`."""
+    """One row per (seed, epoch) from a :class:`~acslwl_jax.engine.experiment.BatchResult`."""
     s = result.summary
     n_seeds, n_epochs = np.asarray(s.steps).shape
     seed = np.repeat(np.arange(n_seeds) + seed_offset, n_epochs)
@@ -216,56 +189,11 @@ def _behaviour(df: pd.DataFrame) -> dict:
     return out
 
 
-# ----------------------------------------------------------------------------------------------
-# Atomic I/O
+def override_columns(df: pd.DataFrame) -> list[str]:
+    """The columns of an aggregate table that come from overrides (dotted config keys)."""
+    return [c for c in df.columns if "." in c]
 
 
-def atomic_write_bytes(path: os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same directory and a rename, so a crash
-    leaves either the old file or the new one, never half a file."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def write_parquet(df: pd.DataFrame, path: os.PathLike) -> None:
-    """Atomic parquet write."""
-    buf = io.BytesIO()
-    df.to_parquet(buf, index=False)
-    atomic_write_bytes(path, buf.getvalue())
-
-
-def write_json(obj, path: os.PathLike) -> None:
-    """Atomic JSON write (NaN written as null)."""
-    atomic_write_bytes(path, json.dumps(_jsonable(obj), indent=2, allow_nan=False).encode())
-
-
-def write_npz(path: os.PathLike, **arrays) -> None:
-    """Atomic compressed npz write."""
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    atomic_write_bytes(path, buf.getvalue())
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
+def swept_columns(df: pd.DataFrame) -> list[str]:
+    """Override columns that take more than one value across the table's jobs."""
+    return [c for c in override_columns(df) if df[c].astype(str).nunique(dropna=False) > 1]

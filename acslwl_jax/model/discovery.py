@@ -49,9 +49,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from acslwl_jax import ddn as ddn_lib
-from acslwl_jax import env as env_lib
-from acslwl_jax import spaces
+from acslwl_jax.model import ddn as ddn_lib
+from acslwl_jax.model import env as env_lib
+from acslwl_jax.model import spaces
+from acslwl_jax.vocab import ACTION_NAMES, OBS_CARDS, OBS_NAMES
 
 Array = jax.Array
 
@@ -94,9 +95,6 @@ __all__ = [
     "transfer_entropy",
 ]
 
-OBS_NAMES = ddn_lib.OBS_NAMES  # ("D", "HA", "BT", "TVF")
-OBS_CARDS = ddn_lib.OBS_CARDS  # (5, 11, 2, 2)
-ACTION_NAMES = ("SF", "SA")
 #: Sources of an intertemporal edge, the columns of every parent mask: actions, then Obs_t.
 CANDIDATE_NAMES = ACTION_NAMES + OBS_NAMES  # ("SF", "SA", "D", "HA", "BT", "TVF")
 #: The 6 unordered pairs (i < j) of observation variables tested for G_0.
@@ -732,7 +730,7 @@ def to_ddn(cpts) -> ddn_lib.DDN:
       cpts: 4 arrays float[..., |X|, |X|, 5, 11] (D, HA, BT, TVF).
 
     Returns:
-      :class:`acslwl_jax.ddn.DDN` with cpts float[..., |X|, |X|, 5, 11, 2],
+      :class:`acslwl_jax.model.ddn.DDN` with cpts float[..., |X|, |X|, 5, 11, 2],
       hv float[..., 5, 11, 2, 2], masks bool[..., 4].
     """
     cpts = tuple(jnp.asarray(t) for t in cpts)

@@ -34,8 +34,8 @@ exactly); with ``world.effect > 0`` a latent is injected:
 * ``effect = 0`` (or ``latent_rate = 0``, or no children) means no latent: the truth *is* the
   prior (``hv = 0``, both masks False).
 
-:func:`world_rollout` is the drop-in replacement of :func:`acslwl_jax.rollout.rollout`: same
-:class:`~acslwl_jax.rollout.Trace`, same surprise statistics (``rollout.step_surprises`` under the
+:func:`world_rollout` is the drop-in replacement of :func:`acslwl_jax.engine.rollout.rollout`: same
+:class:`~acslwl_jax.engine.rollout.Trace`, same surprise statistics (``rollout.step_surprises`` under the
 agent's own model), the same masking. There are no positions: ``pos = pos_next = 0``,
 ``bumped = False``; ``action_value`` is drawn inside the chosen categories as in the detour rollout
 (for the record only). The episode ends (``reached``) when the sampled observation has ``D' = 0``
@@ -51,14 +51,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from acslwl_jax import ddn as ddn_lib
-from acslwl_jax import detection, spaces, surprise, utility
-from acslwl_jax import env as env_lib
-from acslwl_jax import rollout as rollout_lib
+from acslwl_jax.engine import rollout as rollout_lib
+from acslwl_jax.model import ddn as ddn_lib
+from acslwl_jax.model import detection, spaces, surprise, utility
+from acslwl_jax.model import env as env_lib
 from acslwl_jax.types import Array
-
-OBS_NAMES = ddn_lib.OBS_NAMES  # ("D", "HA", "BT", "TVF")
-OBS_CARDS = ddn_lib.OBS_CARDS  # (5, 11, 2, 2)
+from acslwl_jax.vocab import OBS_CARDS, OBS_NAMES
 
 # Active values of each variable when it is a parent of L (see the module docstring).
 APPROACH_REGION = {"D": (1, 2), "HA": (4, 5, 6), "BT": (0,), "TVF": (0,)}
@@ -274,7 +272,7 @@ def world_rollout_with_latent(key: Array, model: ddn_lib.DDN, world: WorldParams
     """:func:`world_rollout` that also returns the true latent of every step.
 
     Returns:
-      ``(trace, latent_L)``: the :class:`~acslwl_jax.rollout.Trace` and bool[t_max], the sampled
+      ``(trace, latent_L)``: the :class:`~acslwl_jax.engine.rollout.Trace` and bool[t_max], the sampled
       L_t at active steps (False after the episode ended).
     """
     truth = world.truth
@@ -311,7 +309,7 @@ def world_rollout_with_latent(key: Array, model: ddn_lib.DDN, world: WorldParams
 def world_rollout(key: Array, model: ddn_lib.DDN, world: WorldParams,
                   params: rollout_lib.RolloutParams, t_max: int, *,
                   episodic: bool = True) -> rollout_lib.Trace:
-    """One epoch of one agent in the model world (drop-in for :func:`acslwl_jax.rollout.rollout`).
+    """One epoch of one agent in the model world (drop-in for :func:`acslwl_jax.engine.rollout.rollout`).
 
     Each step t (key ``fold_in(key, t)``, split into ``key_act, key_world``): x_t from the
     carried observation (``world.start_x`` at t = 0); the MEU action of the agent's ``model``
@@ -329,7 +327,7 @@ def world_rollout(key: Array, model: ddn_lib.DDN, world: WorldParams,
       episodic: static; False never ends the episode (every step active: a fixed number of
         steps, for checks of the pooled statistic that must not depend on a stopping rule).
     Returns:
-      the epoch's :class:`~acslwl_jax.rollout.Trace` (leading axis t_max); ``pos``,
+      the epoch's :class:`~acslwl_jax.engine.rollout.Trace` (leading axis t_max); ``pos``,
       ``pos_next`` are zeros and ``bumped`` is False.
     """
     return world_rollout_with_latent(key, model, world, params, t_max, episodic=episodic)[0]

@@ -22,12 +22,11 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from acslwl_jax.vocab import HA_CENTRE, N_BT, N_D, N_HA, N_SA, N_SF, N_TVF
+
 # Cardinalities (SPEC §2): observation variables (D, HA, BT, TVF) and decisions (SF, SA).
-N_D, N_HA, N_BT, N_TVF = 5, 11, 2, 2
-N_SF, N_SA = 5, 11
 OBS_SHAPE = (N_D, N_HA, N_BT, N_TVF)  # (5, 11, 2, 2): 220 outcome states
 N_STATES = N_D * N_HA * N_BT * N_TVF  # 220
-HA_CENTRE = 5  # HA bin holding angle 0; SA category holding step 0
 # Coefficients of the base utility (eq:utility_function); ddn.expected_utility factorises on them.
 W_DEPTH = -2.0  # per D' category
 W_HEADING = -1.0  # per unit of |HA' - 5|

@@ -32,17 +32,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from acslwl_jax import utility as _u
+from acslwl_jax.model import utility as _u
+from acslwl_jax.vocab import (  # noqa: F401  (re-exported: ddn.OBS_NAMES etc.)
+    N_ACTIONS,
+    N_BT,
+    N_D,
+    N_HA,
+    N_HV,
+    N_SA,
+    N_SF,
+    N_TVF,
+    OBS_CARDS,
+    OBS_NAMES,
+)
 
 Array = jax.Array
 
 # Cardinalities (SPEC §2). Observation variables are ordered (D, HA, BT, TVF) everywhere.
-N_D, N_HA, N_BT, N_TVF = 5, 11, 2, 2
-N_SF, N_SA = 5, 11
-N_HV = 2
-N_ACTIONS = N_SF * N_SA  # 55 joint actions, flat index sf * 11 + sa
-OBS_CARDS = (N_D, N_HA, N_BT, N_TVF)
-OBS_NAMES = ("D", "HA", "BT", "TVF")
 CPT_SHAPES = tuple((n, n, N_SF, N_SA, N_HV) for n in OBS_CARDS)
 # (5,5,5,11,2), (11,11,5,11,2), (2,2,5,11,2), (2,2,5,11,2)
 HV_SHAPE = OBS_CARDS  # (5, 11, 2, 2)

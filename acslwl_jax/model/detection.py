@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from acslwl_jax import surprise
+from acslwl_jax.model import surprise
 from acslwl_jax.types import Array
 
 

@@ -59,11 +59,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from acslwl_jax.ddn import DDN
+from acslwl_jax.model.ddn import DDN
 from acslwl_jax.types import Array
+from acslwl_jax.vocab import N_SA, N_SF, OBS_CARDS
 
-OBS_CARDS = (5, 11, 2, 2)  # (D, HA, BT, TVF)
-N_SF, N_SA = 5, 11
 P_FLOOR = 1e-12  # probability floor before every log (SPEC §3)
 INITS = ("threshold", "sample")
 METHODS = ("hard", "gradient")

@@ -23,7 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from acslwl_jax.env import EnvParams, Observation, wrap_angle
+from acslwl_jax.model.env import EnvParams, Observation, wrap_angle
+from acslwl_jax.vocab import N_BT, N_D, N_HA, N_SA, N_SF, N_TVF, OBS_CARDS  # noqa: F401
 
 Array = jax.Array
 
@@ -49,9 +50,6 @@ __all__ = [
     "unflat_action",
 ]
 
-N_D, N_HA, N_BT, N_TVF = 5, 11, 2, 2
-N_SF, N_SA = 5, 11
-OBS_CARDS = (N_D, N_HA, N_BT, N_TVF)
 
 
 def _frozen(values) -> np.ndarray:
@@ -130,7 +128,7 @@ def discretize_observation(obs: Observation, params: EnvParams) -> Array:
     """Discrete observation ``(D, HA, BT, TVF)`` with cardinalities ``OBS_CARDS = (5, 11, 2, 2)``.
 
     Args:
-      obs: :class:`acslwl_jax.env.Observation` (fields ``float[...]``/``int[...]``).
+      obs: :class:`acslwl_jax.model.env.Observation` (fields ``float[...]``/``int[...]``).
       params: the world (for ``d_max``).
 
     Returns:

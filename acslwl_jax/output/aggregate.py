@@ -13,7 +13,7 @@ study directory holding several timestamps, or one run directory) for *jobs*: di
 * ``epoch``, ``n_seeds`` (seeds of the job), ``n`` (seeds counted in the row's rates), ``n_active``
   (seeds still learning in the epoch), ``n_hv_active`` (seeds playing the epoch with the HV);
 * for each rate NAME: ``k_NAME`` (count), ``rate_NAME`` = k / n and its Wilson 95 % interval
-  ``rate_NAME_lo``, ``rate_NAME_hi`` (:func:`acslwl_jax.results.wilson_interval`). NAME is
+  ``rate_NAME_lo``, ``rate_NAME_hi`` (:func:`acslwl_jax.output.tables.wilson_interval`). NAME is
   ``detected`` (at least one latent event in the epoch), ``hv_added`` (the HV was switched on at
   the end of the epoch), ``hv_active``, ``reached``, ``reached_before`` (epoch 0),
   ``related_<SET>`` (the epoch's related-variable set is exactly SET, e.g. ``related_D+BT``;
@@ -25,7 +25,7 @@ study directory holding several timestamps, or one run directory) for *jobs*: di
 
 With ``figures=True`` (default) it also draws, for every swept numeric override column,
 ``figures/detection_rate_vs_<column>.png`` next to the table
-(:func:`acslwl_jax.plots.aggregate_figure`).
+(:func:`acslwl_jax.output.plots.aggregate_figure`).
 """
 
 from __future__ import annotations
@@ -40,7 +40,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from acslwl_jax import results
+from acslwl_jax.output import stats, store
+from acslwl_jax.output.tables import override_columns, swept_columns  # noqa: F401  (public here too)
 
 AGGREGATE_FILE = "aggregate.parquet"
 DONE = "DONE"
@@ -136,16 +137,6 @@ def _normalise_column(values: list[Any]) -> pd.Series:
     return pd.Series([None if v is None else str(v) for v in values], dtype=object)
 
 
-def override_columns(df: pd.DataFrame) -> list[str]:
-    """The columns of an aggregate table that come from overrides (dotted config keys)."""
-    return [c for c in df.columns if "." in c]
-
-
-def swept_columns(df: pd.DataFrame) -> list[str]:
-    """Override columns that take more than one value across the table's jobs."""
-    return [c for c in override_columns(df) if df[c].astype(str).nunique(dropna=False) > 1]
-
-
 # ----------------------------------------------------------------------------------------------
 # One job
 
@@ -186,19 +177,11 @@ def _add_rate(row: dict, name: str, mask, n: int | None = None) -> None:
     mask = np.asarray(mask, bool)
     n = int(mask.size) if n is None else n
     k = int(mask.sum())
-    lo, hi = results.wilson_interval(k, n)
+    lo, hi = stats.wilson_interval(k, n)
     row[f"k_{name}"] = k
     row[f"rate_{name}"] = k / n if n else math.nan
     row[f"rate_{name}_lo"] = lo
     row[f"rate_{name}_hi"] = hi
-
-
-def _mean_sem(values) -> tuple[float, float]:
-    v = np.asarray(values, dtype=np.float64)
-    if v.size == 0:
-        return math.nan, math.nan
-    sem = float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else 0.0
-    return float(v.mean()), sem
 
 
 def job_rows(seeds: pd.DataFrame, related_sets: Sequence[str],
@@ -207,7 +190,7 @@ def job_rows(seeds: pd.DataFrame, related_sets: Sequence[str],
     first = seeds[seeds.epoch == seeds.epoch.min()]
     n_seeds = int(first.seed.nunique())
     per_seed_structure = first.drop_duplicates("seed").structure_set.to_numpy()
-    before = {b: _mean_sem(first[b]) for b in BEHAVIOUR}
+    before = {b: stats.mean_sem(first[b]) for b in BEHAVIOUR}
     rows = []
     for epoch, g in seeds.groupby("epoch", sort=True):
         row: dict[str, Any] = {"epoch": int(epoch), "n_seeds": n_seeds, "n": int(len(g)),
@@ -222,7 +205,7 @@ def job_rows(seeds: pd.DataFrame, related_sets: Sequence[str],
         for s in structure_sets:
             _add_rate(row, f"structure_{s}", per_seed_structure == s)
         for b in BEHAVIOUR:
-            row[f"{b}_mean"], row[f"{b}_sem"] = _mean_sem(g[b])
+            row[f"{b}_mean"], row[f"{b}_sem"] = stats.mean_sem(g[b])
             row[f"{b}_mean_before"], row[f"{b}_sem_before"] = before[b]
         rows.append(row)
     return rows
@@ -291,13 +274,13 @@ def aggregate_directory(path: os.PathLike, out: os.PathLike | None = None,
 
     out_path = pathlib.Path(out) if out is not None else root / AGGREGATE_FILE
     try:
-        results.write_parquet(df, out_path)
+        store.write_parquet(df, out_path)
     except Exception as err:  # noqa: BLE001
         raise AggregateError(f"cannot write {out_path}: {type(err).__name__}: {err}") from None
     swept = swept_columns(df)
     written: list[str] = []
     if figures:
-        from acslwl_jax import plots
+        from acslwl_jax.output import plots
 
         for col in swept:
             if not pd.api.types.is_numeric_dtype(df[col]) or pd.api.types.is_bool_dtype(df[col]):

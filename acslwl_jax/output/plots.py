@@ -10,7 +10,7 @@ with an output path it is also written as a PNG atomically (temp file + rename).
 * :func:`surprise_figure` - the paper's figure: the surprise coefficient C_S of every observation
   variable at every step of one seed's epoch, rejected steps red, the others green; IP_HV below;
 * :func:`aggregate_figure` - a rate (default: detection in epoch 0) against a swept parameter,
-  with Wilson 95 % intervals, from an :mod:`acslwl_jax.aggregate` table.
+  with Wilson 95 % intervals, from an :mod:`acslwl_jax.output.aggregate` table.
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
-from acslwl_jax import results
+from acslwl_jax.output import store, tables
 
-OBS = results.OBS
+OBS = tables.OBS
 REJECT_COLOUR = "tab:red"
 ACCEPT_COLOUR = "tab:green"
 RATE_LABELS = {"detected": "detection rate", "hv_added": "HV-added rate", "reached": "reach rate"}
@@ -45,7 +45,7 @@ def save_png(fig, path: os.PathLike, dpi: int = 110) -> pathlib.Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
     path = pathlib.Path(path)
-    results.atomic_write_bytes(path, buf.getvalue())
+    store.atomic_write_bytes(path, buf.getvalue())
     return path
 
 
@@ -76,7 +76,7 @@ def trajectory_figure(steps: pd.DataFrame, cfg=None, epoch: int = 0,
     """The traced seeds' paths in one epoch, over the arena, the fence, the start and the target.
 
     Args:
-      steps: a steps table (``results.STEP_COLUMNS``): positions ``x, y`` before and
+      steps: a steps table (``tables.STEP_COLUMNS``): positions ``x, y`` before and
         ``x_next, y_next`` after each step, ``active``, ``bumped``, ``reached``.
       cfg: the run's :class:`~acslwl_jax.config.Config` (or its ``EnvConfig``; None: defaults),
         for the arena, the barrier and its spikes, the start, the target and the reach radius.
@@ -90,7 +90,7 @@ def trajectory_figure(steps: pd.DataFrame, cfg=None, epoch: int = 0,
     from matplotlib.collections import LineCollection
     from matplotlib.patches import Circle, Rectangle
 
-    from acslwl_jax import env as env_lib
+    from acslwl_jax.model import env as env_lib
 
     env = _env_config(cfg)
     fig = _figure(6.4, 7.2)
@@ -154,7 +154,7 @@ def surprise_figure(steps: pd.DataFrame, seed: int, epoch: int = 0, threshold: f
     threshold and the latent events.
 
     Args:
-      steps: a steps table (``results.STEP_COLUMNS``).
+      steps: a steps table (``tables.STEP_COLUMNS``).
       seed: the traced seed to draw.
       epoch: its epoch.
       threshold: the IP_HV threshold of a latent event to draw (None: not drawn).
@@ -236,7 +236,7 @@ def aggregate_figure(df: pd.DataFrame, x: str, out: os.PathLike | None = None, *
     """A rate against a swept parameter, with Wilson 95 % intervals, from an aggregate table.
 
     Args:
-      df: an :func:`acslwl_jax.aggregate.aggregate_directory` table.
+      df: an :func:`acslwl_jax.output.aggregate.aggregate_directory` table.
       x: the column on the x axis (e.g. ``"surprise.alpha"``); numeric columns are sorted (log
         axis when they span two decades or more), others are categories. Rows where ``x`` is
         missing (an override ``null``) are left out.
@@ -248,8 +248,6 @@ def aggregate_figure(df: pd.DataFrame, x: str, out: os.PathLike | None = None, *
     Returns:
       the matplotlib Figure.
     """
-    from acslwl_jax import aggregate as agg
-
     for col in (x, f"rate_{rate}", f"rate_{rate}_lo", f"rate_{rate}_hi", "epoch"):
         if col not in df.columns:
             raise KeyError(f"aggregate table has no column {col!r}")
@@ -258,7 +256,7 @@ def aggregate_figure(df: pd.DataFrame, x: str, out: os.PathLike | None = None, *
         raise ValueError(f"aggregate table has no rows for epoch {epoch}")
     n_missing = int(sub[x].isna().sum())
     sub = sub[sub[x].notna()]
-    by = [c for c in agg.swept_columns(df) if c != x] if by is None else list(by)
+    by = [c for c in tables.swept_columns(df) if c != x] if by is None else list(by)
     numeric = pd.api.types.is_numeric_dtype(sub[x]) and not pd.api.types.is_bool_dtype(sub[x])
     categories = sorted(sub[x].astype(str).unique()) if not numeric else None
 
