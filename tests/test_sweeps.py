@@ -125,16 +125,12 @@ def test_alpha_study_with_tiny_resolves():
     assert "name: alpha" in proc.stdout and "n_seeds: 4" in proc.stdout
 
 
-def test_slurm_preset_needs_the_plugin():
-    try:
-        import hydra_plugins.hydra_submitit_launcher  # noqa: F401
-    except ImportError:
-        with pytest.raises(Exception, match="submitit_slurm"):
-            _compose(["hydra/launcher=slurm"])
-    else:  # pragma: no cover - only where the plugin is installed
-        cfg = _compose(["hydra/launcher=slurm"])
-        assert cfg.hydra.launcher._target_.endswith("SlurmLauncher")
-        assert cfg.hydra.launcher.gpus_per_node == 1
+def test_slurm_preset_composes_with_the_plugin():
+    # hydra-submitit-launcher is in the [dev] and [slurm] extras; tests/test_slurm.py runs the preset
+    # on a real cluster.
+    cfg = _compose(["hydra/launcher=slurm"])
+    assert cfg.hydra.launcher._target_.endswith("SlurmLauncher")
+    assert cfg.hydra.launcher.gpus_per_node == 1 and cfg.hydra.launcher.partition is None
 
 
 def test_sweep_selection_is_not_part_of_job_directories():

@@ -1,12 +1,16 @@
 # @package hydra.launcher
-# A SLURM cluster preset (not loaded by default; never run by the test suite).
+# A SLURM cluster preset (not loaded by default).
 #
-#   python3 -m pip install hydra-submitit-launcher     # the plugin is NOT a dependency
+#   python3 -m pip install -e ".[slurm]"              # hydra-submitit-launcher (also in [dev])
 #   acslwl-run -m +sweep=alpha hydra/launcher=slurm hydra.launcher.partition=gpu
 #
 # It extends the plugin's own `submitit_slurm` schema: without the plugin installed, selecting it
 # fails at composition with "Could not load 'hydra/launcher/submitit_slurm'" (nothing is
-# submitted). Checked to compose with hydra-submitit-launcher 1.2.0; not run on a cluster here.
+# submitted). Run for real by tests/test_slurm.py on a single-node Slurm 22.05 cluster
+# (scripts/slurm_cluster.sh) with hydra.launcher.partition=debug hydra.launcher.gpus_per_node=0
+# hydra.launcher.cpus_per_task=1 hydra.launcher.mem_gb=2. Each job is an sbatch array task that
+# runs python in the submitting environment (sbatch exports it: PATH, PYTHONPATH, the venv), so
+# the package must be importable on the compute nodes from the same path.
 # One job = one SLURM task with one GPU; all seeds of a job run in lock-step on that GPU. Adjust
 # the resources below to your cluster (or override them on the command line). See docs/sweeps.md.
 defaults:
