@@ -113,6 +113,7 @@ class ExperimentConfig:
     name: str = "default"
     n_seeds: int = 1024
     seed: int = 0  # root PRNG seed; seed i's key is fold_in(PRNGKey(seed), i)
+    seed_start: int = 0  # global index of the first seed: the run holds seeds [seed_start, seed_start + n_seeds)
     t_max: int = 100  # steps per epoch
     max_epochs: int = 5
     epoch_tol: float = 1e-3  # stop a seed when its largest CPT change between epochs is below this
@@ -281,6 +282,9 @@ def _validate(cfg: Config) -> None:
     _positive_int("experiment.n_seeds", ex.n_seeds)
     _check(isinstance(ex.seed, int) and 0 <= ex.seed < 2**31, "experiment.seed", ex.seed,
            "must be an integer in [0, 2^31)")
+    _check(isinstance(ex.seed_start, int) and not isinstance(ex.seed_start, bool)
+           and 0 <= ex.seed_start <= 2**31 - ex.n_seeds, "experiment.seed_start", ex.seed_start,
+           "must be an integer in [0, 2^31 - experiment.n_seeds]")
     _positive_int("experiment.t_max", ex.t_max)
     _check(ex.t_max <= 100_000, "experiment.t_max", ex.t_max, "must be <= 100000")
     _positive_int("experiment.max_epochs", ex.max_epochs)

@@ -174,7 +174,8 @@ def run_job(cfg: Config, out_dir: pathlib.Path, overrides: list[str] | None = No
     store.write_npz(out_dir / "cpts.npz", hv=np.asarray(final.model.hv),
                       cpt_D=np.asarray(final.model.cpts[0]), cpt_HA=np.asarray(final.model.cpts[1]),
                       cpt_BT=np.asarray(final.model.cpts[2]), cpt_TVF=np.asarray(final.model.cpts[3]),
-                      structure=structure, detect_epoch=np.asarray(final.detect_epoch))
+                      structure=structure, detect_epoch=np.asarray(final.detect_epoch),
+                      seed=np.arange(batch.seed_start, batch.seed_start + len(structure)))
     store.write_json(summary, out_dir / "summary.json")
     wall = time.perf_counter() - t_start
     run_info = {

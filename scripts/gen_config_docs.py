@@ -135,6 +135,8 @@ ALLOWED: dict[str, Allowed] = {
     "experiment.n_seeds": Allowed("an integer >= 1", bad=(0, -1, 2.5), good=(1, 16384)),
     "experiment.seed": Allowed("an integer in [0, 2^31)", bad=(-1, 2**31, 1.5),
                                good=(0, 2**31 - 1)),
+    "experiment.seed_start": Allowed("an integer in [0, 2^31 - experiment.n_seeds]",
+                                     bad=(-1, 2**31, 1.5), good=(0, 4096)),
     "experiment.t_max": Allowed("an integer in [1, 100000]", bad=(0, 100_001), good=(1, 100_000)),
     "experiment.max_epochs": Allowed("an integer >= 1", bad=(0,), good=(1, 10)),
     "experiment.epoch_tol": _interval("[0, 1]", [-0.1, 1.1], [0.0, 1.0]),

@@ -14,6 +14,10 @@ import sys
 import pandas as pd
 import pytest
 
+from acslwl_jax.config import load_config
+from acslwl_jax.engine import experiment
+from acslwl_jax.output import aggregate, tables
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "slurm_cluster.sh"
 SLURM = ["hydra/launcher=slurm", "hydra.launcher.partition=debug", "hydra.launcher.gpus_per_node=0",
@@ -67,3 +71,21 @@ def test_tiny_sweep_runs_through_sbatch_and_aggregates(cluster, tmp_path):
             g = seeds[seeds.epoch == epoch]
             assert row.k_detected == int(g.detected.sum())
             assert row.bumps_mean == pytest.approx(g.bumps.mean())
+
+
+def test_sharded_experiment_through_sbatch_merges_to_one_run(cluster, tmp_path):
+    tiny = {"experiment.t_max": 15, "experiment.max_epochs": 2, "em.max_iters": 3}
+    sweep = tmp_path / "shards"
+    proc = _run(["+sweep=shards", "experiment.n_seeds=16", "experiment.seed_start=0,16",
+                 "output.progress=false", *(f"{k}={v}" for k, v in tiny.items()),
+                 f"hydra.sweep.dir={sweep}", *SLURM], tmp_path)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    shard_dirs = sorted(p.parent for p in sweep.glob("*/DONE"))
+    assert len(shard_dirs) == 2
+    assert len(list((sweep / ".submitit").glob("*_*/*_log.out"))) == 2
+    agg = pd.read_parquet(sweep / "aggregate.parquet")
+    assert (agg.n_shards == 2).all() and (agg.n == 32).all()
+    merged, summary = aggregate.merge_shards(shard_dirs)
+    one = tables.seeds_table(experiment.run_phase2(load_config(overrides={**tiny, "experiment.n_seeds": 32})))
+    pd.testing.assert_frame_equal(merged, one, check_exact=True)
+    assert summary["n_seeds"] == 32

@@ -329,11 +329,15 @@ class BatchResult(NamedTuple):
     final: SeedCarry  # the final carry (without the data buffer) per seed, [n_seeds, ...]
     traces: rollout.Trace  # [n_traced, max_epochs, t_max, ...] of the first trace_seeds seeds
     timings: dict
+    seed_start: int = 0  # global index of row 0 (``experiment.seed_start``)
 
 
 def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: ddn_lib.DDN | None = None,
                progress: Callable | None = None) -> BatchResult:
-    """Run phase 2 for ``cfg.experiment.n_seeds`` seeds, in chunks, on the host loop.
+    """Run phase 2 for seeds ``[seed_start, seed_start + n_seeds)`` (``cfg.experiment``), in chunks.
+
+    Seed ``i``'s key is ``fold_in(PRNGKey(experiment.seed), i)`` with ``i`` the global index, so a
+    run split into seed ranges (``experiment.seed_start``) gives the same per-seed rows as one run.
 
     Args:
       cfg: validated configuration.
@@ -351,7 +355,8 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
     n_seeds = cfg.experiment.n_seeds
     mesh = seed_mesh() if cfg.experiment.shard and jax.device_count() > 1 else None
     n_dev = 1 if mesh is None else mesh.size
-    chunk = padded_size(cfg.experiment.chunk_size or n_seeds, LANES * n_dev)
+    chunk = padded_size(cfg.experiment.chunk_size or (n_seeds + cfg.experiment.seed_start % LANES),
+                        LANES * n_dev)
     n_traced = min(cfg.output.trace_seeds, n_seeds)
     batched = make_batched_epoch(static, mesh)
     if mesh is not None:
@@ -363,40 +368,51 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
     else:
         put = lambda tree: tree  # noqa: E731
 
+    # Global seed indices: the run holds [start, start + n_seeds). Blocks of LANES seeds must start
+    # at multiples of LANES (a seed's lane is its global index % LANES, see ``blocked``), so the
+    # chunks start at ``base`` = start rounded down and the ``pre`` < LANES seeds before ``start``
+    # are simulated and dropped: a shard's rows are bit-identical to the same seeds of one run.
+    start = cfg.experiment.seed_start
+    base = start - start % LANES
+    pre = start - base
+    total = pre + n_seeds  # local indices [0, total) = global [base, start + n_seeds)
+
     summaries, finals, traces = [], [], []
     compile_s, t0 = None, time.perf_counter()
-    n_chunks = -(-n_seeds // chunk)
+    n_chunks = -(-total // chunk)
     total_units = n_chunks * static.max_epochs
     for c in range(n_chunks):
-        # The last chunk is padded to the chunk size (seeds past n_seeds are simulated and dropped),
-        # so every chunk reuses the one compiled function.
-        lo, hi = c * chunk, min((c + 1) * chunk, n_seeds)
-        keys = seed_keys(cfg.experiment.seed, lo, lo + chunk)
+        # The last chunk is padded to the chunk size (seeds past the run are simulated and dropped),
+        # so every chunk reuses the one compiled function. Rows kept: local [a, b) of the chunk.
+        lo, hi = c * chunk, min((c + 1) * chunk, total)
+        a, b = max(pre - lo, 0), hi - lo
+        keys = seed_keys(cfg.experiment.seed, base + lo, base + lo + chunk)
         if priors_per_seed is not None:
-            idx = np.minimum(np.arange(lo, lo + chunk), n_seeds - 1)
+            idx = np.clip(np.arange(lo, lo + chunk) - pre, 0, n_seeds - 1)
             chunk_prior = jax.tree.map(lambda a, idx=idx: a[idx], priors_per_seed)
             carry = jax.vmap(init_carry, in_axes=(0, None))(chunk_prior, static)
         else:
             carry = jax.vmap(lambda _: init_carry(prior, static))(jnp.arange(chunk))
         keys, carry = put(keys), put(carry)
         per_epoch, trace_epochs = [], []
+        # Traced seeds: the run's first n_traced, local [pre, pre + n_traced).
+        ta, tb = a, min(pre + n_traced, hi) - lo
         for e in range(static.max_epochs):
             t_call = time.perf_counter()
             carry, summary, trace = batched(carry, keys, jnp.asarray(e, jnp.int32), params)
-            summary = jax.device_get(jax.tree.map(lambda a, k=hi - lo: a[:k], summary))
+            summary = jax.device_get(jax.tree.map(lambda x, a=a, b=b: x[a:b], summary))
             if compile_s is None:
                 compile_s = time.perf_counter() - t_call
             per_epoch.append(summary)
-            if lo < n_traced:
-                n_keep = min(n_traced, hi) - lo
-                trace_epochs.append(jax.device_get(jax.tree.map(lambda a, k=n_keep: a[:k], trace)))
+            if tb > ta:
+                trace_epochs.append(jax.device_get(jax.tree.map(lambda x, a=ta, b=tb: x[a:b], trace)))
             if progress is not None:
                 progress(c * static.max_epochs + e + 1, total_units,
-                         f"seeds {lo}-{hi - 1} epoch {e + 1}/{static.max_epochs}")
-        summaries.append(jax.tree.map(lambda *a: np.stack(a, axis=1), *per_epoch))
-        finals.append(jax.device_get(jax.tree.map(lambda a, k=hi - lo: a[:k], carry._replace(data=None))))
+                         f"seeds {base + lo + a}-{base + hi - 1} epoch {e + 1}/{static.max_epochs}")
+        summaries.append(jax.tree.map(lambda *x: np.stack(x, axis=1), *per_epoch))
+        finals.append(jax.device_get(jax.tree.map(lambda x, a=a, b=b: x[a:b], carry._replace(data=None))))
         if trace_epochs:
-            traces.append(jax.tree.map(lambda *a: np.stack(a, axis=1), *trace_epochs))
+            traces.append(jax.tree.map(lambda *x: np.stack(x, axis=1), *trace_epochs))
     wall = time.perf_counter() - t0
     summary = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *summaries)
     final = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *finals)
@@ -404,4 +420,4 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
     timings = {"wall_s": wall, "first_call_s": compile_s or 0.0, "n_chunks": n_chunks,
                "chunk_size": chunk,
                "simulated_seed_steps": n_chunks * chunk * static.max_epochs * static.t_max}
-    return BatchResult(summary, final, trace, timings)
+    return BatchResult(summary, final, trace, timings, start)

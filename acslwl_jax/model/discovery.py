@@ -787,14 +787,16 @@ def _run_chunks(cfg) -> SeedDiscovery:
     parts = []
     for lo in range(0, n, chunk):
         hi = min(lo + chunk, n)
-        keys = phase1_keys(ex.seed, lo, lo + chunk)  # pad the last chunk: one compiled shape
+        # Global seed indices (experiment.seed_start): a seed range learns what one run learns.
+        g = ex.seed_start + lo
+        keys = phase1_keys(ex.seed, g, g + chunk)  # pad the last chunk: one compiled shape
         res = jax.device_get(discover_batch(keys, hyper, static))
         parts.append(jax.tree.map(lambda a, m=hi - lo: np.asarray(a)[:m], res))
     return jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *parts)
 
 
-def _edges_table(raw: SeedDiscovery):
-    """Tidy table of learned edges: one row per (seed, edge)."""
+def _edges_table(raw: SeedDiscovery, seed_start: int = 0):
+    """Tidy table of learned edges: one row per (seed, edge); ``seed`` is the global index."""
     import pandas as pd
 
     rows = []
@@ -806,14 +808,15 @@ def _edges_table(raw: SeedDiscovery):
                 continue
             d = int(intra.direction[s, k])
             src, dst = (i, j) if d >= 0 else (j, i)
-            rows.append(dict(seed=s, kind="intratemporal", source=OBS_NAMES[src],
+            rows.append(dict(seed=s + seed_start, kind="intratemporal", source=OBS_NAMES[src],
                              target=OBS_NAMES[dst], score=float(d if d else 1) * float(
                                  intra.coef[s, k]),
                              p_value=float(intra.p_value[s, k]), oriented=d != 0, rank=-1))
         for t in range(4):
             for c in range(len(CANDIDATE_NAMES)):
                 if raw.parents[s, t, c]:
-                    rows.append(dict(seed=s, kind="intertemporal", source=CANDIDATE_NAMES[c],
+                    rows.append(dict(seed=s + seed_start, kind="intertemporal",
+                                     source=CANDIDATE_NAMES[c],
                                      target=OBS_NAMES[t], score=float(raw.gain[s, t, c]),
                                      p_value=float("nan"), oriented=True,
                                      rank=int(raw.rank[s, t, c])))
@@ -926,7 +929,8 @@ def run_phase1(cfg) -> Phase1Result:
     """
     raw = _run_chunks(cfg)
     priors = to_ddn(raw.cpts)
-    return Phase1Result(priors=priors, edges=_edges_table(raw), report=_report(raw, cfg), raw=raw)
+    return Phase1Result(priors=priors, edges=_edges_table(raw, cfg.experiment.seed_start),
+                        report=_report(raw, cfg), raw=raw)
 
 
 def format_report(report: dict) -> str:

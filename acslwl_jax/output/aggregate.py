@@ -23,6 +23,15 @@ study directory holding several timestamps, or one run directory) for *jobs*: di
   ``_sem``, the standard error) and the same before learning, ``*_mean_before`` (epoch 0);
 * ``wall_time_s`` and ``seed_steps_per_s`` of the job (``run.json``).
 
+**Seed-range shards** (``experiment.seed_start``, e.g. ``+sweep=shards``): finished jobs whose
+overrides differ only in ``experiment.seed_start`` are one experiment split over seed ranges; they
+become one group, aggregated over the union of their seeds (the ``seed`` column holds global
+indices, so the rows are those of one run over all seeds): ``job`` lists the shards' directories
+(joined by ``;``), ``n_shards`` counts them, ``n_seeds`` is the total, ``wall_time_s`` the sum and
+``seed_steps_per_s`` the total over the summed wall time; the ``experiment.seed_start`` column is
+dropped. Overlapping seed ranges in one group are an error. :func:`merge_shards` gives the merged
+seeds table and the run summary (``summary.json``'s content) over all seeds of such a group.
+
 With ``figures=True`` (default) it also draws, for every swept numeric override column,
 ``figures/detection_rate_vs_<column>.png`` next to the table
 (:func:`acslwl_jax.output.plots.aggregate_figure`).
@@ -51,6 +60,9 @@ REQUIRED_SEED_COLUMNS = ("seed", "epoch", "epoch_active", "hv_active", "steps", 
                          "right_share", "detected", "related_set", "hv_added", "structure_set")
 RATES = ("detected", "hv_added", "hv_active", "reached")
 BEHAVIOUR = ("bumps", "steps", "right_share")
+
+
+SHARD_KEY = "experiment.seed_start"  # jobs differing only in this override are shards of one run
 
 
 class AggregateError(RuntimeError):
@@ -212,6 +224,89 @@ def job_rows(seeds: pd.DataFrame, related_sets: Sequence[str],
 
 
 # ----------------------------------------------------------------------------------------------
+# Seed-range shards
+
+
+def _shard_groups(jobs, rel) -> list[tuple[list, dict, pd.DataFrame]]:
+    """Group jobs that differ only in ``experiment.seed_start`` (shards of one experiment).
+
+    Returns ``[(members, overrides without seed_start, merged seeds table)]`` in job order; a job
+    without a ``seed_start`` override is its own group. Raises AggregateError on overlapping shards.
+    """
+    order: list[tuple] = []
+    by_key: dict[tuple, list] = {}
+    for job in jobs:
+        ov = parse_overrides(job[2].get("overrides") or [])
+        if SHARD_KEY in ov:
+            rest = {k: v for k, v in ov.items() if k != SHARD_KEY}
+            key = ("shards", tuple(sorted((k, repr(v)) for k, v in rest.items())))
+        else:
+            rest, key = ov, ("job", rel(job[0]))
+        if key not in by_key:
+            by_key[key] = []
+            order.append((key, rest))
+        by_key[key].append(job)
+    groups = []
+    for key, rest in order:
+        members = sorted(by_key[key], key=lambda j: int(j[1].seed.min()))
+        if len(members) == 1:
+            groups.append((members, rest, members[0][1]))
+            continue
+        seeds = pd.concat([m[1] for m in members], ignore_index=True)
+        per_job = [set(m[1].seed.unique()) for m in members]
+        if sum(map(len, per_job)) != len(set().union(*per_job)):
+            raise AggregateError("the shards " + ", ".join(rel(m[0]) for m in members) + " (jobs differing "
+                                 f"only in {SHARD_KEY}) have overlapping seed ranges; aggregate them "
+                                 "separately or fix experiment.seed_start / experiment.n_seeds")
+        groups.append((members, rest, seeds.sort_values(["seed", "epoch"], kind="stable")
+                       .reset_index(drop=True)))
+    return groups
+
+
+def merge_shards(job_dirs: Iterable[os.PathLike]) -> tuple[pd.DataFrame, dict]:
+    """One experiment run as seed-range shards -> its seeds table and run summary over all seeds.
+
+    Args:
+      job_dirs: finished job directories of the shards (any order; disjoint seed ranges).
+
+    Returns:
+      ``(seeds, summary)``: the seeds tables concatenated in global seed order (identical to one
+      run's ``seeds.parquet`` over the same seeds) and :func:`acslwl_jax.output.tables.summarise_run`
+      over all of them (what that run's ``summary.json`` would hold: rates with Wilson intervals).
+
+    Raises:
+      AggregateError: a directory is not a finished job, lacks ``cpts.npz``, or the ranges overlap.
+    """
+    from acslwl_jax.output import tables
+
+    parts = []
+    for d in job_dirs:
+        d = pathlib.Path(d)
+        if not (d / DONE).is_file():
+            raise AggregateError(f"{d} is not a finished job (no DONE)")
+        seeds, _ = _read_job(d)
+        try:
+            with np.load(d / "cpts.npz") as z:
+                cpts = {k: z[k] for k in ("hv", "cpt_BT", "structure")}
+                cpts["seed"] = z["seed"] if "seed" in z.files else np.sort(seeds.seed.unique())
+        except Exception as err:  # noqa: BLE001
+            raise AggregateError(f"cannot read {d / 'cpts.npz'}: {type(err).__name__}: {err}") from None
+        parts.append((seeds, cpts, d))
+    if not parts:
+        raise AggregateError("merge_shards needs at least one job directory")
+    parts.sort(key=lambda p: int(p[1]["seed"][0]))
+    seed_ids = np.concatenate([p[1]["seed"] for p in parts])
+    if len(np.unique(seed_ids)) != len(seed_ids):
+        raise AggregateError("overlapping seed ranges: " + ", ".join(str(p[2]) for p in parts))
+    seeds = pd.concat([p[0] for p in parts], ignore_index=True)
+    seeds = seeds.sort_values(["seed", "epoch"], kind="stable").reset_index(drop=True)
+    order = np.argsort(seed_ids, kind="stable")
+    cat = {k: np.concatenate([p[1][k] for p in parts])[order] for k in ("hv", "cpt_BT", "structure")}
+    summary = tables.summarise_run(seeds, cat["hv"], cat["cpt_BT"], cat["structure"].astype(bool))
+    return seeds, summary
+
+
+# ----------------------------------------------------------------------------------------------
 # The directory
 
 
@@ -252,15 +347,22 @@ def aggregate_directory(path: os.PathLike, out: os.PathLike | None = None,
     jobs = [(p, *_read_job(p)) for p in finished]
     related_sets = sorted({s for _, seeds, _ in jobs for s in seeds.related_set.unique()})
     structure_sets = sorted({s for _, seeds, _ in jobs for s in seeds.structure_set.unique()})
-    parsed = [parse_overrides(run.get("overrides") or []) for _, _, run in jobs]
-    keys = sorted({k for p in parsed for k in p})
+    groups = _shard_groups(jobs, rel)
+    keys = sorted({k for _, ov, _ in groups for k in ov})
 
     rows: list[dict] = []
     override_values: dict[str, list[Any]] = {k: [] for k in keys}
-    for (p, seeds, run), ov in zip(jobs, parsed, strict=True):
-        study = ((run.get("config") or {}).get("experiment") or {}).get("name")
-        meta = {"job": rel(p), "study": study, "wall_time_s": _number(run.get("wall_time_s")),
-                "seed_steps_per_s": _number(run.get("seed_steps_per_s"))}
+    for members, ov, seeds in groups:
+        runs = [run for _, _, run in members]
+        study = ((runs[0].get("config") or {}).get("experiment") or {}).get("name")
+        wall = [_number(r.get("wall_time_s")) for r in runs]
+        rate = [_number(r.get("seed_steps_per_s")) for r in runs]
+        meta = {"job": ";".join(rel(p) for p, _, _ in members), "study": study,
+                "wall_time_s": float(sum(wall)),
+                "seed_steps_per_s": float(sum(r * w for r, w in zip(rate, wall, strict=True)) / sum(wall))
+                if len(members) > 1 else rate[0]}
+        if any(SHARD_KEY in parse_overrides(r.get("overrides") or []) for r in runs):
+            meta["n_shards"] = len(members)
         for r in job_rows(seeds, related_sets, structure_sets):
             rows.append({**meta, **r})
             for k in keys:
@@ -268,6 +370,8 @@ def aggregate_directory(path: os.PathLike, out: os.PathLike | None = None,
     df = pd.DataFrame(rows)
     for i, k in enumerate(keys):
         df.insert(2 + i, k, _normalise_column(override_values[k]).to_numpy())
+    if "n_shards" in df.columns:
+        df["n_shards"] = df["n_shards"].fillna(1).astype("int64")
     tail = ["wall_time_s", "seed_steps_per_s"]
     df = df[[c for c in df.columns if c not in tail] + tail]
     df = df.sort_values(["job", "epoch"], kind="stable").reset_index(drop=True)

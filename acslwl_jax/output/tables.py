@@ -44,8 +44,13 @@ def set_name(mask: Iterable[bool]) -> str:
     return "+".join(names) if names else "none"
 
 
-def seeds_table(result, seed_offset: int = 0) -> pd.DataFrame:
-    """One row per (seed, epoch) from a :class:`~acslwl_jax.engine.experiment.BatchResult`."""
+def seeds_table(result, seed_offset: int | None = None) -> pd.DataFrame:
+    """One row per (seed, epoch) from a :class:`~acslwl_jax.engine.experiment.BatchResult`.
+
+    ``seed`` is the global seed index: ``seed_offset`` + row (default ``result.seed_start``).
+    """
+    if seed_offset is None:
+        seed_offset = getattr(result, "seed_start", 0)
     s = result.summary
     n_seeds, n_epochs = np.asarray(s.steps).shape
     seed = np.repeat(np.arange(n_seeds) + seed_offset, n_epochs)
@@ -80,8 +85,10 @@ def seeds_table(result, seed_offset: int = 0) -> pd.DataFrame:
     return df[SEED_COLUMNS]
 
 
-def steps_table(result, seed_offset: int = 0) -> pd.DataFrame:
-    """One row per (seed, epoch, step) of the traced seeds."""
+def steps_table(result, seed_offset: int | None = None) -> pd.DataFrame:
+    """One row per (seed, epoch, step) of the traced seeds (``seed``: global index, as above)."""
+    if seed_offset is None:
+        seed_offset = getattr(result, "seed_start", 0)
     tr = result.traces
     if tr is None:
         return pd.DataFrame(columns=STEP_COLUMNS)
