@@ -1,5 +1,6 @@
 """Tests of the detour environment (SPEC §1): restrictors, observations, purity and batching."""
 
+import dataclasses
 import math
 
 import chex
@@ -499,3 +500,61 @@ def test_map_bounds_clip_variant_stops_at_the_wall():
     np.testing.assert_allclose(np.asarray(skip_state.pos), [9.0, 7.5], atol=1e-6)
     with pytest.raises(ValueError, match="env.map_bounds"):
         env.make_env_params(map_bounds="wrap")
+
+
+# --------------------------------------------------------------------------------------------
+# The fence as one box (spike_gap < agent_side)
+
+
+def _one_box_cases(n, seed, params=P):
+    """Random moves at and around the fence: free starts, starts on a face (as after a bump),
+    axis-aligned, diagonal and zero moves, lengths up to the largest step (2.5)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = (b.min(0) if i == 0 else b.max(0) for i, b in enumerate(boxes64(params)))
+    pos = np.stack([rng.uniform(lo[0] - 3, hi[0] + 3, n), rng.uniform(lo[1] - 2, hi[1] + 1, n)], -1)
+    face = rng.random(n) < 0.3  # start exactly on a face of the union (x faces) or an end (y)
+    which = rng.integers(0, 4, n)
+    pos[face & (which == 0), 0] = lo[0]
+    pos[face & (which == 1), 0] = hi[0]
+    pos[face & (which == 2), 1] = lo[1]
+    pos[face & (which == 3), 1] = hi[1]
+    disp = rng.uniform(-2.5, 2.5, (n, 2))
+    axis = rng.integers(0, 3, n)  # 0: x only, 1: y only, 2: diagonal
+    disp[axis == 0, 1] = 0.0
+    disp[axis == 1, 0] = 0.0
+    disp[rng.random(n) < 0.02] = 0.0
+    return pos, disp
+
+
+@pytest.mark.parametrize("params", [P, env.make_env_params(agent_side=0.6, spike_gap=0.25,
+                                                           barrier_start=(3.0, 2.0), barrier_end=(3.0, 12.0))],
+                         ids=["paper", "denser"])
+def test_one_box_fence_equals_the_spike_loop_on_random_moves(params):
+    assert params.one_box
+    spikes = dataclasses.replace(params, one_box=False)
+    impact = jax.jit(jax.vmap(env.barrier_impact, in_axes=(0, 0, None)))
+    dtype = jnp.result_type(float)
+    for seed in range(3):
+        pos, disp = _one_box_cases(20_000, seed, params)
+        pos, disp = jnp.asarray(pos, dtype), jnp.asarray(disp, dtype)
+        box = impact(pos, disp, params)
+        loop = impact(pos, disp, spikes)
+        assert np.asarray(loop[2]).mean() > 0.2  # many moves do hit the fence
+        for a, b in zip(box, loop, strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # The same through whole steps of the environment from states on and near the fence.
+    step = jax.jit(jax.vmap(env.step, in_axes=(None, 0, 0, None)))
+    pos, disp = _one_box_cases(5_000, 7, params)
+    states = jax.vmap(lambda p: env.EnvState(p, jnp.int32(0), jnp.bool_(False), jnp.int32(0)))(
+        jnp.asarray(pos, dtype))
+    actions = jnp.asarray(np.stack([np.abs(disp[:, 0]), disp[:, 1]], -1), dtype)  # (s_f >= 0, s_a)
+    for a, b in zip(jax.tree.leaves(step(KEY, states, actions, params)),
+                    jax.tree.leaves(step(KEY, states, actions, spikes)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_one_box_only_when_the_boxes_overlap():
+    assert env.make_env_params().one_box
+    assert not env.make_env_params(spike_gap=0.75).one_box  # touching boxes leave a slit
+    assert not env.make_env_params(spike_gap=1.0, agent_side=0.75).one_box
+    assert env.make_env_params(spike_gap=2.0, barrier_start=(4.5, 1.5), barrier_end=(4.5, 2.0)).one_box

@@ -47,6 +47,8 @@ __all__ = [
     "Observation",
     "StepInfo",
     "barrier_impact",
+    "fence_boxes",
+    "fence_is_one_box",
     "make_env_params",
     "map_bounds",
     "observe",
@@ -167,6 +169,9 @@ class EnvParams:
     visual_range: Array = _scalar(2.0)  # float[]  TVF depth threshold     (env.visual_range)
     reach_radius: Array = _scalar(0.5)  # float[]  episode ends at D <= this (env.reach_radius)
     bounds_clip: Array = _scalar(0.0)  # float[]  0 = MapBounds skips (SPEC), 1 = clips (env.map_bounds)
+    # Static (not a leaf): the spikes' Minkowski boxes overlap, so BarrierImpact tests their union,
+    # one box (see fence_is_one_box). Set by make_env_params; True for the paper's world.
+    one_box: bool = dataclasses.field(default=True, metadata=dict(static=True))
 
     @property
     def num_spikes(self) -> int:
@@ -224,6 +229,7 @@ def make_env_params(
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"{key} must be a finite number > 0, got {value!r}")
     return EnvParams(
+        one_box=fence_is_one_box(spikes, spike_gap, agent_side),
         width=_farr(width),
         height=_farr(height),
         target=_farr(target),
@@ -238,6 +244,21 @@ def make_env_params(
         reach_radius=_farr(reach_radius),
         bounds_clip=_farr(_bounds_mode(map_bounds)),
     )
+
+
+def fence_is_one_box(spikes: np.ndarray, spike_gap: float, agent_side: float) -> bool:
+    """Whether the union of the spikes' open Minkowski boxes is one open box (host side, static).
+
+    The boxes of an axis-aligned fence (see :func:`spike_boxes`) are equal across the fence and
+    span ``c_k +- agent_side / 2`` along it, so consecutive open boxes overlap iff
+    ``spike_gap < agent_side``; shrunk by the contact tolerance on every side (as in
+    :func:`barrier_impact`) they still overlap iff ``spike_gap < agent_side - 2 tol``. Then the
+    union of the (shrunk) open boxes is the open box ``(min_k lo_k, max_k hi_k)`` and the first
+    contact with the fence is the first contact with that box: one slab test instead of K.
+    A fence of one spike is its own box.
+    """
+    k = np.asarray(spikes).shape[0]
+    return bool(k <= 1 or float(spike_gap) < float(agent_side) - 2 * CONTACT_TOL)
 
 
 def _bounds_mode(map_bounds: str) -> float:
@@ -310,6 +331,18 @@ def spike_boxes(params: EnvParams) -> tuple[Array, Array]:
     return jnp.minimum(a, b) - r, jnp.maximum(a, b) + r
 
 
+def fence_boxes(params: EnvParams) -> tuple[Array, Array]:
+    """The boxes BarrierImpact tests: the K spike boxes, or their union when ``params.one_box``.
+
+    Returns:
+      ``(lo, hi)``, each ``float[K, 2]``, or ``float[1, 2]`` (``min_k lo_k``, ``max_k hi_k``).
+    """
+    lo, hi = spike_boxes(params)
+    if params.one_box:
+        return jnp.min(lo, axis=-2, keepdims=True), jnp.max(hi, axis=-2, keepdims=True)
+    return lo, hi
+
+
 def _norm2(v: Array) -> Array:
     """Euclidean norm over the last axis (float[..., 2] -> float[...])."""
     return jnp.sqrt(jnp.sum(v * v, axis=-1))
@@ -344,6 +377,11 @@ def barrier_impact(pos: Array, displacement: Array, params: EnvParams
     its face, so a stopped agent touches the fence and can slide along it. A zero displacement
     or ``params.barrier == 0`` never bumps. Divisions are ``jnp.where``-guarded (no NaN/inf).
 
+    When ``params.one_box`` (``spike_gap < agent_side``, :func:`fence_is_one_box`) the K boxes are
+    replaced by their union, one box (:func:`fence_boxes`): the same first contact, the same
+    snapped face (the union's faces are faces of its end boxes, bit for bit), K times less work;
+    ``tests/test_env.py`` checks it against the K-box test on random moves.
+
     Args:
       pos: ``float[2]`` centre before the move.
       displacement: ``float[2]`` intended move ``d``.
@@ -355,13 +393,16 @@ def barrier_impact(pos: Array, displacement: Array, params: EnvParams
     """
     pos = jnp.asarray(pos)
     d = jnp.asarray(displacement, pos.dtype)
-    lo, hi = spike_boxes(params)  # (K, 2) each
+    lo, hi = fence_boxes(params)  # (K, 2) each, or (1, 2) for one box
     lo_s, hi_s = lo + CONTACT_TOL, hi - CONTACT_TOL
     p = pos[None, :]  # (1, 2)
     moving = d != 0  # (2,)
     safe_d = jnp.where(moving, d, jnp.ones_like(d))[None, :]
-    t1 = (lo_s - p) / safe_d  # (K, 2)
-    t2 = (hi_s - p) / safe_d
+    # Multiply by the reciprocal, as XLA rewrites a division by a broadcast (the K-box case):
+    # written out, the K-box and the one-box test round identically.
+    inv_d = 1.0 / safe_d
+    t1 = (lo_s - p) * inv_d  # (K, 2)
+    t2 = (hi_s - p) * inv_d
     inside_static = (p > lo_s) & (p < hi_s)  # (K, 2)
     big = jnp.asarray(_BIG, pos.dtype)
     t_near = jnp.where(moving, jnp.minimum(t1, t2), jnp.where(inside_static, -big, big))
