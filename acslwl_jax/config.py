@@ -27,6 +27,9 @@ EM_DATA = ("epoch", "cumulative")
 PHASE1_ESTIMATORS = ("mle", "map")
 PRECISIONS = ("float32", "float64")
 MAP_BOUNDS = ("skip", "clip")
+# The number of spikes K is a static shape of every step (K swept-box tests per move), so a
+# degenerate fence (a tiny env.spike_gap along a long barrier) would compile a huge program.
+MAX_SPIKES = 1000
 
 
 class ConfigError(ValueError):
@@ -229,6 +232,13 @@ def _validate_env(env: EnvConfig) -> None:
     seg_len = abs(b1[1] - b0[1]) if vertical else abs(b1[0] - b0[0])
     _check(gap <= seg_len, "env.spike_gap", gap, f"must be in (0, {seg_len}] (the barrier's length)")
     if env.barrier:
+        for key, (x, y) in (("env.barrier_start", b0), ("env.barrier_end", b1)):
+            _check(0.0 <= x <= w and 0.0 <= y <= h, key, [x, y],
+                   f"the fence must lie in the arena [0, {w}] x [0, {h}]")
+        n_spikes = int(math.floor(seg_len / gap + 1e-9)) + 1  # as model.env.spike_geometry
+        _check(n_spikes <= MAX_SPIKES, "env.spike_gap", gap,
+               f"gives {n_spikes} spikes along a barrier of length {seg_len}; at most {MAX_SPIKES} "
+               f"(env.spike_gap >= {seg_len / (MAX_SPIKES - 1):.4g})")
         r = side / 2.0
         # The agent is inside the fence when its square overlaps a spike's Minkowski box.
         for key, (x, y) in (("env.start", start), ("env.target", target)):

@@ -81,17 +81,30 @@ def load_prior_file(path: str):
     p = pathlib.Path(path)
     if not p.is_file():
         raise ConfigError(key, path, "must be an existing .npz file")
+    names = [f"cpt_{name}" for name in ("D", "HA", "BT", "TVF")]
+    arrays = {}
     try:
-        data = np.load(p)
-    except Exception as err:  # noqa: BLE001 - any unreadable file is the user's input error
+        # Every array is read (and its zip CRC checked) here, not lazily later; no pickles.
+        with np.load(p, allow_pickle=False) as data:
+            for arr_name in names:
+                if arr_name not in data:
+                    raise ConfigError(key, path, f"must contain the array {arr_name}")
+                arrays[arr_name] = data[arr_name]
+    except ConfigError:
+        raise
+    except ValueError as err:
+        if "allow_pickle" in str(err):  # an object array
+            raise ConfigError(key, path, "holds an object array; every cpt_* must be a numeric array") from None
         raise ConfigError(key, path, f"could not be read as .npz ({err})") from None
+    except Exception as err:  # noqa: BLE001 - any unreadable file (bad zip, bad CRC) is an input error
+        raise ConfigError(key, path, f"could not be read as .npz ({type(err).__name__}: {err})") from None
     prior = ddn_lib.paper_prior()
     cpts = []
-    for name, ref in zip(("D", "HA", "BT", "TVF"), prior.cpts, strict=True):
-        arr_name = f"cpt_{name}"
-        if arr_name not in data:
-            raise ConfigError(key, path, f"must contain the array {arr_name}")
-        arr = np.asarray(data[arr_name], dtype=np.float64)
+    for arr_name, ref in zip(names, prior.cpts, strict=True):
+        raw = arrays[arr_name]
+        if raw.dtype.kind not in "biuf":
+            raise ConfigError(key, path, f"{arr_name} must be a numeric array, got dtype {raw.dtype}")
+        arr = np.asarray(raw, dtype=np.float64)
         if arr.shape == ref.shape[:-1]:
             arr = np.stack([arr, arr], axis=-1)
         if arr.shape != ref.shape:
@@ -169,8 +182,8 @@ def run_job(cfg: Config, out_dir: pathlib.Path, overrides: list[str] | None = No
     structure = np.asarray(final.related) & np.asarray(final.hv_on)[:, None]
     summary = tables.summarise_run(seeds, np.asarray(final.model.hv), np.asarray(final.model.cpts[2]),
                                     structure)
-    store.write_parquet(seeds, out_dir / "seeds.parquet")
-    store.write_parquet(steps, out_dir / "steps.parquet")
+    store.write_parquet(seeds, out_dir / "seeds.parquet", table="seeds")
+    store.write_parquet(steps, out_dir / "steps.parquet", table="steps")
     store.write_npz(out_dir / "cpts.npz", hv=np.asarray(final.model.hv),
                       cpt_D=np.asarray(final.model.cpts[0]), cpt_HA=np.asarray(final.model.cpts[1]),
                       cpt_BT=np.asarray(final.model.cpts[2]), cpt_TVF=np.asarray(final.model.cpts[3]),

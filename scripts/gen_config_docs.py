@@ -83,13 +83,15 @@ ALLOWED: dict[str, Allowed] = {
     "env.agent_side": Allowed("(0, min(width, height)); the start and the target must stay clear "
                               "of the fence", bad=(0.0, -1.0, 10.0, 12.0), good=(0.1, 1.0, 5.0)),
     "env.barrier": ANY_BOOL,
-    "env.barrier_start": Allowed("a pair `[x, y]`; with `env.barrier_end` a non-empty axis-aligned "
-                                 "segment (same x or same y)", bad=([1.0], [NAN, 1.5]),
+    "env.barrier_start": Allowed("a pair `[x, y]` in the arena (with `env.barrier=true`); with "
+                                 "`env.barrier_end` a non-empty axis-aligned segment (same x or same y)",
+                                 bad=([1.0], [NAN, 1.5], [4.5, -3.0]),
                                  good=([4.5, 0.5], [4.5, 10.0])),
-    "env.barrier_end": Allowed("a pair `[x, y]`: same x (vertical) or same y (horizontal) as "
-                               "`env.barrier_start`, not both",
-                               bad=([5.0, 15.0], [4.5, 1.5], [1.0]), good=([4.5, 10.0],)),
-    "env.spike_gap": _interval("(0, length of the barrier]", [0.0, -0.5, 14.0], [0.1, 13.5]),
+    "env.barrier_end": Allowed("a pair `[x, y]` in the arena (with `env.barrier=true`): same x "
+                               "(vertical) or same y (horizontal) as `env.barrier_start`, not both",
+                               bad=([5.0, 15.0], [4.5, 1.5], [1.0], [4.5, 1e5]), good=([4.5, 10.0],)),
+    "env.spike_gap": _interval(f"(0, length of the barrier], and at most {config_lib.MAX_SPIKES} spikes "
+                               "(length / gap + 1)", [0.0, -0.5, 14.0, 0.001], [0.1, 13.5]),
     "env.spike_length": _interval("[0, 1e6]; the start and the target must stay clear of the fence",
                                   [-0.1, 2e6], [0.0, 1.0]),
     "env.tactile_range": _interval("[0, 1e6]", [-1.0, 2e6], [0.0, 5.0]),

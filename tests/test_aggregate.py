@@ -98,7 +98,7 @@ def test_override_columns_are_parsed_and_typed(tmp_path):
     assert df["surprise.detect_threshold"].isna().sum() == 2  # null -> missing, 2 epochs of job a
     assert df["em.update_hv0"].dtype == bool and df["experiment.n_seeds"].dtype == np.int64
     assert set(df["env.barrier_start"]) == {"[4.5,1.5]", "[4.5,3.0]"}
-    assert (df["output.progress"] == False).all()  # noqa: E712
+    assert "output.progress" not in df.columns  # where/how a job wrote is not a factor
     assert set(df.attrs["swept"]) == {"surprise.alpha", "surprise.detect_threshold",
                                       "surprise.test", "em.update_hv0", "env.barrier_start"}
     back = pd.read_parquet(tmp_path / "aggregate.parquet")

@@ -26,6 +26,9 @@ BAD = [
     ("env.spike_gap", 0.0),
     ("env.spike_gap", -0.5),
     ("env.barrier_end", [6.0, 15.0]),
+    ("env.barrier_end", [4.5, 1e5]),  # a fence leaving the arena (issue 13: 200k spikes)
+    ("env.barrier_start", [4.5, -20.0]),
+    ("env.spike_gap", 0.001),  # 13,501 spikes along the default fence
     ("env.reach_radius", 0.0),
     ("env.kind", "maze"),
     ("agent.p", 1.5),

@@ -27,7 +27,8 @@ def test_valid_file_round_trips(tmp_path, prior_arrays):
     assert ddn.check_ddn(model) is None
 
 
-@pytest.mark.parametrize("problem", ["missing_file", "not_npz", "missing_array", "shape", "column_sum", "negative"])
+@pytest.mark.parametrize("problem", ["missing_file", "not_npz", "missing_array", "shape", "column_sum", "negative",
+                                     "object_array", "string_array", "bad_crc", "truncated", "directory"])
 def test_bad_file_names_the_key(tmp_path, prior_arrays, problem):
     arrays = dict(prior_arrays)
     if problem == "missing_file":
@@ -36,7 +37,24 @@ def test_bad_file_names_the_key(tmp_path, prior_arrays, problem):
         path = tmp_path / "bad.npz"
         path.write_text("not a zip")
         path = str(path)
+    elif problem == "directory":
+        path = str(tmp_path)
+    elif problem in ("bad_crc", "truncated"):
+        good = tmp_path / "good.npz"
+        _write(good, **arrays)
+        data = bytearray(good.read_bytes())
+        if problem == "bad_crc":
+            data[200] ^= 0xFF  # inside cpt_D's stored bytes: the zip CRC no longer matches
+        else:
+            data = data[:500]
+        path = tmp_path / "p.npz"
+        path.write_bytes(bytes(data))
+        path = str(path)
     else:
+        if problem == "object_array":
+            arrays["cpt_D"] = np.array([{"a": 1}], dtype=object)
+        elif problem == "string_array":
+            arrays["cpt_D"] = np.array(["0.5", "0.5"])
         if problem == "missing_array":
             arrays.pop("cpt_HA")
         elif problem == "shape":
@@ -51,3 +69,4 @@ def test_bad_file_names_the_key(tmp_path, prior_arrays, problem):
     with pytest.raises(ConfigError) as err:
         job.load_prior_file(path)
     assert err.value.key == "agent.cpt_file"
+    assert "\n" not in str(err.value)

@@ -2,14 +2,20 @@
 
 ``aggregate_directory(DIR)`` walks ``DIR`` (a sweep directory ``multirun/<study>/<timestamp>``, a
 study directory holding several timestamps, or one run directory) for *jobs*: directories holding
-``DONE`` are finished, directories that Hydra or a job started (``.hydra/``, ``run.json``,
-``seeds.parquet``, a temporary file, ...) without ``DONE`` are unfinished and are skipped (listed in
-``df.attrs["unfinished"]`` and by :func:`format_table`). It returns, and writes to
-``DIR/aggregate.parquet``, one row per (finished job, epoch):
+``DONE`` are finished, directories holding ``FAILED`` (a job that raised: the marker holds the
+error) are failed, directories that Hydra or a job started (``.hydra/``, ``run.json``, a staging
+directory, a temporary file, ...) without either are unfinished; failed and unfinished jobs are
+skipped and reported (``df.attrs["failed"]``, ``df.attrs["unfinished"]``, :func:`format_table`).
+When ``DIR`` holds Hydra's ``multirun.yaml``, the jobs the sweep defines but that have no directory
+at all are reported as ``df.attrs["missing"]``. It returns, and writes to ``DIR/aggregate.parquet``,
+one row per (finished job, epoch):
 
 * ``job`` (the job's directory relative to ``DIR``), ``study`` (``experiment.name``), and one column
-  per Hydra task override of the job (``run.json`` ``"overrides"``; e.g. ``surprise.alpha``), parsed
-  with Hydra's override grammar (``null`` -> missing, a list -> its text);
+  per configuration key that a job overrode on the command line or that differs between jobs, with
+  the value of the job's *resolved* configuration (``run.json`` ``"config"``; the command-line text
+  only for an older run.json without the key). A ``null`` value (e.g.
+  ``surprise.detect_threshold=null``: 1 - alpha/2) is a missing value of the column, never "not
+  set": every job's resolved configuration sets every key. Lists are their JSON text (``[4.5,1.5]``);
 * ``epoch``, ``n_seeds`` (seeds of the job), ``n`` (seeds counted in the row's rates), ``n_active``
   (seeds still learning in the epoch), ``n_hv_active`` (seeds playing the epoch with the HV);
 * for each rate NAME: ``k_NAME`` (count), ``rate_NAME`` = k / n and its Wilson 95 % interval
@@ -55,7 +61,11 @@ from acslwl_jax.output.tables import override_columns, swept_columns  # noqa: F4
 AGGREGATE_FILE = "aggregate.parquet"
 DONE = "DONE"
 # Files whose presence marks a directory as a job (finished or not).
-JOB_MARKERS = (".hydra", "run.json", "seeds.parquet", "steps.parquet", "summary.json", "cpts.npz")
+JOB_MARKERS = (".hydra", "run.json", "seeds.parquet", "steps.parquet", "summary.json", "cpts.npz",
+               store.JOURNAL)
+FAILED = store.FAILED
+# Keys that never become columns: where and how a job wrote its files.
+NOT_COLUMNS = ("output.", "experiment.name")
 REQUIRED_SEED_COLUMNS = ("seed", "epoch", "epoch_active", "hv_active", "steps", "reached", "bumps",
                          "right_share", "detected", "related_set", "hv_added", "structure_set")
 RATES = ("detected", "hv_added", "hv_active", "reached")
@@ -73,12 +83,15 @@ class AggregateError(RuntimeError):
 # Finding jobs
 
 
-def find_jobs(root: os.PathLike) -> tuple[list[pathlib.Path], list[pathlib.Path]]:
+def find_jobs(root: os.PathLike, failed: list[pathlib.Path] | None = None
+              ) -> tuple[list[pathlib.Path], list[pathlib.Path]]:
     """Finished and unfinished job directories under ``root`` (recursively, sorted).
 
-    A directory holding ``DONE`` is a finished job; one holding any of :data:`JOB_MARKERS` or a
-    temporary file of an atomic write but no ``DONE`` is unfinished. The walk does not descend into
-    a job, nor into hidden directories (``.submitit``, ``.hydra``).
+    A directory holding ``DONE`` is a finished job; one holding ``FAILED`` is a failed job (appended
+    to ``failed`` when a list is given, else counted as unfinished); one holding any of
+    :data:`JOB_MARKERS`, a staging directory or a temporary file of an atomic write but neither marker
+    is unfinished. The walk does not descend into a job, nor into hidden directories (``.submitit``,
+    ``.hydra``).
     """
     root = pathlib.Path(root)
     finished: list[pathlib.Path] = []
@@ -90,12 +103,49 @@ def find_jobs(root: os.PathLike) -> tuple[list[pathlib.Path], list[pathlib.Path]
             finished.append(here)
             dirnames[:] = []
             continue
-        if any(m in names for m in JOB_MARKERS) or any(f.endswith(".tmp") for f in filenames):
+        if FAILED in filenames:
+            (failed if failed is not None else unfinished).append(here)
+            dirnames[:] = []
+            continue
+        if any(m in names for m in JOB_MARKERS) or any(f.endswith(".tmp") for f in filenames) or \
+                any(d.startswith(store.STAGING_PREFIX) for d in dirnames):
             unfinished.append(here)
             dirnames[:] = []
             continue
         dirnames[:] = sorted(d for d in dirnames if not d.startswith(".") and d != "figures")
+    if failed is not None:
+        failed.sort()
     return sorted(finished), sorted(unfinished)
+
+
+def expected_jobs(root: os.PathLike) -> list[str] | None:
+    """The job directory names (relative to ``root``) of the sweep whose ``multirun.yaml`` is in
+    ``root``, or None when they cannot be known here (no ``multirun.yaml``, another sweeper, or a
+    ``hydra.sweep.subdir`` other than the default ``${hydra.job.override_dirname}``)."""
+    path = pathlib.Path(root) / "multirun.yaml"
+    if not path.is_file():
+        return None
+    try:
+        from hydra._internal.config_loader_impl import get_overrides_dirname
+        from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+        from hydra.core.override_parser.overrides_parser import OverridesParser
+        from omegaconf import OmegaConf
+
+        cfg = OmegaConf.load(path)
+        hydra_cfg = cfg.hydra
+        subdir = OmegaConf.to_container(hydra_cfg.sweep, resolve=False).get("subdir")
+        if subdir != "${hydra.job.override_dirname}" or \
+                not str(hydra_cfg.sweeper.get("_target_", "")).endswith("BasicSweeper"):
+            return None
+        params = [f"{k}={v}" for k, v in (hydra_cfg.sweeper.get("params") or {}).items()]
+        params += list(hydra_cfg.overrides.task)
+        parser = OverridesParser.create()
+        jobs = BasicSweeper.split_arguments(parser.parse_overrides(params), None)[0]
+        opts = hydra_cfg.job.config.override_dirname
+        return sorted({get_overrides_dirname(parser.parse_overrides(job), list(opts.exclude_keys),
+                                             opts.item_sep, opts.kv_sep) for job in jobs})
+    except Exception:  # noqa: BLE001 - a report that cannot be computed must not block the table
+        return None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -135,6 +185,22 @@ def parse_overrides(overrides: Iterable[str]) -> dict[str, Any]:
             continue
         out[key] = value
     return out
+
+
+def config_values(run: dict) -> dict[str, Any]:
+    """The flat resolved configuration of a job (``run.json`` ``"config"``), lists as JSON text,
+    without the keys of :data:`NOT_COLUMNS`."""
+    config = run.get("config") or {}
+    flat = store.flatten(config) if isinstance(config, dict) else {}
+    out = {}
+    for k, v in flat.items():
+        if any(k.startswith(n) if n.endswith(".") else k == n for n in NOT_COLUMNS):
+            continue
+        out[k] = json.dumps(v, separators=(",", ":")) if isinstance(v, list | dict) else v
+    return out
+
+
+_UNSET = object()
 
 
 def _normalise_column(values: list[Any]) -> pd.Series:
@@ -334,25 +400,46 @@ def aggregate_directory(path: os.PathLike, out: os.PathLike | None = None,
         raise AggregateError(f"{root} does not exist")
     if not root.is_dir():
         raise AggregateError(f"{root} is not a directory")
-    finished, unfinished = find_jobs(root)
+    failed_dirs: list[pathlib.Path] = []
+    finished, unfinished = find_jobs(root, failed=failed_dirs)
+    expected = expected_jobs(root)
 
     def rel(p: pathlib.Path) -> str:
         return p.relative_to(root).as_posix() or "."
 
+    failed = [{"job": rel(p), **(store.read_failed(p) or {})} for p in failed_dirs]
+    seen = {rel(p) for p in finished + unfinished + failed_dirs}
+    missing = [j for j in expected if j not in seen] if expected is not None else []
     if not finished:
         extra = (f"; {len(unfinished)} unfinished job(s) without DONE: "
                  + ", ".join(rel(p) for p in unfinished[:10])) if unfinished else ""
+        if failed:
+            extra += f"; {len(failed)} failed job(s): " + "; ".join(
+                f"{f['job']}: {f.get('error', '?')}: {f.get('message', '')}" for f in failed[:5])
+        if missing:
+            extra += f"; {len(missing)} job(s) of multirun.yaml never started"
         raise AggregateError(f"no finished job (a directory holding DONE) under {root}{extra}")
 
     jobs = [(p, *_read_job(p)) for p in finished]
     related_sets = sorted({s for _, seeds, _ in jobs for s in seeds.related_set.unique()})
     structure_sets = sorted({s for _, seeds, _ in jobs for s in seeds.structure_set.unique()})
     groups = _shard_groups(jobs, rel)
-    keys = sorted({k for _, ov, _ in groups for k in ov})
+    # Columns: keys a job overrode or whose resolved value differs between groups (shards of one
+    # experiment are one group and contribute their first member's configuration without the shard key).
+    resolved = [{k: v for k, v in config_values(members[0][2]).items() if k != SHARD_KEY}
+                for members, _, _ in groups]
+    all_keys = {k for r in resolved for k in r}
+    varying = {k for k in all_keys if len({json.dumps(r.get(k, "<unset>"), default=str) for r in resolved}) > 1}
+    overridden = {k for _, ov, _ in groups for k in ov
+                  if not any(k.startswith(n) if n.endswith(".") else k == n for n in NOT_COLUMNS)}
+    keys = sorted(varying | overridden)
+    # The resolved value wins; the command-line text only fills a key an older run.json lacks.
+    values_of = [{k: r[k] if k in r else ov.get(k) for k in keys}
+                 for r, (_, ov, _) in zip(resolved, groups, strict=True)]
 
     rows: list[dict] = []
     override_values: dict[str, list[Any]] = {k: [] for k in keys}
-    for members, ov, seeds in groups:
+    for (members, _, seeds), ov in zip(groups, values_of, strict=True):
         runs = [run for _, _, run in members]
         study = ((runs[0].get("config") or {}).get("experiment") or {}).get("name")
         wall = [_number(r.get("wall_time_s")) for r in runs]
@@ -396,7 +483,8 @@ def aggregate_directory(path: os.PathLike, out: os.PathLike | None = None,
                 raise AggregateError(f"cannot draw {target}: {type(err).__name__}: {err}") from None
             written.append(str(target))
     df.attrs.update(finished=[rel(p) for p in finished], unfinished=[rel(p) for p in unfinished],
-                    swept=swept, out=str(out_path), figures=written)
+                    failed=failed, missing=missing, expected=expected, swept=swept, out=str(out_path),
+                    figures=written)
     return df
 
 
@@ -434,9 +522,18 @@ def format_table(df: pd.DataFrame) -> str:
         lines.append(f"table: {attrs['out']}")
     for fig in attrs.get("figures", []):
         lines.append(f"figure: {fig}")
+    failed = attrs.get("failed") or []
+    if failed:
+        lines.append(f"{len(failed)} failed job(s) skipped (FAILED marker; fix the cause and re-launch "
+                     "the sweep with the same hydra.sweep.dir):")
+        lines.extend(f"  {f['job']}: {f.get('error', '?')}: {f.get('message', '')}" for f in failed)
     unfinished = attrs.get("unfinished") or []
     if unfinished:
         lines.append(f"{len(unfinished)} unfinished job(s) skipped (no DONE; re-launch the sweep "
                      "with the same hydra.sweep.dir to finish them):")
         lines.extend(f"  {u}" for u in unfinished)
+    missing = attrs.get("missing") or []
+    if missing:
+        lines.append(f"{len(missing)} job(s) of the sweep (multirun.yaml) never started:")
+        lines.extend(f"  {m}" for m in missing)
     return "\n".join(lines)

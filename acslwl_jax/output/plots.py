@@ -16,6 +16,7 @@ with an output path it is also written as a PNG atomically (temp file + rename).
 from __future__ import annotations
 
 import io
+import math
 import os
 import pathlib
 from collections.abc import Sequence
@@ -231,6 +232,13 @@ def run_figures(out_dir: os.PathLike, seeds: pd.DataFrame, steps: pd.DataFrame,
     return written
 
 
+def _key_text(value) -> str:
+    """A group key as text; None and NaN are "null" (a configured null, never dropped)."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "null"
+    return str(value)
+
+
 def aggregate_figure(df: pd.DataFrame, x: str, out: os.PathLike | None = None, *,
                      rate: str = "detected", epoch: int = 0, by: Sequence[str] | None = None):
     """A rate against a swept parameter, with Wilson 95 % intervals, from an aggregate table.
@@ -262,7 +270,10 @@ def aggregate_figure(df: pd.DataFrame, x: str, out: os.PathLike | None = None, *
 
     fig = _figure(6.4, 4.4)
     ax = fig.add_subplot()
-    groups = list(sub.groupby([sub[c].astype(str) for c in by], sort=True)) if by else [((), sub)]
+    # Group keys as text, a null (None/NaN) as "null": under pandas 3 astype(str) keeps NaN missing
+    # and groupby would drop those lines (e.g. surprise.detect_threshold=null) without dropna=False.
+    groups = list(sub.groupby([sub[c].map(_key_text).rename(c) for c in by], sort=True, dropna=False)) \
+        if by else [((), sub)]
     for i, (key, g) in enumerate(groups[:20]):
         g = g.sort_values(x) if numeric else g.assign(_pos=g[x].astype(str).map(
             {c: j for j, c in enumerate(categories)})).sort_values("_pos")

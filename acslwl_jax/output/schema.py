@@ -1,0 +1,250 @@
+"""The data dictionary of the result tables: every column's description and unit, and the schema version.
+
+``seeds.parquet`` and ``steps.parquet`` carry this dictionary in their parquet schema: each field's
+metadata holds ``description`` and ``unit``, and the schema-level metadata holds
+``acslwl.schema_version`` and ``acslwl.table`` (:func:`to_arrow`). ``docs/outputs.md`` is generated
+from it (``python3 scripts/gen_output_docs.py``; ``tests/test_output_docs.py`` checks that the page is
+up to date and that every column the engine writes is described here: an undescribed column fails).
+
+Column names are a public format (DESIGN "Results are tidy tables"): rename or change the meaning of
+a column only with a :data:`SCHEMA_VERSION` bump.
+"""
+
+from __future__ import annotations
+
+import pyarrow as pa
+
+from acslwl_jax.vocab import OBS_NAMES
+
+SCHEMA_VERSION = "1"
+VERSION_KEY = b"acslwl.schema_version"
+TABLE_KEY = b"acslwl.table"
+
+_VAR = {"D": "D (depth: distance-to-target category, 5 values)",
+        "HA": "HA (heading angle to the target, 11 bins)",
+        "BT": "BT (barrier tactile: a spike within tactile range, 2 values)",
+        "TVF": "TVF (target in the visual field, 2 values)"}
+
+# (description, unit). Units: "count", "step" (an index), "category" (a discrete value), "1"
+# (dimensionless ratio or standardised statistic), "bool", "arena" (arena length units, as env.width),
+# "nats" (natural-log likelihood), "utility" (the utility scale of SPEC §2), "probability".
+SEED_COLUMN_DOCS: dict[str, tuple[str, str]] = {
+    "seed": ("global seed index i (the seed's PRNG key is fold_in(PRNGKey(experiment.seed), i))", "index"),
+    "epoch": ("epoch index, 0-based (epoch 0 is played with the initial DDN)", "index"),
+    "epoch_active": ("the seed was still learning at the start of this epoch (not stopped)", "bool"),
+    "hv_active": ("the epoch was played with the hidden variable HV in the model", "bool"),
+    "steps": ("executed steps of the epoch's episode (<= experiment.t_max)", "count"),
+    "reached": ("the target was reached (D <= env.reach_radius) within the epoch", "bool"),
+    "bumps": ("BarrierImpact activations (moves blocked by the fence) over the executed steps", "count"),
+    "right_share": ("share of executed steps with a Step Aside to the right (SA > 5)", "1"),
+    "aside_share": ("share of executed steps with any Step Aside (SA != 5)", "1"),
+    "mean_forward": ("mean Step Forward category SF over executed steps", "category"),
+    "n_latent": ("latent events: steps with C_U < 0 and IP_HV >= the detection threshold (SPEC §4)", "count"),
+    "first_latent_step": ("step index of the first latent event; -1 when there was none", "step"),
+    "detected": ("at least one latent event in the epoch (n_latent > 0)", "bool"),
+    "related_set": ("the variables related to the HV at this epoch's latent events, joined by '+' "
+                    "(e.g. 'D+BT'); 'none' when empty", "set"),
+    "mean_abs_cu": ("mean |C_U| (utility surprise, eq:Utility_surprise) over executed steps", "1"),
+    "mean_cu": ("mean signed C_U over executed steps", "1"),
+    "hv_added": ("the HV was switched on at the end of this epoch (detection with related variables)", "bool"),
+    "em_ran": ("EM ran at the end of this epoch", "bool"),
+    "em_iterations": ("iterations of EM at the end of this epoch (0 when it did not run)", "count"),
+    "em_loglik": ("final weighted complete-data log-likelihood of EM (0 when it did not run)", "nats"),
+    "em_marginal_loglik": ("weighted marginal log-likelihood with the HV summed out (0 when EM did not "
+                           "run)", "nats"),
+    "cpt_change": ("largest absolute CPT entry change made at the end of this epoch", "probability"),
+    "stopped": ("the seed stopped learning at the end of this epoch or before (CPT change below "
+                "experiment.epoch_tol)", "bool"),
+    "detect_epoch": ("per seed (repeated on every row): the epoch whose detection added the HV; -1 "
+                     "when it never was", "index"),
+    "structure_set": ("per seed (repeated on every row): the final HV parents = children joined by '+'; "
+                      "'none' without HV", "set"),
+}
+for _v in OBS_NAMES:
+    SEED_COLUMN_DOCS[f"related_{_v}"] = (f"{_VAR[_v]} was related to the HV at this epoch's latent events",
+                                         "bool")
+    SEED_COLUMN_DOCS[f"reject_at_latent_{_v}"] = (f"per-step test rejections for {_v} at latent events",
+                                                  "count")
+    SEED_COLUMN_DOCS[f"pooled_z_{_v}"] = (f"pooled standardised statistic of {_v} over the latent events "
+                                          "(surprise.test=pooled)", "1")
+    SEED_COLUMN_DOCS[f"n_reject_{_v}"] = (f"per-step test rejections for {_v} at all executed steps", "count")
+    SEED_COLUMN_DOCS[f"mean_cs_{_v}"] = (f"mean surprise coefficient C_S of {_v} over executed steps "
+                                         "(|-log p - H(P)| / sqrt(V_I(P)))", "1")
+
+STEP_COLUMN_DOCS: dict[str, tuple[str, str]] = {
+    "seed": ("global seed index (only the first output.trace_seeds seeds are traced)", "index"),
+    "epoch": ("epoch index, 0-based", "index"),
+    "t": ("step index within the epoch, 0-based (every step up to experiment.t_max is a row)", "step"),
+    "active": ("the step was executed (the episode had not ended); inactive rows are padding", "bool"),
+    "x": ("agent centre x before the step", "arena"),
+    "y": ("agent centre y before the step", "arena"),
+    "x_next": ("agent centre x after the step", "arena"),
+    "y_next": ("agent centre y after the step", "arena"),
+    "sf": ("chosen Step Forward category SF (0..4)", "category"),
+    "sa": ("chosen Step Aside category SA (0..10; 5 = no sideways move, > 5 to the right)", "category"),
+    "forward": ("continuous forward move sent to the environment", "arena"),
+    "aside": ("continuous sideways move sent to the environment", "arena"),
+    "bumped": ("BarrierImpact activated: the move was blocked by the fence", "bool"),
+    "utility": ("realised utility U(x_{t+1}, a_t)", "utility"),
+    "meu": ("maximum expected utility MEU(t) of the chosen action", "utility"),
+    "c_u": ("utility surprise coefficient C_U (eq:Utility_surprise): signed, < 0 when worse than expected",
+            "1"),
+    "ip_hv": ("IP_HV = P(HV=1 | C_U), the evidence for a latent cause", "probability"),
+    "hv_prob": ("the model's P(HV=1 | x_t) (0 while the model has no HV)", "probability"),
+    "latent": ("latent event: C_U < 0 and IP_HV >= the detection threshold (SPEC §4)", "bool"),
+    "reached": ("target reached at the end of this step", "bool"),
+}
+for _v in OBS_NAMES:
+    STEP_COLUMN_DOCS[_v] = (f"observation {_VAR[_v]} at t", "category")
+for _v in OBS_NAMES:
+    STEP_COLUMN_DOCS[f"{_v}_next"] = (f"observation {_v} at t+1", "category")
+for _v in OBS_NAMES:
+    STEP_COLUMN_DOCS[f"cs_{_v}"] = (f"surprise coefficient C_S of {_v} at this step", "1")
+    STEP_COLUMN_DOCS[f"s_{_v}"] = (f"signed standardised information of {_v} at this step", "1")
+    STEP_COLUMN_DOCS[f"p_{_v}"] = (f"two-sided p-value of the per-step test of {_v}: 2 Phi(-C_S)", "probability")
+    STEP_COLUMN_DOCS[f"reject_{_v}"] = (f"the per-step test rejects H0 for {_v} at surprise.alpha", "bool")
+del _v
+
+TABLES = {"seeds": SEED_COLUMN_DOCS, "steps": STEP_COLUMN_DOCS}
+
+
+class UndescribedColumn(KeyError):
+    """A table column without an entry in the data dictionary."""
+
+
+def describe(table: str, column: str) -> tuple[str, str]:
+    """``(description, unit)`` of ``column`` of ``table`` (``"seeds"`` or ``"steps"``).
+
+    Raises:
+      UndescribedColumn: the column has no entry (add one to this module).
+    """
+    try:
+        return TABLES[table][column]
+    except KeyError:
+        raise UndescribedColumn(f"column {column!r} of {table}.parquet has no description in "
+                                "acslwl_jax/output/schema.py (add one)") from None
+
+
+def to_arrow(df, table: str) -> pa.Table:
+    """The DataFrame as an arrow table whose schema carries the data dictionary.
+
+    Every field's metadata holds ``description`` and ``unit``; the schema metadata holds
+    ``acslwl.schema_version`` (:data:`SCHEMA_VERSION`) and ``acslwl.table``.
+
+    Raises:
+      UndescribedColumn: a column of ``df`` is not in the dictionary.
+    """
+    tbl = pa.Table.from_pandas(df, preserve_index=False)
+    fields = []
+    for f in tbl.schema:
+        desc, unit = describe(table, f.name)
+        fields.append(f.with_metadata({b"description": desc.encode(), b"unit": unit.encode()}))
+    meta = dict(tbl.schema.metadata or {})
+    meta.update({VERSION_KEY: SCHEMA_VERSION.encode(), TABLE_KEY: table.encode()})
+    return tbl.cast(pa.schema(fields, metadata=meta))
+
+
+def read_dictionary(path) -> dict[str, dict[str, str]]:
+    """The data dictionary stored in a parquet file: ``{column: {"description", "unit"}}`` plus
+    ``{"__schema__": {"version", "table"}}`` (empty strings for a file written without one)."""
+    import pyarrow.parquet as pq
+
+    schema = pq.read_schema(path)
+    out = {f.name: {k.decode(): v.decode() for k, v in (f.metadata or {}).items()} for f in schema}
+    meta = schema.metadata or {}
+    out["__schema__"] = {"version": meta.get(VERSION_KEY, b"").decode(),
+                         "table": meta.get(TABLE_KEY, b"").decode()}
+    return out
+
+
+def markdown_tables() -> str:
+    """The dictionary as markdown tables (one per table), for ``docs/outputs.md``."""
+    from acslwl_jax.output import tables  # the written column order
+
+    order = {"seeds": list(tables.SEED_COLUMNS), "steps": list(tables.STEP_COLUMNS)}
+    lines = []
+    for table, docs in TABLES.items():
+        names = [c for c in order[table] if c in docs] + [c for c in docs if c not in order[table]]
+        lines += [f"### `{table}.parquet` (schema version {SCHEMA_VERSION})", "",
+                  "| column | unit | description |", "|---|---|---|"]
+        for name in names:
+            desc, unit = docs[name]
+            desc = desc.replace("|", "\\|")
+            lines.append(f"| `{name}` | {unit} | {desc} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+DOC_HEADER = """# Outputs: the files of a run, and every column
+
+<!-- GENERATED by scripts/gen_output_docs.py from acslwl_jax/output/schema.py; do not edit by hand:
+     run `python3 scripts/gen_output_docs.py` (tests/test_output_docs.py checks it). -->
+
+A run directory (`output.dir`, or one job of a sweep) is written whole or not at all, by one owner
+(`acslwl_jax/output/store.py`): while a job runs, its files are written into `.staging-<pid>/`, and
+moved into place at the end with `DONE` last. A directory holding `DONE` holds exactly one job's
+files; a directory without it is unfinished (or failed, with `FAILED`) and is cleaned and re-run by
+the next job that uses it.
+
+| file | what it holds |
+|---|---|
+| `seeds.parquet` | one row per (seed, epoch); columns below |
+| `steps.parquet` | one row per (seed, epoch, step) of the first `output.trace_seeds` seeds; columns below |
+| `summary.json` | the cross-seed summary (rates with Wilson 95 % intervals, behaviour before/after) |
+| `cpts.npz` | every seed's final CPTs: `hv`, `cpt_D`, `cpt_HA`, `cpt_BT`, `cpt_TVF`, `structure`, `detect_epoch` |
+| `run.json` | the resolved configuration, the command-line overrides, versions, git revision, devices, timings |
+| `phase1_edges.parquet`, `phase1.json` | with `agent.initial_ddn=learned`: phase 1's edges and report |
+| `figures/*.png` | with `output.figures=true` |
+| `.hydra/` | Hydra's composed `config.yaml`, `hydra.yaml`, `overrides.yaml` of the job |
+| `DONE` | JSON: the manifest (size and SHA-256 of every file), the resolved configuration, its hash, the run id |
+| `FAILED` | JSON, instead of `DONE`, when the job raised: the error type, message and traceback tail |
+| `.lock` | the lock file (`fcntl.flock`) of the directory's owner; holds the owner's pid while it runs |
+| `acslwl-run.log` | the job's log (Hydra), the summary included |
+
+**Resume.** Running a job again on a directory with `DONE` skips it (nothing is touched) when the
+resolved configuration has the same hash (the keys under `output.*`, `experiment.chunk_size` and
+`experiment.shard` are left out: they change no number); a different configuration exits with
+status 2 and names the differing keys. A second job on a directory in use exits with status 2
+(`output.wait=true` queues it instead).
+
+## Loading results
+
+```python
+import json, pathlib
+import numpy as np, pandas as pd, pyarrow.parquet as pq
+
+run = pathlib.Path("outputs/default/2026-01-05_10-00-00")   # or your output.dir
+assert (run / "DONE").exists()                               # finished, and written whole
+seeds = pd.read_parquet(run / "seeds.parquet")               # one row per (seed, epoch)
+steps = pd.read_parquet(run / "steps.parquet")               # traced seeds, one row per step
+config = json.loads((run / "run.json").read_text())["config"]
+cpts = np.load(run / "cpts.npz")                             # cpts["hv"]: (n_seeds, 5, 11, 2, 2)
+
+# The data dictionary travels with each table:
+schema = pq.read_schema(run / "seeds.parquet")
+print(schema.metadata[b"acslwl.schema_version"])             # b'1'
+print(schema.field("bumps").metadata)                        # {b'description': ..., b'unit': b'count'}
+
+# Check a finished directory against its manifest:
+from acslwl_jax.output import store
+assert store.verify(run) == []
+```
+
+`acslwl_jax.output.schema.read_dictionary(path)` returns the dictionary of a file as a dict. A sweep's
+jobs are combined by `acslwl-aggregate DIR` (`docs/sweeps.md`).
+
+## Units
+
+`count`: a number of events; `index`/`step`: a 0-based index; `category`: a discrete value of a
+variable (SPEC §1-§2); `bool`: true/false; `1`: a dimensionless ratio or standardised statistic;
+`probability`: in [0, 1]; `arena`: arena length units (as `env.width`); `utility`: SPEC §2's utility
+scale; `nats`: a natural-log likelihood; `set`: variable names joined by `+`.
+
+## Columns
+"""
+
+
+def render_outputs_doc() -> str:
+    """The whole ``docs/outputs.md`` page: the run-directory files, how to load them, and the data
+    dictionary (:func:`markdown_tables`)."""
+    return DOC_HEADER + "\n" + markdown_tables()

@@ -1,0 +1,55 @@
+"""The data dictionary: every written column is described (with a unit), the parquet files carry it,
+and docs/outputs.md is generated from it."""
+
+import pathlib
+
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+from acslwl_jax.output import schema, store, tables
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize(("table", "columns"), [("seeds", tables.SEED_COLUMNS), ("steps", tables.STEP_COLUMNS)])
+def test_every_column_is_described(table, columns):
+    undescribed = [c for c in columns if c not in schema.TABLES[table]]
+    assert not undescribed, f"add descriptions to acslwl_jax/output/schema.py for {table}: {undescribed}"
+    for c in columns:
+        desc, unit = schema.describe(table, c)
+        assert len(desc) > 10 and unit, c
+    stale = [c for c in schema.TABLES[table] if c not in columns]
+    assert not stale, f"schema.py describes columns {table}.parquet no longer has: {stale}"
+
+
+def test_parquet_schema_carries_the_dictionary(tmp_path):
+    df = pd.DataFrame({"seed": [0, 1], "epoch": [0, 0], "bumps": [3, 4]})
+    store.write_parquet(df, tmp_path / "seeds.parquet", table="seeds")
+    s = pq.read_schema(tmp_path / "seeds.parquet")
+    assert s.metadata[schema.VERSION_KEY] == schema.SCHEMA_VERSION.encode()
+    assert s.field("bumps").metadata[b"unit"] == b"count"
+    d = schema.read_dictionary(tmp_path / "seeds.parquet")
+    assert d["__schema__"] == {"version": schema.SCHEMA_VERSION, "table": "seeds"}
+    assert d["seed"]["description"].startswith("global seed index")
+    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "seeds.parquet"), df)
+
+
+def test_an_undescribed_column_cannot_be_written(tmp_path):
+    df = pd.DataFrame({"seed": [0], "mystery": [1.0]})
+    with pytest.raises(schema.UndescribedColumn, match="'mystery' of seeds.parquet has no description"):
+        store.write_parquet(df, tmp_path / "seeds.parquet", table="seeds")
+    assert not (tmp_path / "seeds.parquet").exists()
+
+
+def test_empty_steps_table_is_written_with_the_dictionary(tmp_path):
+    store.write_parquet(pd.DataFrame(columns=tables.STEP_COLUMNS), tmp_path / "steps.parquet", table="steps")
+    assert pq.read_schema(tmp_path / "steps.parquet").field("ip_hv").metadata[b"unit"] == b"probability"
+
+
+def test_docs_outputs_md_is_generated():
+    assert (ROOT / "docs" / "outputs.md").read_text() == schema.render_outputs_doc(), \
+        "docs/outputs.md is out of date: run python3 scripts/gen_output_docs.py"
+    text = schema.render_outputs_doc()
+    for c in tables.SEED_COLUMNS + tables.STEP_COLUMNS:
+        assert f"| `{c}` |" in text

@@ -1,0 +1,264 @@
+"""The run-directory protocol (output/store.py): one owner, staged files, checked resume, recovery.
+
+Fault injection without JAX: a subprocess runs the save path (``RunDirectory`` + the real writers)
+with a fake result, so SIGKILL can hit any moment of it cheaply; tests/test_faults.py does the same
+through the real CLI.
+"""
+
+import json
+import os
+import pathlib
+import random
+import signal
+import stat
+import subprocess
+import sys
+import textwrap
+import time
+
+import pandas as pd
+import pytest
+
+from acslwl_jax.output import store
+
+CONFIG = {"experiment": {"n_seeds": 4, "t_max": 15, "seed": 0, "chunk_size": 0},
+          "surprise": {"alpha": 0.05, "detect_threshold": None}, "output": {"dir": "x", "figures": False}}
+
+# A fake job: lock, write several files slowly into the staging directory, commit. argv: dir, tag,
+# seconds to sleep between files, wait flag.
+FAKE_JOB = textwrap.dedent("""
+    import sys, time, pathlib
+    import pandas as pd
+    from acslwl_jax.output import store
+    out, tag, pause, wait = sys.argv[1], sys.argv[2], float(sys.argv[3]), sys.argv[4] == "1"
+    config = {"experiment": {"n_seeds": int(tag), "t_max": 15}, "output": {"dir": out}}
+    try:
+        with store.RunDirectory(out, config, wait=wait) as rd:
+            if rd.finished:
+                print("skipped"); sys.exit(0)
+            print("locked", flush=True)
+            n = int(tag)
+            for name in ("seeds", "steps"):
+                store.write_parquet(pd.DataFrame({"seed": range(n), "tag": [n] * n}), rd.staging / f"{name}.parquet")
+                time.sleep(pause)
+            store.write_json({"n_seeds": n}, rd.staging / "summary.json")
+            (rd.staging / "figures").mkdir()
+            store.atomic_write_bytes(rd.staging / "figures" / "a.png", b"png" * n)
+            time.sleep(pause)
+            store.write_json({"config": config}, rd.staging / "run.json")
+            rd.commit()
+    except store.RunDirError as err:
+        print(f"acslwl-run: error: {err}", file=sys.stderr); sys.exit(2)
+    print("done")
+""")
+
+
+def fake_job(out, tag, pause=0.0, wait=False, **kw):
+    return subprocess.Popen([sys.executable, "-c", FAKE_JOB, str(out), str(tag), str(pause), "1" if wait else "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def consistent(out: pathlib.Path) -> None:
+    """A finished directory holds one job's files: the manifest matches and every table agrees."""
+    assert store.verify(out) == []
+    n = json.loads((out / "summary.json").read_text())["n_seeds"]
+    for name in ("seeds", "steps"):
+        assert set(pd.read_parquet(out / f"{name}.parquet").tag) == {n}
+    assert (out / "figures" / "a.png").read_bytes() == b"png" * n
+    assert store.read_done(out)["config"]["experiment"]["n_seeds"] == n
+    assert not list(out.glob(store.STAGING_PREFIX + "*"))
+
+
+def test_commit_writes_done_last_with_a_manifest(tmp_path):
+    out = tmp_path / "run"
+    with store.RunDirectory(out, CONFIG) as rd:
+        assert not rd.finished and rd.staging.parent == out
+        store.write_json({"a": 1}, rd.staging / "summary.json")
+        assert not (out / "summary.json").exists() and not (out / "DONE").exists()
+        rd.commit()
+    done = store.read_done(out)
+    assert set(done["files"]) == {"summary.json"}
+    assert done["config_hash"] == store.config_hash(CONFIG)
+    assert store.verify(out) == []
+    (out / "summary.json").write_text("{}")
+    assert store.verify(out) == ["summary.json differs from the file DONE lists"]
+
+
+def test_resume_skips_the_same_config_and_touches_nothing(tmp_path):
+    out = tmp_path / "run"
+    with store.RunDirectory(out, CONFIG) as rd:
+        store.write_json({"a": 1}, rd.staging / "summary.json")
+        rd.commit()
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name != store.LOCK}
+    other_output = {**CONFIG, "output": {"dir": "elsewhere", "figures": True},
+                    "experiment": {**CONFIG["experiment"], "chunk_size": 32}}
+    with store.RunDirectory(out, other_output) as rd:
+        assert rd.finished and rd.staging is None
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.name != store.LOCK} == before
+
+
+def test_resume_with_another_config_names_the_keys(tmp_path):
+    out = tmp_path / "run"
+    with store.RunDirectory(out, CONFIG) as rd:
+        rd.commit()
+    changed = {**CONFIG, "experiment": {**CONFIG["experiment"], "t_max": 30, "seed": 1}}
+    with pytest.raises(store.ConfigMismatch) as info:
+        with store.RunDirectory(out, changed):
+            pass
+    assert info.value.keys == ["experiment.seed", "experiment.t_max"]
+    msg = str(info.value)
+    assert "experiment.t_max (finished: 15, now: 30)" in msg and "\n" not in msg
+
+
+def test_null_and_a_value_differ_in_the_hash():
+    a = {"surprise": {"detect_threshold": None}}
+    b = {"surprise": {"detect_threshold": 0.975}}
+    assert store.config_hash(a) != store.config_hash(b)
+    assert store.config_diff(a, b) == ["surprise.detect_threshold"]
+    assert store.config_hash({"output": {"dir": "a"}, "x": {"y": 1}}) == store.config_hash({"x": {"y": 1}})
+
+
+def test_resume_false_refuses_a_finished_directory(tmp_path):
+    out = tmp_path / "run"
+    with store.RunDirectory(out, CONFIG) as rd:
+        rd.commit()
+    with pytest.raises(store.RunDirError, match="refusing to overwrite"):
+        with store.RunDirectory(out, CONFIG, resume=False):
+            pass
+
+
+def test_a_raising_job_leaves_failed_and_no_done(tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(ZeroDivisionError):
+        with store.RunDirectory(out, CONFIG) as rd:
+            store.write_json({"a": 1}, rd.staging / "summary.json")
+            1 / 0  # noqa: B018
+    assert not (out / "DONE").exists() and not (out / "summary.json").exists()
+    failed = store.read_failed(out)
+    assert failed["error"] == "ZeroDivisionError" and "division by zero" in failed["message"]
+    assert not list(out.glob(store.STAGING_PREFIX + "*"))
+    with store.RunDirectory(out, CONFIG) as rd:  # the next attempt removes the marker
+        assert not (out / "FAILED").exists()
+        rd.commit()
+
+
+def test_leftovers_of_a_killed_job_are_cleaned_under_the_lock(tmp_path):
+    """Case 4 of issue 13: a killed learned run's phase1.json must not sit beside a later DONE."""
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "phase1.json").write_text("{}")  # a killed job's file (older protocol)
+    (out / ".staging-99999").mkdir()  # a dead process's staging directory
+    (out / ".staging-99999" / "seeds.parquet").write_text("x")
+    (out / ".seeds.parquet.abc.tmp").write_text("x")
+    (out / ".commit").write_text(json.dumps(["claims.json"]))  # an interrupted commit's journal
+    (out / "claims.json").write_text("{}")
+    (out / "notes.txt").write_text("the user's own file")
+    with store.RunDirectory(out, CONFIG) as rd:
+        store.write_json({"a": 1}, rd.staging / "summary.json")
+        rd.commit()
+    names = sorted(p.name for p in out.iterdir())
+    assert names == [".lock", "DONE", "notes.txt", "summary.json"]
+    assert store.verify(out) == []
+
+
+def test_second_owner_fails_at_once_or_waits(tmp_path):
+    out = tmp_path / "run"
+    with store.RunDirectory(out, CONFIG):
+        with pytest.raises(store.RunDirBusy, match=f"pid {os.getpid()}.*output.wait=true"):
+            with store.RunDirectory(out, CONFIG):
+                pass
+    p = fake_job(out, 3, pause=0.3)
+    assert p.stdout.readline().strip() == "locked"
+    t0 = time.monotonic()
+    waiter = fake_job(out, 3, wait=True)
+    assert waiter.wait(60) == 0 and p.wait(60) == 0
+    assert time.monotonic() - t0 > 0.3  # it queued behind the owner, then found the job finished
+    assert "skipped" in waiter.stdout.read()
+    consistent(out)
+
+
+def test_concurrent_jobs_exactly_one_finishes(tmp_path):
+    out = tmp_path / "run"
+    a = fake_job(out, 32, pause=0.5)
+    assert a.stdout.readline().strip() == "locked"
+    b = fake_job(out, 64)
+    _, err_b = b.communicate(timeout=60)
+    assert b.returncode == 2
+    assert err_b.strip().count("\n") == 0 and "is in use by another run" in err_b
+    assert a.wait(60) == 0
+    consistent(out)
+    assert json.loads((out / "summary.json").read_text())["n_seeds"] == 32
+
+
+def test_sigkill_at_random_moments_never_leaves_a_false_done(tmp_path):
+    """20 fake jobs killed at random moments (before the lock, while writing, while committing):
+    never a DONE beside inconsistent files; the next run finishes."""
+    rng = random.Random(13)
+    out = tmp_path / "run"
+    outcomes = {"done": 0, "unfinished": 0}
+    for i in range(20):
+        if (out / "DONE").exists():
+            (out / "DONE").unlink()  # start over: the next job must clean and rewrite everything
+        p = fake_job(out, rng.choice([3, 5, 8]), pause=0.02)
+        if i % 4 and p.stdout.readline().strip() == "locked":
+            time.sleep(rng.uniform(0.0, 0.15))  # inside the writes and the commit
+        else:
+            time.sleep(rng.uniform(0.0, 0.5))  # during start-up, before or at the lock
+        p.send_signal(signal.SIGKILL)
+        p.wait(30)
+        if (out / "DONE").exists():
+            outcomes["done"] += 1
+            consistent(out)
+        else:
+            outcomes["unfinished"] += 1
+            assert store.verify(out) == []
+    assert outcomes["unfinished"] > 0  # the kills did hit running jobs
+    if (out / "DONE").exists():
+        (out / "DONE").unlink()
+    last = fake_job(out, 5)
+    assert last.wait(60) == 0, last.stderr.read()
+    consistent(out)
+    assert sorted(p.name for p in out.iterdir()) == [".lock", "DONE", "figures", "run.json", "seeds.parquet",
+                                                     "steps.parquet", "summary.json"]
+
+
+def test_files_follow_the_umask(tmp_path):
+    old = os.umask(0o022)
+    try:
+        out = tmp_path / "run"
+        with store.RunDirectory(out, CONFIG) as rd:
+            store.write_parquet(pd.DataFrame({"a": [1]}), rd.staging / "seeds.parquet")
+            (rd.staging / "figures").mkdir()
+            store.atomic_write_bytes(rd.staging / "figures" / "f.png", b"x")
+            rd.commit()
+        for p in [out / "seeds.parquet", out / "DONE", out / store.LOCK, out / "figures" / "f.png"]:
+            assert stat.S_IMODE(p.stat().st_mode) == 0o644, p
+        assert stat.S_IMODE((out / "figures").stat().st_mode) == 0o755
+    finally:
+        os.umask(old)
+
+
+def test_unwritable_directories_fail_in_one_line(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(store.RunDirError, match=r"is not writable: Not a directory"):
+        store.check_writable(blocker / "x")
+    if os.geteuid() == 0:
+        pytest.skip("root ignores directory permissions")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        with pytest.raises(store.RunDirError, match="Permission denied"):
+            with store.RunDirectory(ro / "run", CONFIG):
+                pass
+    finally:
+        ro.chmod(0o755)
+
+
+def test_free_space_check(tmp_path, monkeypatch):
+    import shutil
+
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(100, 100 - 10, 10))
+    with pytest.raises(store.RunDirError, match="has 10 B free, the run needs about 1.0 KiB"):
+        store.check_free_space(tmp_path, 1024)
