@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Throughput benchmark on a GPU (< 5 min; installs nothing: needs a jax with a CUDA backend).
 #
+#   python3 -m pip install -e ".[cuda,bench]"   # once: JAX's CUDA 12 wheels (+ pgmpy)
 #   bash benchmarks/gpu.sh            # JSON into $OUT if set, else benchmarks/results/
 #
 # 1. the step loop with jit(vmap(rollout)) up to 65,536 seeds, EM (4,096 seeds), the phase-2
@@ -31,8 +32,8 @@ small="${SMALL:-4096}"
 
 timeout 200 python3 benchmarks/throughput.py --isa pinned --layouts vmap \
   --sizes "$sizes" --reps 5 --em-seeds "$small" --pipeline-seeds 1024 \
-  --profile-seeds "$small" --out "$out/throughput_gpu.json"
+  --profile-seeds "$small" --pgmpy-decisions 5 --out "$out/throughput_gpu.json"
 
 timeout 80 python3 benchmarks/throughput.py --isa pinned --layouts blocked --sizes "$small" \
-  --reps 3 --em-seeds "$small" --skip pipeline,profile --ref-seeds 2 --em-ref-seeds 4 \
+  --reps 3 --em-seeds "$small" --skip pipeline,profile --ref-seeds 2 --em-ref-seeds 4 --pgmpy-decisions 0 \
   --out "$out/throughput_gpu_blocked.json" || echo "blocked-layout run did not finish in time"

@@ -695,6 +695,25 @@ def bench_reference_em(data: em.Transitions, n_ref: int, n_literal: int) -> dict
     return out
 
 
+def bench_pgmpy(n_decisions: int) -> dict:
+    """pgmpy's time per decision (benchmarks/pgmpy_decision.py) on the benchmark model, or why not."""
+    if n_decisions <= 0:
+        return {"skipped": "--pgmpy-decisions 0"}
+    try:
+        import pgmpy_decision
+    except ImportError as err:  # pragma: no cover - pgmpy is in the [bench] extra
+        return {"skipped": f"pgmpy not installed ({err}); pip install -e '.[bench]'"}
+    try:
+        import pgmpy  # noqa: F401
+    except ImportError as err:
+        return {"skipped": f"pgmpy not installed ({err}); pip install -e '.[bench]'"}
+    out = pgmpy_decision.bench_decision(benchmark_model(), n_decisions)
+    print(f"  pgmpy decision (MEU over 55 actions + C_U): {out['median_s'] * 1e3:.2f} ms "
+          f"({out['decisions_per_s']:.0f}/s; EU within {out['max_abs_eu_diff_vs_engine']:.1e} of "
+          "the engine)", flush=True)
+    return out
+
+
 # ------------------------------------------------------------------------------------------
 # Report
 # ------------------------------------------------------------------------------------------
@@ -704,9 +723,13 @@ def summarise(result: dict) -> None:
     """Ratios against the reference and the targets (in place)."""
     ref_step = result["reference"]["step"]["seed_steps_per_s"]
     ref_em = result["reference"]["em"]["per_seed_s"]
+    pg = result["reference"].get("pgmpy") or {}
     for run in result["runs"]:
         for row in run["step"]:
             row["ratio_vs_numpy"] = row["seed_steps_per_s"] / ref_step
+            # A seed-step makes one decision and more (act, observe, four C_S tests, IP_HV).
+            row["ratio_vs_pgmpy"] = (row["seed_steps_per_s"] / pg["decisions_per_s"]
+                                     if "decisions_per_s" in pg else None)
         lit = result["reference"]["em"].get("literal")
         for row in run["em"]:
             row["ratio_vs_numpy"] = ref_em / row["per_seed_s"]
@@ -731,6 +754,7 @@ def summarise(result: dict) -> None:
             ok = None if v is None else (v < target if key == "pipeline_compile_s" else v >= target)
             targets[run["isa"]][key] = {"target": target, "value": v, "reached": ok}
         targets[run["isa"]]["step_layout"] = layout
+        targets[run["isa"]]["step_ratio_vs_pgmpy_4096"] = row.get("ratio_vs_pgmpy") if row else None
     result["targets"] = targets
 
 
@@ -756,6 +780,14 @@ def print_tables(result: dict) -> None:
     st = result["reference"]["step"]
     print(f"{'NumPy reference':22s} {'loop':8s} {st['n_seeds']:8d} {'-':>10s} {st['wall_s']:10.2f} "
           f"{st['seed_steps_per_s']:14.0f} {1.0:9.1f}")
+    pg = result["reference"].get("pgmpy") or {}
+    if "decisions_per_s" in pg:
+        print(f"{'pgmpy decision':22s} {'loop':8s} {pg['n_decisions']:8d} {'-':>10s} "
+              f"{pg['median_s']:10.4f} {pg['decisions_per_s']:14.0f} "
+              f"{pg['decisions_per_s'] / st['seed_steps_per_s']:9.2f}   (decisions/s: one VE query, "
+              "MEU over 55 actions, C_U; benchmarks/pgmpy_decision.py)")
+    else:
+        print(f"pgmpy: {pg.get('skipped', 'not run')}")
     print()
     e = result["reference"]["em"]
     if result["runs"][0]["em"]:
@@ -794,7 +826,10 @@ def print_tables(result: dict) -> None:
     print()
     for isa, ts in result["targets"].items():
         print(f"targets, {isa} (step: {ts['step_layout']} layout): " + "; ".join(
-            _target_text(k, v) for k, v in ts.items() if k != "step_layout"))
+            _target_text(k, v) for k, v in ts.items() if k not in ("step_layout", "step_ratio_vs_pgmpy_4096")))
+        if ts.get("step_ratio_vs_pgmpy_4096") is not None:
+            print(f"  engine seed-steps/s at 4,096 seeds / pgmpy decisions/s: "
+                  f"{ts['step_ratio_vs_pgmpy_4096']:,.0f}x")
     m = result["machine"]
     print(f"peak RSS {result['peak_rss_mb']:.0f} MiB; load average {m['loadavg_start']} -> "
           f"{m['loadavg_end']}; wall {result['wall_s']:.0f} s")
@@ -826,6 +861,9 @@ def parse_args(argv=None):
                    help="seeds of the NumPy EM (default 128)")
     p.add_argument("--em-literal-seeds", type=int, default=None,
                    help="seeds of the literal pure-Python EM of tests/em_reference.py (default 1)")
+    p.add_argument("--pgmpy-decisions", type=int, default=None,
+                   help="decisions timed with pgmpy (benchmarks/pgmpy_decision.py, the [bench] "
+                        "extra; default 20, smoke 1; 0 = skip)")
     p.add_argument("--pipeline-seeds", type=int, default=None,
                    help="n_seeds of the pipeline (default 1024)")
     p.add_argument("--profile-seeds", type=int, default=None,
@@ -855,6 +893,7 @@ def parse_args(argv=None):
                     t_max=10 if small else 100, ref_seeds=1 if small else 8,
                     em_seeds=32 if small else 4096, em_ref_seeds=2 if small else 128,
                     em_literal_seeds=1, pipeline_seeds=32 if small else 1024,
+                    pgmpy_decisions=1 if small else 20,
                     profile_seeds=32 if small else 4096)
     for k, v in defaults.items():
         if getattr(args, k) is None:
@@ -909,6 +948,8 @@ def main(argv=None) -> dict:
         "em": bench_reference_em(data, min(args.em_ref_seeds, args.em_seeds),
                                  args.em_literal_seeds),
     }
+    result["reference"]["pgmpy"] = bench_pgmpy(args.pgmpy_decisions)
+    checkpoint()
     if args.isa == "both" and jax.default_backend() == "cpu":
         result["runs"].append(unpinned_run(args))
     result["machine"]["loadavg_end"] = [round(v, 2) for v in os.getloadavg()]

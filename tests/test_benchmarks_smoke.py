@@ -81,4 +81,9 @@ def test_smoke_json_has_documented_fields(tmp_path):
         _has(res["targets"][isa], TARGETS | {"step_layout"}, f"targets {isa}")
         for key in TARGETS:
             _has(res["targets"][isa][key], {"target", "value", "reached"}, "target")
+    pg = res["reference"]["pgmpy"]
+    assert "decisions_per_s" in pg or "pgmpy not installed" in pg["skipped"]
+    if "decisions_per_s" in pg:  # the [bench] extra is installed: EU agrees with the engine
+        assert pg["max_abs_eu_diff_vs_engine"] < 1e-4 and pg["median_s"] > 0
+        assert res["runs"][0]["step"][0]["ratio_vs_pgmpy"] > 0
     assert "Phase-2 step" in proc.stdout and "NumPy reference" in proc.stdout
