@@ -24,6 +24,7 @@ TEST_MODES = ("per_step", "pooled")
 EM_METHODS = ("hard", "gradient")
 EM_INITS = ("threshold", "sample")
 EM_DATA = ("epoch", "cumulative")
+CALIBRATIONS = ("none", "model_world")
 PHASE1_ESTIMATORS = ("mle", "map")
 PRECISIONS = ("float32", "float64")
 MAP_BOUNDS = ("skip", "clip")
@@ -78,8 +79,30 @@ class AgentConfig:
     """The agent's initial DDN (SPEC §2)."""
 
     p: float = 0.2  # weight of SA vs SF in the HA transition (appendix)
+    # The rest of the appendix prior's constants (the prior family; SPEC §2 values by default):
+    l_left: float = 0.5  # L = P(BT'=0 | BT=1) for SA < 5 (a left step)
+    l_straight: float = 0.6  # L for SA = 5
+    l_right: float = 0.65  # L for SA > 5 (a right step)
+    c_straight: float = 0.99  # C = P(BT'=0 | BT=0) for SA = 5
+    c_aside: float = 0.95  # C for SA != 5
+    d_up: float = 0.0  # P(D'=j+1 | D=j), taken from the "stay" mass (the appendix: 0)
     initial_ddn: str = "paper"  # paper | learned (phase 1) | file (agent.cpt_file)
     cpt_file: str | None = None  # .npz with arrays cpt_D, cpt_HA, cpt_BT, cpt_TVF when initial_ddn=file
+
+
+@dataclass
+class UtilityConfig:
+    """The utility function's weights (SPEC §2, eq:utility_function; the paper's values by default).
+
+    U = depth D' + heading |HA'-5| + tvf TVF' - E if BT' = 0, else bump - E;
+    E = 2 + energy_scale (sqrt(sf) + sqrt(|sa-5|)).
+    """
+
+    depth: float = -2.0  # utility per D' category
+    heading: float = -1.0  # utility per unit of |HA' - 5|
+    tvf: float = 10.0  # utility of the target in view (TVF' = 1)
+    bump: float = -10.0  # base utility of every BT' = 1 outcome
+    energy_scale: float = 0.1  # the 0.1 of E_SF = 1 + 0.1 sqrt(sf) and E_SA = 1 + 0.1 sqrt(|sa-5|)
 
 
 @dataclass
@@ -92,6 +115,10 @@ class SurpriseConfig:
     detect_threshold: float | None = None  # IP_HV threshold of a latent event; None = 1 - alpha/2
     test: str = "per_step"  # per_step | pooled
     min_rejections: int = 1  # per_step: rejections at latent events needed to relate a variable
+    # model_world: the latent-event threshold and critical values are set by Monte Carlo under the
+    # agent's own model (engine/calibration.py), so that the epoch false-detection rate is alpha.
+    calibration: str = "none"  # none (thresholds from alpha, SPEC §4) | model_world (Monte Carlo, H0 = own model)
+    calibration_seeds: int = 4096  # model_world calibration: seeds (one epoch each)
 
 
 @dataclass
@@ -155,6 +182,7 @@ class Config:
     env: EnvConfig = field(default_factory=EnvConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
+    utility: UtilityConfig = field(default_factory=UtilityConfig)
     surprise: SurpriseConfig = field(default_factory=SurpriseConfig)
     em: EMConfig = field(default_factory=EMConfig)
     experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
@@ -265,6 +293,16 @@ def _validate(cfg: Config) -> None:
 
     agent = cfg.agent
     _interval("agent.p", agent.p, 0.0, 1.0)
+    for key in ("l_left", "l_straight", "l_right", "c_straight", "c_aside"):
+        _interval(f"agent.{key}", getattr(agent, key), 0.0, 1.0)
+    _interval("agent.d_up", agent.d_up, 0.0, 1.0 / 3.0)
+
+    u = cfg.utility
+    _interval("utility.depth", u.depth, -100.0, 0.0)
+    _interval("utility.heading", u.heading, -100.0, 0.0)
+    _interval("utility.tvf", u.tvf, 0.0, 100.0)
+    _interval("utility.bump", u.bump, -100.0, 100.0)
+    _interval("utility.energy_scale", u.energy_scale, 0.0, 10.0)
     _choice("agent.initial_ddn", agent.initial_ddn, INITIAL_DDNS)
     _check(agent.initial_ddn != "file" or bool(agent.cpt_file), "agent.cpt_file", agent.cpt_file,
            "must be a path to an .npz file when agent.initial_ddn=file")
@@ -277,6 +315,10 @@ def _validate(cfg: Config) -> None:
         _interval("surprise.detect_threshold", s.detect_threshold, 0.5, 1.0, hi_open=True)
     _choice("surprise.test", s.test, TEST_MODES)
     _positive_int("surprise.min_rejections", s.min_rejections)
+    _choice("surprise.calibration", s.calibration, CALIBRATIONS)
+    _positive_int("surprise.calibration_seeds", s.calibration_seeds, minimum=32)
+    _check(s.calibration == "none" or agent.initial_ddn != "learned", "surprise.calibration", s.calibration,
+           "model_world needs one initial DDN for all seeds (agent.initial_ddn=paper or file, not learned)")
 
     em = cfg.em
     _choice("em.method", em.method, EM_METHODS)

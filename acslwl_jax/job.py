@@ -152,7 +152,6 @@ def run_job(cfg: Config, out_dir: pathlib.Path, overrides: list[str] | None = No
     import jax
 
     from acslwl_jax.engine import experiment
-    from acslwl_jax.model import ddn as ddn_lib
     from acslwl_jax.output import tables
 
     t_start = time.perf_counter()
@@ -172,7 +171,7 @@ def run_job(cfg: Config, out_dir: pathlib.Path, overrides: list[str] | None = No
         store.write_json(learned.report, out_dir / "phase1.json")
         prior = None
     elif cfg.agent.initial_ddn == "paper":
-        prior = ddn_lib.paper_prior(cfg.agent.p)
+        prior = experiment.make_prior(cfg)
     batch = experiment.run_phase2(cfg, prior=prior, priors_per_seed=priors, progress=bar)
     if bar is not None:
         bar(None, None, None)
@@ -200,6 +199,7 @@ def run_job(cfg: Config, out_dir: pathlib.Path, overrides: list[str] | None = No
         # Simulated seed-steps (padding lanes and masked steps included) per second of phase 2,
         # the first call's compile included.
         "seed_steps_per_s": batch.timings["simulated_seed_steps"] / max(batch.timings["wall_s"], 1e-9),
+        "calibration": batch.timings.get("calibration"),
         **extra,
     }
     store.write_json(run_info, out_dir / "run.json")

@@ -114,6 +114,19 @@ ALLOWED: dict[str, Allowed] = {
                               "shapes, and that every column sums to 1)",
                               bad=(None, ""), good=("prior.npz",),
                               context=(("agent.initial_ddn", "file"),)),
+    "agent.l_left": _interval("[0, 1]", [-0.1, 1.1, NAN], [0.0, 1.0]),
+    "agent.l_straight": _interval("[0, 1]", [-0.1, 1.1], [0.0, 1.0]),
+    "agent.l_right": _interval("[0, 1]", [-0.1, 1.1], [0.0, 1.0]),
+    "agent.c_straight": _interval("[0, 1]", [-0.1, 1.1], [0.0, 1.0]),
+    "agent.c_aside": _interval("[0, 1]", [-0.1, 1.1], [0.0, 1.0]),
+    "agent.d_up": _interval("[0, 1/3] (so that every D column stays a distribution)", [-0.1, 0.34],
+                            [0.0, 0.3]),
+    # utility
+    "utility.depth": _interval("[-100, 0]", [0.5, -101.0, NAN], [-100.0, 0.0]),
+    "utility.heading": _interval("[-100, 0]", [0.5, -101.0], [-100.0, 0.0]),
+    "utility.tvf": _interval("[0, 100]", [-1.0, 101.0], [0.0, 100.0]),
+    "utility.bump": _interval("[-100, 100]", [-101.0, 101.0], [-100.0, 100.0]),
+    "utility.energy_scale": _interval("[0, 10]", [-0.1, 11.0], [0.0, 10.0]),
     # surprise
     "surprise.alpha": _interval("(0, 1)", [0.0, 1.0, -0.5], [1e-6, 0.5]),
     "surprise.p_floor": _interval("(0, 1e-3]", [0.0, 0.01], [1e-30, 1e-3]),
@@ -122,6 +135,8 @@ ALLOWED: dict[str, Allowed] = {
                                          bad=(0.4, 1.0, NAN), good=(None, 0.5, 0.99)),
     "surprise.test": choice("TEST_MODES"),
     "surprise.min_rejections": Allowed("an integer >= 1", bad=(0, 1.5, -2), good=(1, 3)),
+    "surprise.calibration": choice("CALIBRATIONS"),
+    "surprise.calibration_seeds": Allowed("an integer >= 32", bad=(0, 31, 2.5), good=(32, 4096)),
     # em
     "em.method": choice("EM_METHODS"),
     "em.init": choice("EM_INITS"),

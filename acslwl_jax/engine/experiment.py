@@ -32,7 +32,7 @@ import numpy as np
 from acslwl_jax.config import Config, detect_threshold
 from acslwl_jax.engine import rollout, world
 from acslwl_jax.model import ddn as ddn_lib
-from acslwl_jax.model import detection, em
+from acslwl_jax.model import detection, em, utility
 from acslwl_jax.types import Array
 from acslwl_jax.vocab import SA_STRAIGHT
 
@@ -135,14 +135,33 @@ def make_env_params(cfg: Config):
     )
 
 
+def prior_constants(cfg: Config) -> ddn_lib.PriorConstants:
+    """The appendix prior's constants of a configuration (``agent.*``, SPEC §2)."""
+    a = cfg.agent
+    return ddn_lib.PriorConstants(p=a.p, l_left=a.l_left, l_straight=a.l_straight, l_right=a.l_right,
+                                  c_straight=a.c_straight, c_aside=a.c_aside, d_up=a.d_up)
+
+
+def utility_weights(cfg: Config) -> utility.Utility:
+    """The utility weights of a configuration (``utility.*``, SPEC §2); static data."""
+    u = cfg.utility
+    return utility.Utility(depth=u.depth, heading=u.heading, tvf=u.tvf, bump=u.bump,
+                           energy_scale=u.energy_scale)
+
+
+def make_prior(cfg: Config) -> ddn_lib.DDN:
+    """The configured paper-family prior DDN (``agent.*``)."""
+    return ddn_lib.paper_prior(prior_constants(cfg))
+
+
 def make_params(cfg: Config) -> PhaseParams:
     """Numeric parameters of a configuration (host side, before tracing)."""
     s = cfg.surprise
     rp = rollout.make_rollout_params(make_env_params(cfg), s.p_floor, s.v_floor, s.alpha,
-                                     detect_threshold(s))
+                                     detect_threshold(s), utility_weights(cfg))
     return PhaseParams(rp, em.EMParams(jnp.asarray(cfg.em.kappa, float), jnp.asarray(cfg.em.tol, float)),
                        jnp.asarray(cfg.experiment.epoch_tol, float),
-                       world.make_world_params(cfg, env_params=rp.env))
+                       world.make_world_params(cfg, prior=make_prior(cfg), env_params=rp.env))
 
 
 def empty_transitions(n: int) -> em.Transitions:
@@ -216,7 +235,8 @@ def epoch_step(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, 
     else:
         trace = rollout.rollout(key_roll, carry.model, params.rollout, static.t_max)
     related = detection.related_variables(trace.reject, trace.s, trace.latent, params.rollout.alpha,
-                                          test=static.test, min_rejections=static.min_rejections)
+                                          test=static.test, min_rejections=static.min_rejections,
+                                          pooled_critical=params.rollout.pooled_critical)
     stats = summarise(trace, related)
     learning = ~carry.stopped
 
@@ -351,7 +371,13 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
     static = make_static(cfg)
     params = make_params(cfg)
     if prior is None and priors_per_seed is None:
-        prior = ddn_lib.paper_prior(cfg.agent.p)
+        prior = make_prior(cfg)
+    calib = None
+    if cfg.surprise.calibration == "model_world":
+        from acslwl_jax.engine import calibration
+
+        calib = calibration.calibrate(cfg, prior)
+        params = params._replace(rollout=calibration.apply(params.rollout, calib))
     n_seeds = cfg.experiment.n_seeds
     mesh = seed_mesh() if cfg.experiment.shard and jax.device_count() > 1 else None
     n_dev = 1 if mesh is None else mesh.size
@@ -419,5 +445,6 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
     trace = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *traces) if traces else None
     timings = {"wall_s": wall, "first_call_s": compile_s or 0.0, "n_chunks": n_chunks,
                "chunk_size": chunk,
-               "simulated_seed_steps": n_chunks * chunk * static.max_epochs * static.t_max}
+               "simulated_seed_steps": n_chunks * chunk * static.max_epochs * static.t_max,
+               "calibration": None if calib is None else calib.as_dict()}
     return BatchResult(summary, final, trace, timings, start)

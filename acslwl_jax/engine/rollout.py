@@ -26,21 +26,44 @@ from acslwl_jax.vocab import OBS_NAMES  # noqa: F401
 
 
 class RolloutParams(NamedTuple):
-    """Numeric parameters of a rollout (a pytree; can be vmapped over for grids)."""
+    """Numeric parameters of a rollout (a pytree; can be vmapped over for grids).
+
+    ``utility`` is static data (a registered static node: no leaves, its value selects the compiled
+    function). ``critical`` is None (the per-step test rejects at ``C_S >= z_{1-alpha/2}``) or the
+    calibrated per-variable critical values (``surprise.calibration=model_world``).
+    """
 
     env: env_lib.EnvParams
     p_floor: Array  # float scalar, SPEC §3
     v_floor: Array  # float scalar
     alpha: Array  # float scalar, level of the observation test
     detect_threshold: Array  # float scalar, IP_HV threshold of a latent event (SPEC §4)
+    utility: utility.Utility = utility.PAPER_UTILITY  # static: the utility weights (SPEC §2)
+    critical: Array | None = None  # float[4]: per-variable critical values of C_S, or None
+    pooled_critical: Array | None = None  # float[4]: critical values of |Z_X| (pooled test), or None
+    # float scalar: a latent event is C_U <= -cu_critical (calibrated; the same rule as IP_HV >=
+    # Phi(cu_critical), without float32 saturation of IP_HV near 1), or None: IP_HV >= detect_threshold
+    cu_critical: Array | None = None
 
 
 def make_rollout_params(env_params, p_floor=1e-12, v_floor=1e-12, alpha=0.05,
-                        detect_threshold=None) -> RolloutParams:
-    """Bundle rollout parameters; ``detect_threshold=None`` means ``1 - alpha/2`` (SPEC §4)."""
+                        detect_threshold=None, utility_weights=None, critical=None,
+                        pooled_critical=None, cu_critical=None) -> RolloutParams:
+    """Bundle rollout parameters; ``detect_threshold=None`` means ``1 - alpha/2`` (SPEC §4).
+
+    ``utility_weights`` (default the paper's) is a :class:`~acslwl_jax.model.utility.Utility`;
+    ``critical`` / ``pooled_critical``: optional float[4] critical values of the per-step test's
+    C_S and of the pooled test's |Z_X|, ``cu_critical`` the latent-event threshold on ``-C_U``
+    (``surprise.calibration=model_world``).
+    """
     thr = 1.0 - alpha / 2.0 if detect_threshold is None else detect_threshold
     f = jnp.asarray
-    return RolloutParams(env_params, f(p_floor, float), f(v_floor, float), f(alpha, float), f(thr, float))
+    w = utility.PAPER_UTILITY if utility_weights is None else utility_weights
+    crit = None if critical is None else f(critical, float)
+    pcrit = None if pooled_critical is None else f(pooled_critical, float)
+    cu = None if cu_critical is None else f(cu_critical, float)
+    return RolloutParams(env_params, f(p_floor, float), f(v_floor, float), f(alpha, float), f(thr, float),
+                         w, crit, pcrit, cu)
 
 
 class Trace(NamedTuple):
@@ -81,7 +104,7 @@ def step_surprises(model: ddn_lib.DDN, x: Array, action: Array, x_next: Array,
       dict with utility, c_u, ip_hv, c_s float[4], s float[4], p_value float[4], reject bool[4],
       latent bool.
     """
-    return step_surprises_from_tables(ddn_lib.step_tables(model), x, action, x_next, meu, params)
+    return step_surprises_from_tables(ddn_lib.step_tables(model, params.utility), x, action, x_next, meu, params)
 
 
 def step_surprises_from_tables(tables: ddn_lib.StepTables, x, action, x_next, meu, params):
@@ -93,20 +116,23 @@ def step_surprises_from_tables(tables: ddn_lib.StepTables, x, action, x_next, me
     product of the per-h columns (the predictive joint is a mixture of two products), then
     ``C_U`` (eq:Utility_surprise) and ``IP_HV`` (eq:probability_influence_HV).
     """
-    pf, vf = params.p_floor, params.v_floor
+    pf, vf, w = params.p_floor, params.v_floor, params.utility
     cols, ph = ddn_lib.predictive_by_hv_from_tables(tables, x, action)  # 4 x [2 (h), n_X]
     marginals = [c[0] * (1.0 - ph) + c[1] * ph for c in cols]
     s = jnp.stack([surprise.signed_information(m, x_next[i], pf, vf) for i, m in enumerate(marginals)])
     c_s = jnp.abs(s)  # C_S = |s| (eq:surprise_coefficient), computed once
-    p_u_h = utility.utility_distribution_factorised(*cols)  # [2 (h), G]
+    p_u_h = utility.utility_distribution_factorised(*cols, w=w)  # [2 (h), G]
     p_u = p_u_h[0] * (1.0 - ph) + p_u_h[1] * ph
-    u = utility.utility(x_next, action)
-    c_u = surprise.utility_surprise(p_u, utility.utility_group(x_next), u, meu, pf, vf)
+    u = utility.utility(x_next, action, w)
+    c_u = surprise.utility_surprise(p_u, utility.utility_group(x_next, w), u, meu, pf, vf)
     ip = surprise.influence_probability(c_u)
+    # Calibrated critical values replace z_{1-alpha/2} (static choice: None or an array).
+    reject = surprise.reject(c_s, params.alpha) if params.critical is None else c_s >= params.critical
     return dict(
         utility=u, c_u=c_u, ip_hv=ip, c_s=c_s, s=s,
-        p_value=surprise.p_value(c_s), reject=surprise.reject(c_s, params.alpha),
-        latent=detection.latent_events(c_u, ip, True, params.detect_threshold),
+        p_value=surprise.p_value(c_s), reject=reject,
+        latent=(detection.latent_events(c_u, ip, True, params.detect_threshold) if params.cu_critical is None
+                else (c_u < 0) & (c_u <= -params.cu_critical)),
     )
 
 
@@ -124,13 +150,13 @@ def rollout(key: Array, model: ddn_lib.DDN, params: RolloutParams, t_max: int) -
     """
     env_params = params.env
     state0 = env_lib.reset(key, env_params)
-    tables = ddn_lib.step_tables(model)  # the model is fixed during the epoch
+    tables = ddn_lib.step_tables(model, params.utility)  # the model is fixed during the epoch
 
     def body(state, t):
         key_act, key_env = jax.random.split(jax.random.fold_in(key, t))
         active = jnp.logical_not(state.done)
         x = spaces.discretize_observation(env_lib.observe(state, env_params), env_params)
-        action, meu = ddn_lib.argmax_action(ddn_lib.expected_utility_from_tables(tables, x))
+        action, meu = ddn_lib.argmax_action(ddn_lib.expected_utility_from_tables(tables, x, params.utility))
         value = spaces.action_to_continuous(key_act, action)
         new_state, info = env_lib.step(key_env, state, value, env_params)
         x_next = spaces.discretize_observation(env_lib.observe(new_state, env_params), env_params)

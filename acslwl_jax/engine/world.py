@@ -284,7 +284,7 @@ def world_rollout_with_latent(key: Array, model: ddn_lib.DDN, world: WorldParams
         x, done = carry
         key_act, key_world = jax.random.split(jax.random.fold_in(key, t))
         active = jnp.logical_not(done)
-        action, meu = ddn_lib.select_action(model, x)
+        action, meu = ddn_lib.select_action(model, x, params.utility)
         value = spaces.action_to_continuous(key_act, action)
         sampled, latent = sample_transition(key_world, truth, x, action)
         x_next = jnp.where(active, sampled, x)
@@ -406,20 +406,20 @@ def exact_rejection_probability(model: ddn_lib.DDN, x: Array, action: Array, alp
 
 
 def exact_latent_probability(model: ddn_lib.DDN, x: Array, action: Array, meu, threshold,
-                             p_floor=1e-12, v_floor=1e-12) -> Array:
+                             p_floor=1e-12, v_floor=1e-12, w: utility.Utility = utility.PAPER_UTILITY) -> Array:
     """Exact probability of a latent event (SPEC §4) at (x, a) when x' ~ the model.
 
     ``sum_g P_U(g) 1[C_U(g) < 0 and IP_HV(C_U(g)) >= threshold]`` over the utility values g.
 
     Args:
       model: the DDN; x: int32[4]; action: int32[2]; meu: MEU(t) of the action;
-      threshold: the IP_HV threshold; p_floor, v_floor: floors.
+      threshold: the IP_HV threshold; p_floor, v_floor: floors; w: the utility weights (static).
     Returns:
       float scalar.
     """
-    p_u = utility.utility_distribution(ddn_lib.predictive_joint(model, x, action))  # (G,)
+    p_u = utility.utility_distribution(ddn_lib.predictive_joint(model, x, action), w)  # (G,)
     g = p_u.shape[0]
-    values = utility.utility_values(action)  # (G,)
+    values = utility.utility_values(action, w)  # (G,)
     c_u = surprise.utility_surprise(jnp.broadcast_to(p_u, (g, g)), jnp.arange(g), values, meu,
                                     p_floor, v_floor)
     event = detection.latent_events(c_u, surprise.influence_probability(c_u), True, threshold)

@@ -26,6 +26,7 @@ computed exactly and factorised (see ``expected_utility``), never by sampling.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -119,26 +120,72 @@ def _ha_functions(p: float) -> dict:
     }
 
 
-def _paper_prior_np(p: float) -> tuple:
+@dataclasses.dataclass(frozen=True)
+class PriorConstants:
+    """The constants of the appendix prior (SPEC §2); the defaults are the paper's values.
+
+    Attributes (config keys ``agent.*``):
+      p: HA balance between SA and SF in the F functions (0.2).
+      l_left, l_straight, l_right: ``L = P(BT'=0 | BT=1)`` for SA < 5, SA = 5, SA > 5
+        (0.5, 0.6, 0.65).
+      c_straight, c_aside: ``C = P(BT'=0 | BT=0)`` for SA = 5 and SA != 5 (0.99, 0.95).
+      d_up: probability that D increases by one bin, ``P(D'=j+1 | D=j)`` for j = 0..3 (0: the
+        appendix gives D increases probability 0). Taken from the "stay" mass: for 1 <= j <= 3,
+        ``P(D'=j | D=j) = 1 - SF/6 - d_up``; from D = 0, ``P(D'=1) = 0.0001 + 0.9999 d_up``. In
+        [0, 1/3] so that every column stays a distribution (SF/6 <= 2/3).
+    """
+
+    p: float = 0.2
+    l_left: float = 0.5
+    l_straight: float = 0.6
+    l_right: float = 0.65
+    c_straight: float = 0.99
+    c_aside: float = 0.95
+    d_up: float = 0.0
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            name = "agent." + f.name
+            try:
+                v = float(getattr(self, f.name))
+            except (TypeError, jax.errors.ConcretizationTypeError) as e:
+                raise TypeError(
+                    f"{name} must be a concrete number (paper_prior is host-side), got {getattr(self, f.name)!r}"
+                ) from e
+            hi = 1.0 / 3.0 if f.name == "d_up" else 1.0
+            if not (np.isfinite(v) and 0.0 <= v <= hi):
+                raise ValueError(f"{name} must lie in [0, {'1/3' if f.name == 'd_up' else 1}], got {v}")
+            object.__setattr__(self, f.name, v)
+
+
+PAPER_PRIOR = PriorConstants()  # the appendix's values
+
+
+def _paper_prior_np(p: float | PriorConstants) -> tuple:
     """The four appendix CPTs as float64 arrays ``T[x_next, x_prev, sf, sa]`` (no HV axis)."""
+    k = p if isinstance(p, PriorConstants) else PriorConstants(p=p)
     sf = np.arange(N_SF, dtype=np.float64)[:, None] + np.zeros((1, N_SA))  # (5, 11)
     sa = np.arange(N_SA, dtype=np.float64)[None, :] + np.zeros((N_SF, 1))  # (5, 11)
 
-    # D: from D = j >= 1 one bin closer with prob SF/6, else stay; D = 0 is (almost) absorbing.
+    # D: from D = j >= 1 one bin closer with prob SF/6, else stay (or, with d_up, one bin farther);
+    # D = 0 is (almost) absorbing.
     t_d = np.zeros((N_D, N_D, N_SF, N_SA))
-    t_d[0, 0] = 0.9999
-    t_d[1, 0] = 0.0001
+    t_d[0, 0] = 0.9999 * (1.0 - k.d_up)
+    t_d[1, 0] = 0.0001 + 0.9999 * k.d_up
     for j in range(1, N_D):
+        up = k.d_up if j < N_D - 1 else 0.0
         t_d[j - 1, j] = sf / 6.0
-        t_d[j, j] = 1.0 - sf / 6.0
+        t_d[j, j] = 1.0 - sf / 6.0 - up if up else 1.0 - sf / 6.0
+        if j < N_D - 1:
+            t_d[j + 1, j] = up
 
     # HA: the printed matrix, entry by entry.
-    f = _ha_functions(p)
+    f = _ha_functions(k.p)
     t_ha = np.stack([np.stack([f[name] for name in row]) for row in _HA_LAYOUT])  # (11, 11, 5, 11)
 
     # BT: C = P(BT'=0 | BT=0), L = P(BT'=0 | BT=1).
-    c = np.where(sa == 5, 0.99, 0.95)
-    l_ = np.where(sa < 5, 0.5, np.where(sa == 5, 0.6, 0.65))
+    c = np.where(sa == 5, k.c_straight, k.c_aside)
+    l_ = np.where(sa < 5, k.l_left, np.where(sa == 5, k.l_straight, k.l_right))
     t_bt = np.stack([np.stack([c, l_]), np.stack([1.0 - c, 1.0 - l_])])  # (2, 2, 5, 11)
 
     # TVF: r = |SA - 5| / 5.
@@ -195,7 +242,7 @@ def _validate_tables_np(cpts, hv, atol: float, where: str) -> None:
             )
 
 
-def paper_prior(p: float = 0.2, dtype=None) -> DDN:
+def paper_prior(p: float | PriorConstants = 0.2, dtype=None) -> DDN:
     """The initial DDN of the paper (SPEC §2, paper appendix "Transition Probabilities").
 
     Built from the appendix formulas, column = value at t, row = value at t+1, SF and SA the
@@ -217,27 +264,24 @@ def paper_prior(p: float = 0.2, dtype=None) -> DDN:
     - BT: from 0: [C, 1-C], C = 0.99 if SA = 5 else 0.95; from 1: [L, 1-L], L = 0.5 (SA<5),
       0.6 (SA=5), 0.65 (SA>5).
 
+    Every constant is a field of :class:`PriorConstants` (the prior family of issue #15; config
+    ``agent.*``); with the defaults the tables are the appendix's exactly (bit for bit).
+
     The HV slice h=1 is a copy of h=0, ``hv`` is all zeros and both masks are False (no HV).
     The tables are validated host-side (float64) before returning: every column sums to 1 within
     1e-6 and every entry lies in [0, 1].
 
     Args:
-      p: the HA balance between SA and SF (config ``agent.p``), a concrete number in [0, 1].
+      p: the HA balance between SA and SF (config ``agent.p``), a concrete number in [0, 1], or a
+        :class:`PriorConstants` holding every constant of the prior.
       dtype: float dtype of the tables (default: JAX's default float, float32 unless x64).
     Returns:
       ``DDN`` with cpts of shapes (5,5,5,11,2), (11,11,5,11,2), (2,2,5,11,2), (2,2,5,11,2).
     Raises:
-      ValueError: if ``agent.p`` is not in [0, 1].
+      ValueError: if a constant is out of its range (``agent.p`` not in [0, 1], ...).
     """
-    try:
-        p = float(p)
-    except (TypeError, jax.errors.ConcretizationTypeError) as e:
-        raise TypeError(
-            f"agent.p must be a concrete number (paper_prior is host-side), got {p!r}"
-        ) from e
-    if not (np.isfinite(p) and 0.0 <= p <= 1.0):
-        raise ValueError(f"agent.p must lie in [0, 1], got {p}")
-    tables = tuple(np.repeat(t[..., None], N_HV, axis=-1) for t in _paper_prior_np(p))
+    constants = p if isinstance(p, PriorConstants) else PriorConstants(p=p)
+    tables = tuple(np.repeat(t[..., None], N_HV, axis=-1) for t in _paper_prior_np(constants))
     _validate_tables_np(tables, None, atol=1e-6, where="paper_prior")
     dtype = jnp.result_type(float) if dtype is None else dtype
     return DDN(
@@ -414,22 +458,23 @@ class StepTables(NamedTuple):
     hv: Array  # float[5, 11, 2, 2]   P(HV=1 | x_t)
 
 
-def step_tables(model: DDN) -> StepTables:
+def step_tables(model: DDN, w: _u.Utility = _u.PAPER_UTILITY) -> StepTables:
     """Expected-utility terms and transposed CPTs of a model (SPEC §2 "MEU").
 
-    ``depth[d, a, h] = sum_{d'} -2 d' T_D[d', d, a, h]``,
-    ``heading[ha, a, h] = sum_{ha'} -|ha' - 5| T_HA[ha', ha, a, h]``,
+    ``depth[d, a, h] = sum_{d'} w_D d' T_D[d', d, a, h]``,
+    ``heading[ha, a, h] = sum_{ha'} w_HA |ha' - 5| T_HA[ha', ha, a, h]`` (w_D = -2, w_HA = -1),
     ``bt0 = T_BT[0]``, ``tvf1 = T_TVF[1]``.
 
     Args:
       model: a ``DDN``.
+      w: the utility weights (static).
     Returns:
       a :class:`StepTables`.
     """
     c_d, c_ha, c_bt, c_tvf = model.cpts
     dt = c_d.dtype
-    w_d = _u.W_DEPTH * np.arange(N_D)
-    w_ha = _u.W_HEADING * np.abs(np.arange(N_HA) - _u.HA_CENTRE)
+    w_d = w.depth * np.arange(N_D)
+    w_ha = w.heading * np.abs(np.arange(N_HA) - _u.HA_CENTRE)
     # Sums over x' (the major axis) as unrolled multiply-adds of contiguous slices: XLA:CPU emits a
     # major-axis reduction as a strided scalar loop (96 vs 7.8 us per seed-epoch, docs/performance.md).
     depth = sum(jnp.asarray(w_d[i], dt) * c_d[i] for i in range(N_D))
@@ -441,16 +486,17 @@ def step_tables(model: DDN) -> StepTables:
     )
 
 
-def expected_utility_from_tables(tables: StepTables, x) -> Array:
+def expected_utility_from_tables(tables: StepTables, x, w: _u.Utility = _u.PAPER_UTILITY) -> Array:
     """``EU[sf, sa]`` of the observed x_t from precomputed :class:`StepTables` (see
-    :func:`expected_utility` for the maths). float[5, 11]."""
+    :func:`expected_utility` for the maths; ``tables`` must come from ``step_tables(model, w)``).
+    float[5, 11]."""
     x = jnp.asarray(x)
-    good = tables.depth[x[0]] + tables.heading[x[1]] + _u.W_TVF * tables.tvf1[x[3]]
+    good = tables.depth[x[0]] + tables.heading[x[1]] + w.tvf * tables.tvf1[x[3]]
     p_bt0 = tables.bt0[x[2]]
-    eu_h = p_bt0 * good + (1.0 - p_bt0) * _u.BUMP_UTILITY  # (5, 11, 2) over (sf, sa, h)
+    eu_h = p_bt0 * good + (1.0 - p_bt0) * w.bump  # (5, 11, 2) over (sf, sa, h)
     ph = tables.hv[x[0], x[1], x[2], x[3]]
     eu = eu_h[..., 0] * (1.0 - ph) + eu_h[..., 1] * ph
-    return eu - jnp.asarray(_u.ENERGY_TABLE, dtype=eu.dtype)
+    return eu - jnp.asarray(w.tables().energy, dtype=eu.dtype)
 
 
 def predictive_from_tables(tables: StepTables, x, action) -> tuple:
@@ -470,14 +516,15 @@ def predictive_by_hv_from_tables(tables: StepTables, x, action) -> tuple:
     return tuple(c[x[i], action[0], action[1]] for i, c in enumerate(tables.columns)), ph
 
 
-def expected_utility(model: DDN, x) -> Array:
+def expected_utility(model: DDN, x, w: _u.Utility = _u.PAPER_UTILITY) -> Array:
     """Expected utility of all 55 joint actions (paper §5.1.1 eq:MEU, SPEC §2), exact, factorised.
 
     Given HV = h the next observation variables are independent, and the utility
-    (eq:utility_function) is ``1[BT'=0] (-2 D' - |HA'-5| + 10 TVF') - 10 * 1[BT'=1] - E(a)``, so::
+    (eq:utility_function) is ``1[BT'=0] (w_D D' + w_HA |HA'-5| + w_TVF TVF') + w_BT 1[BT'=1] - E(a)``
+    (paper: w = (-2, -1, 10, -10)), so::
 
-        E[U | x_t, a, h] = P(BT'=0 | h) (E[-2 D' | h] + E[-|HA'-5| | h] + 10 P(TVF'=1 | h))
-                           + P(BT'=1 | h) (-10)
+        E[U | x_t, a, h] = P(BT'=0 | h) (E[w_D D' | h] + E[w_HA |HA'-5| | h] + w_TVF P(TVF'=1 | h))
+                           + P(BT'=1 | h) w_BT
         EU(a) = sum_h P(HV=h | x_t) E[U | x_t, a, h] - E_SF(sf) - E_SA(sa),
 
     with every expectation taken under the CPT columns of x_t. This is exactly
@@ -488,10 +535,11 @@ def expected_utility(model: DDN, x) -> Array:
     Args:
       model: a ``DDN``.
       x: int32[4], x_t ordered (D, HA, BT, TVF).
+      w: the utility weights (static).
     Returns:
       float[5, 11], ``EU[sf, sa]``.
     """
-    return expected_utility_from_tables(step_tables(model), x)
+    return expected_utility_from_tables(step_tables(model, w), x, w)
 
 
 def argmax_action(eu) -> tuple:
@@ -510,7 +558,7 @@ def argmax_action(eu) -> tuple:
     return action, meu
 
 
-def select_action(model: DDN, x) -> tuple:
+def select_action(model: DDN, x, w: _u.Utility = _u.PAPER_UTILITY) -> tuple:
     """MEU action (paper §5.1.1 eq:MEU): ``a* = argmax_a EU(a)``, ``MEU(t) = EU(a*)``.
 
     Ties go to the lowest flat index ``sf * 11 + sa`` (SPEC §2).
@@ -518,7 +566,8 @@ def select_action(model: DDN, x) -> tuple:
     Args:
       model: a ``DDN``.
       x: int32[4], x_t ordered (D, HA, BT, TVF).
+      w: the utility weights (static).
     Returns:
       ``(action, meu)``: int32[2] (sf, sa) and a float scalar.
     """
-    return argmax_action(expected_utility(model, x))
+    return argmax_action(expected_utility(model, x, w))

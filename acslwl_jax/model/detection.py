@@ -49,13 +49,15 @@ def pooled_statistics(s: Array, events: Array) -> Array:
 
 
 def related_variables(reject: Array, s: Array, events: Array, alpha, *, test: str = "per_step",
-                      min_rejections: int = 1) -> Array:
+                      min_rejections: int = 1, pooled_critical=None) -> Array:
     """Observation variables related to the latent variable in this epoch (SPEC §4).
 
     Args:
       reject: bool[T, 4] per-step test rejections; s: float[T, 4]; events: bool[T] latent events.
       alpha: test level (pooled mode); test: ``per_step`` | ``pooled`` (static);
       min_rejections: per-step mode threshold (static or traced int).
+      pooled_critical: optional float[4] critical values of ``|Z_X|`` (calibrated); default
+        ``z_{1-alpha/2}`` for every variable.
 
     Returns:
       bool[4] over (D, HA, BT, TVF); all False when the epoch has no latent event.
@@ -64,7 +66,8 @@ def related_variables(reject: Array, s: Array, events: Array, alpha, *, test: st
         related = rejection_counts(reject, events) >= min_rejections
     elif test == "pooled":
         z = pooled_statistics(s, events)
-        related = jnp.abs(z) >= surprise.z_critical(alpha)
+        crit = surprise.z_critical(alpha) if pooled_critical is None else pooled_critical
+        related = jnp.abs(z) >= crit
     else:
         raise ValueError(f"surprise.test must be per_step or pooled, got {test!r}")
     return related & jnp.any(events)
