@@ -499,7 +499,8 @@ def bench_ablation(n: int, t_max: int, rounds: int, data: em.Transitions, layout
     """The step loop and EM with one part replaced at a time (min of interleaved rounds).
 
     Step: ``engine``; ``previous: major-axis table sums`` (:func:`tables_major_axis_sums`, the
-    step tables before commit 43776e0); ``stand-in: X`` (part X replaced by a same-shape, nearly
+    step tables before commit 43776e0); ``previous: K spike boxes`` (BarrierImpact's slab test
+    against every spike's box instead of their union, before commit 49ad3c2); ``stand-in: X`` (part X replaced by a same-shape, nearly
     free function: its saving is an upper bound of what X costs, XLA then also drops what only X
     used); ``all stand-ins``.
     EM: ``engine`` (as run_phase2 calls it: without the per-iteration MAP objective when the
@@ -515,7 +516,9 @@ def bench_ablation(n: int, t_max: int, rounds: int, data: em.Transitions, layout
     keys = experiment.seed_keys(0, 0, n)
     stand = _stand_ins()
     variants = {"engine": [], "previous: major-axis table sums":
-                [(ddn, "step_tables", tables_major_axis_sums)]}
+                [(ddn, "step_tables", tables_major_axis_sums)],
+                # BarrierImpact against the 28 spike boxes instead of their union (before 49ad3c2).
+                "previous: K spike boxes": [(env, "fence_boxes", env.spike_boxes)]}
     variants.update({f"stand-in: {k}": v for k, v in stand.items()})
     variants["all stand-ins"] = [r for k in ("step_tables", "EU per step", "surprises", "env.step")
                                  for r in stand[k]]
