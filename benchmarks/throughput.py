@@ -500,9 +500,9 @@ def bench_ablation(n: int, t_max: int, rounds: int, data: em.Transitions, layout
 
     Step: ``engine``; ``previous: major-axis table sums`` (:func:`tables_major_axis_sums`, the
     step tables before commit 43776e0); ``previous: K spike boxes`` (BarrierImpact's slab test
-    against every spike's box instead of their union, before commit 49ad3c2); ``stand-in: X`` (part X replaced by a same-shape, nearly
-    free function: its saving is an upper bound of what X costs, XLA then also drops what only X
-    used); ``all stand-ins``.
+    against every spike's box instead of their union, before commit 49ad3c2); ``stand-in: X``
+    (part X replaced by a same-shape, nearly free function: its saving is an upper bound of what X
+    costs, XLA then also drops what only X used); ``all stand-ins``.
     EM: ``engine`` (as run_phase2 calls it: without the per-iteration MAP objective when the
     engine has ``track_objective``); ``with objective trace`` (``track_objective=True``, the
     tests' setting) and ``previous: log_prior two-stage sums`` (:func:`log_prior_two_stage`,

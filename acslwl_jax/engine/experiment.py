@@ -346,14 +346,14 @@ class BatchResult(NamedTuple):
     """Host-side (numpy) results of a batch; leading axes (n_seeds, max_epochs)."""
 
     summary: EpochSummary  # each field [n_seeds, max_epochs, ...]
-    final: SeedCarry  # the final carry (without the data buffer) per seed, [n_seeds, ...]
+    final: SeedCarry  # the final carry per seed, [n_seeds, ...] (data and prior are None)
     traces: rollout.Trace  # [n_traced, max_epochs, t_max, ...] of the first trace_seeds seeds
     timings: dict
     seed_start: int = 0  # global index of row 0 (``experiment.seed_start``)
 
 
 def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: ddn_lib.DDN | None = None,
-               progress: Callable | None = None) -> BatchResult:
+               progress: Callable | None = None, sink: Callable | None = None) -> BatchResult:
     """Run phase 2 for seeds ``[seed_start, seed_start + n_seeds)`` (``cfg.experiment``), in chunks.
 
     Seed ``i``'s key is ``fold_in(PRNGKey(experiment.seed), i)`` with ``i`` the global index, so a
@@ -364,9 +364,13 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
       prior: the initial DDN shared by all seeds (default: the paper prior with ``agent.p``).
       priors_per_seed: optional per-seed initial DDNs (leading axis n_seeds), e.g. from phase 1.
       progress: optional callable ``progress(done_units, total_units, text)`` for a progress bar.
+      sink: optional callable receiving each chunk's results as a :class:`BatchResult` of its seeds
+        (``seed_start`` = the chunk's first global seed, ``timings`` None) in seed order; the chunks
+        are then not kept (streaming: :class:`acslwl_jax.output.stream.StreamWriter`).
 
     Returns:
-      a :class:`BatchResult` of numpy arrays.
+      a :class:`BatchResult` of numpy arrays; with ``sink``, only its ``timings`` (the other
+      fields are None).
     """
     static = make_static(cfg)
     params = make_params(cfg)
@@ -435,14 +439,26 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
             if progress is not None:
                 progress(c * static.max_epochs + e + 1, total_units,
                          f"seeds {base + lo + a}-{base + hi - 1} epoch {e + 1}/{static.max_epochs}")
-        summaries.append(jax.tree.map(lambda *x: np.stack(x, axis=1), *per_epoch))
-        finals.append(jax.device_get(jax.tree.map(lambda x, a=a, b=b: x[a:b], carry._replace(data=None))))
-        if trace_epochs:
-            traces.append(jax.tree.map(lambda *x: np.stack(x, axis=1), *trace_epochs))
+        chunk_summary = jax.tree.map(lambda *x: np.stack(x, axis=1), *per_epoch)
+        # The final carry without the data buffer and the prior (the initial model, 70 KB a seed).
+        chunk_final = jax.device_get(jax.tree.map(lambda x, a=a, b=b: x[a:b],
+                                                  carry._replace(data=None, prior=None)))
+        chunk_trace = jax.tree.map(lambda *x: np.stack(x, axis=1), *trace_epochs) if trace_epochs else None
+        del carry, per_epoch, trace_epochs
+        if sink is not None:
+            sink(BatchResult(chunk_summary, chunk_final, chunk_trace, None, base + lo + a))
+            continue
+        summaries.append(chunk_summary)
+        finals.append(chunk_final)
+        if chunk_trace is not None:
+            traces.append(chunk_trace)
     wall = time.perf_counter() - t0
-    summary = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *summaries)
-    final = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *finals)
-    trace = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *traces) if traces else None
+    if sink is None:
+        summary = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *summaries)
+        final = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *finals)
+        trace = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *traces) if traces else None
+    else:
+        summary = final = trace = None
     timings = {"wall_s": wall, "first_call_s": compile_s or 0.0, "n_chunks": n_chunks,
                "chunk_size": chunk,
                "simulated_seed_steps": n_chunks * chunk * static.max_epochs * static.t_max,

@@ -61,7 +61,7 @@ from acslwl_jax.output.tables import override_columns, swept_columns  # noqa: F4
 AGGREGATE_FILE = "aggregate.parquet"
 DONE = "DONE"
 # Files whose presence marks a directory as a job (finished or not).
-JOB_MARKERS = (".hydra", "run.json", "seeds.parquet", "steps.parquet", "summary.json", "cpts.npz",
+JOB_MARKERS = (".hydra", "run.json", "seeds.parquet", "steps.parquet", "summary.json", "cpts.npz", "cpts",
                store.JOURNAL)
 FAILED = store.FAILED
 # Keys that never become columns: where and how a job wrote its files.
@@ -341,7 +341,8 @@ def merge_shards(job_dirs: Iterable[os.PathLike]) -> tuple[pd.DataFrame, dict]:
       over all of them (what that run's ``summary.json`` would hold: rates with Wilson intervals).
 
     Raises:
-      AggregateError: a directory is not a finished job, lacks ``cpts.npz``, or the ranges overlap.
+      AggregateError: a directory is not a finished job, lacks its CPTs (``cpts.npz`` or the
+        streamed ``cpts/`` shards), or the ranges overlap.
     """
     from acslwl_jax.output import tables
 
@@ -352,11 +353,13 @@ def merge_shards(job_dirs: Iterable[os.PathLike]) -> tuple[pd.DataFrame, dict]:
             raise AggregateError(f"{d} is not a finished job (no DONE)")
         seeds, _ = _read_job(d)
         try:
-            with np.load(d / "cpts.npz") as z:
-                cpts = {k: z[k] for k in ("hv", "cpt_BT", "structure")}
-                cpts["seed"] = z["seed"] if "seed" in z.files else np.sort(seeds.seed.unique())
+            from acslwl_jax.output import stream
+
+            cpts = stream.read_cpts(d, keys=("hv", "cpt_BT", "structure"))
+            if "seed" not in cpts or len(cpts["seed"]) != seeds.seed.nunique():
+                cpts["seed"] = np.sort(seeds.seed.unique())
         except Exception as err:  # noqa: BLE001
-            raise AggregateError(f"cannot read {d / 'cpts.npz'}: {type(err).__name__}: {err}") from None
+            raise AggregateError(f"cannot read the CPTs of {d}: {type(err).__name__}: {err}") from None
         parts.append((seeds, cpts, d))
     if not parts:
         raise AggregateError("merge_shards needs at least one job directory")

@@ -56,7 +56,7 @@ JOURNAL = ".commit"
 STAGING_PREFIX = ".staging-"
 # Entries a job of this package writes into a run directory; only these (and the entries named by an
 # interrupted commit's journal) are ever removed from an unfinished directory.
-RESULT_NAMES = ("seeds.parquet", "steps.parquet", "cpts.npz", "summary.json", "run.json",
+RESULT_NAMES = ("seeds.parquet", "steps.parquet", "cpts.npz", "cpts", "summary.json", "run.json",
                 "phase1_edges.parquet", "phase1.json", "figures", ".hydra", FAILED, JOURNAL)
 # Keys left out of the configuration hash: where and how results are written, and the chunking and
 # sharding of the seed axis (per-seed numbers do not depend on them: docs/model-choices.md).

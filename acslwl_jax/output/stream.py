@@ -1,0 +1,182 @@
+"""Streaming run outputs: a run's tables and per-seed CPTs written chunk by chunk.
+
+With ``experiment.chunk_size`` the engine hands every chunk of seeds to a sink
+(``experiment.run_phase2(..., sink=...)``) instead of concatenating all chunks in memory;
+:class:`StreamWriter` is that sink. Per chunk it appends
+
+* the chunk's rows of ``seeds.parquet`` and ``steps.parquet`` as parquet row groups
+  (``pyarrow.parquet.ParquetWriter``; the schema and data dictionary of
+  :func:`acslwl_jax.output.schema.to_arrow`);
+* the chunk's final models as one CPT shard ``cpts/part-NNNNNN.npz`` (the arrays of ``cpts.npz``,
+  :data:`CPT_KEYS`, for the chunk's seeds, ``seed`` holding their global indices);
+
+and keeps only what the run summary needs (:func:`acslwl_jax.output.tables.summarise_run`): the
+seeds-table columns it reads (:data:`SUMMARY_COLUMNS`, a few bytes per seed and epoch), the
+``P(HV=1 | BT_t, D_t)`` slice of the HV CPT (10 numbers per seed) and the action-averaged BT CPT
+(8 numbers per seed) instead of the full CPTs (70 KB per seed). So the peak memory of a run grows with
+``chunk_size`` and only by ~0.2 KB per seed with ``n_seeds``, and the files and the summary are those
+of the in-memory path (``tests/test_stream.py``): the same rows, the same CPTs, the same summary.
+
+Read the CPTs of either layout (one ``cpts.npz`` or the shards) with :func:`read_cpts`.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+import pandas as pd
+
+from acslwl_jax.output import store, tables
+
+CPT_KEYS = ("hv", "cpt_D", "cpt_HA", "cpt_BT", "cpt_TVF", "structure", "detect_epoch", "seed")
+CPT_DIR = "cpts"
+SUMMARY_COLUMNS = ("seed", "epoch", "detected", "related_set", "hv_active", "reached", "bumps", "steps",
+                   "right_share", "aside_share", "mean_forward", "mean_cs_D", "mean_cs_HA", "mean_cs_BT",
+                   "mean_cs_TVF", "mean_abs_cu", "n_latent")
+
+
+def cpt_arrays(batch) -> dict[str, np.ndarray]:
+    """The arrays of ``cpts.npz`` of a :class:`~acslwl_jax.engine.experiment.BatchResult` (or chunk).
+
+    ``hv`` float[n, 5, 11, 2, 2]; ``cpt_X`` float[n, |X|, |X|, 5, 11, 2]; ``structure`` bool[n, 4]
+    (the final HV parents = children); ``detect_epoch`` int[n]; ``seed`` int[n] (global indices).
+    """
+    final = batch.final
+    structure = np.asarray(final.related) & np.asarray(final.hv_on)[:, None]
+    n = structure.shape[0]
+    cpts = [np.asarray(c) for c in final.model.cpts]
+    return {"hv": np.asarray(final.model.hv), "cpt_D": cpts[0], "cpt_HA": cpts[1], "cpt_BT": cpts[2],
+            "cpt_TVF": cpts[3], "structure": structure, "detect_epoch": np.asarray(final.detect_epoch),
+            "seed": np.arange(batch.seed_start, batch.seed_start + n)}
+
+
+def summary_inputs(seeds: pd.DataFrame, cpts: dict) -> tuple[pd.DataFrame, np.ndarray, np.ndarray, np.ndarray]:
+    """What :func:`tables.summarise_run` reads, reduced to a few hundred bytes per seed.
+
+    Returns ``(seeds columns, hv, bt, structure)`` where ``hv`` keeps only ``[:, :, 0:1, :, 0:1]``
+    (the summary's ``P(HV=1 | BT_t, D_t)`` at HA_t = 0, TVF_t = 0) and ``bt`` is the BT CPT averaged
+    over the 55 actions with the axes kept (``mean(axis=(-3, -2), keepdims=True)``); passed to
+    ``summarise_run`` they give exactly the summary of the full arrays (the same per-seed means).
+    """
+    hv = np.ascontiguousarray(cpts["hv"][:, :, 0:1, :, 0:1])
+    bt = np.asarray(cpts["cpt_BT"]).mean(axis=(-3, -2), keepdims=True)
+    return seeds[list(SUMMARY_COLUMNS)], hv, bt, np.asarray(cpts["structure"], bool)
+
+
+class StreamWriter:
+    """Sink of the engine's chunks: appends parquet row groups and CPT shards into ``directory``.
+
+    Usage::
+
+        writer = StreamWriter(rd.staging)          # e.g. a RunDirectory's staging folder
+        batch = experiment.run_phase2(..., sink=writer.add)
+        summary = writer.close()                   # seeds.parquet, steps.parquet, cpts/ complete
+
+    Args:
+      directory: where ``seeds.parquet``, ``steps.parquet`` and ``cpts/`` are written.
+    """
+
+    def __init__(self, directory: os.PathLike):
+        self.dir = pathlib.Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self._writers: dict = {}
+        self._part = 0
+        self._seeds: list[pd.DataFrame] = []
+        self._hv: list[np.ndarray] = []
+        self._bt: list[np.ndarray] = []
+        self._structure: list[np.ndarray] = []
+        self.n_seeds = 0
+        self.closed = False
+
+    def _append(self, name: str, df: pd.DataFrame) -> None:
+        import pyarrow.parquet as pq
+
+        from acslwl_jax.output import schema
+
+        table = schema.to_arrow(df, name)
+        writer = self._writers.get(name)
+        if writer is None:
+            writer = pq.ParquetWriter(self.dir / f"{name}.parquet", table.schema)
+            self._writers[name] = writer
+        writer.write_table(table.cast(writer.schema))
+
+    def add(self, chunk) -> None:
+        """Write one chunk (a :class:`~acslwl_jax.engine.experiment.BatchResult` of its seeds)."""
+        seeds = tables.seeds_table(chunk)
+        self._append("seeds", seeds)
+        if chunk.traces is not None:
+            self._append("steps", tables.steps_table(chunk))
+        cpts = cpt_arrays(chunk)
+        shard = self.dir / CPT_DIR / f"part-{self._part:06d}.npz"
+        store.write_npz(shard, **cpts)
+        self._part += 1
+        s, hv, bt, structure = summary_inputs(seeds, cpts)
+        self._seeds.append(s)
+        self._hv.append(hv)
+        self._bt.append(bt)
+        self._structure.append(structure)
+        self.n_seeds += len(structure)
+
+    def close(self) -> dict:
+        """Finish the files and return the run summary over every seed written."""
+        if "steps" not in self._writers:  # no traced seeds: an empty table with the schema
+            self._append("steps", tables.steps_table(_NoTraces()))
+        for w in self._writers.values():
+            w.close()
+        self.closed = True
+        seeds = pd.concat(self._seeds, ignore_index=True)
+        return tables.summarise_run(seeds, np.concatenate(self._hv), np.concatenate(self._bt),
+                                    np.concatenate(self._structure))
+
+    def abort(self) -> None:
+        """Close the open files after a failure (the caller discards the directory)."""
+        for w in self._writers.values():
+            try:
+                w.close()
+            except Exception:  # noqa: BLE001 - best effort on the way out
+                pass
+        self.closed = True
+
+
+class _NoTraces:
+    traces = None
+    seed_start = 0
+
+
+def read_cpts(run_dir: os.PathLike, keys: Sequence[str] | None = None,
+              seeds: Iterable[int] | None = None) -> dict[str, np.ndarray]:
+    """The final CPT arrays of a run directory, from ``cpts.npz`` or the shards ``cpts/part-*.npz``.
+
+    Args:
+      run_dir: a run directory.
+      keys: the arrays to read (default all of :data:`CPT_KEYS` present); ``seed`` is always read.
+      seeds: optional global seed indices to keep (shards without any are skipped unread).
+
+    Returns:
+      ``{key: array}`` with leading axis over the kept seeds in global order.
+    """
+    d = pathlib.Path(run_dir)
+    files = [d / "cpts.npz"] if (d / "cpts.npz").is_file() else sorted((d / CPT_DIR).glob("part-*.npz"))
+    if not files:
+        raise FileNotFoundError(f"{d} has neither cpts.npz nor {CPT_DIR}/part-*.npz")
+    want = None if seeds is None else np.asarray(sorted(set(int(s) for s in seeds)))
+    parts: dict[str, list] = {}
+    for f in files:
+        with np.load(f) as z:
+            seed = z["seed"] if "seed" in z.files else None
+            if seed is None:  # written before the seed array existed: rows are seeds 0..n-1
+                seed = np.arange(z[z.files[0]].shape[0])
+            sel = slice(None) if want is None else np.isin(seed, want)
+            if want is not None and not np.any(sel):
+                continue
+            for k in (keys or z.files):
+                if k in z.files or k == "seed":
+                    parts.setdefault(k, []).append((seed if k == "seed" else z[k])[sel])
+            if keys is not None and "seed" not in keys:
+                parts.setdefault("seed", []).append(seed[sel])
+    out = {k: np.concatenate(v) for k, v in parts.items()}
+    order = np.argsort(out["seed"], kind="stable")
+    return {k: v[order] for k, v in out.items()}

@@ -1,0 +1,106 @@
+"""Streaming outputs (output/stream.py): chunk-by-chunk files equal the in-memory tables, and the
+peak memory of a run grows with the chunk size, not with the number of seeds."""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from acslwl_jax.config import load_config
+from acslwl_jax.engine import experiment
+from acslwl_jax.output import stream, tables
+
+TINY = {"experiment.t_max": 15, "experiment.max_epochs": 2, "em.max_iters": 3}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """The same 80 seeds (from seed 8) in memory and streamed in chunks of 32."""
+    over = {**TINY, "experiment.n_seeds": 80, "experiment.seed_start": 8, "output.trace_seeds": 40}
+    one = experiment.run_phase2(load_config(overrides=over))
+    out = tmp_path_factory.mktemp("stream")
+    writer = stream.StreamWriter(out)
+    timing = experiment.run_phase2(load_config(overrides={**over, "experiment.chunk_size": 32}),
+                                   sink=writer.add)
+    summary = writer.close()
+    return one, out, summary, timing
+
+
+def test_streamed_tables_equal_the_in_memory_tables(runs):
+    one, out, _, timing = runs
+    assert timing.summary is None and timing.timings["n_chunks"] == 3
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "seeds.parquet"), tables.seeds_table(one),
+                                  check_exact=True)
+    # 40 traced seeds span the first two chunks.
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "steps.parquet"), tables.steps_table(one),
+                                  check_exact=True)
+    import pyarrow.parquet as pq
+
+    assert pq.ParquetFile(out / "seeds.parquet").num_row_groups == 3  # one row group per chunk
+
+
+def test_streamed_cpts_and_summary_equal_the_in_memory_ones(runs):
+    one, out, summary, _ = runs
+    shards = sorted((out / stream.CPT_DIR).glob("part-*.npz"))
+    assert len(shards) == 3
+    got = stream.read_cpts(out)
+    want = stream.cpt_arrays(one)
+    assert set(got) == set(stream.CPT_KEYS)
+    for k in stream.CPT_KEYS:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    assert got["seed"][0] == 8 and got["seed"][-1] == 87
+    sub = stream.read_cpts(out, keys=["hv"], seeds=[9, 70])
+    np.testing.assert_array_equal(sub["seed"], [9, 70])
+    np.testing.assert_array_equal(sub["hv"], want["hv"][[1, 62]])
+    seeds = tables.seeds_table(one)
+    full = tables.summarise_run(seeds, want["hv"], want["cpt_BT"], want["structure"])
+    assert json.dumps(summary, sort_keys=True) == json.dumps(full, sort_keys=True)
+
+
+_RSS_SCRIPT = r"""
+import json, sys, tempfile
+import acslwl_jax
+from acslwl_jax.config import load_config
+from acslwl_jax.engine import experiment
+from acslwl_jax.output import stream
+
+def rss(field):
+    for line in open("/proc/self/status"):
+        if line.startswith(field):
+            return int(line.split()[1]) / 1024
+n, chunk = int(sys.argv[1]), int(sys.argv[2])
+cfg = load_config(overrides={"experiment.n_seeds": n, "experiment.chunk_size": chunk,
+                             "experiment.t_max": 20, "experiment.max_epochs": 2, "em.max_iters": 3,
+                             "output.trace_seeds": 1})
+import jax.numpy as jnp
+jnp.zeros(1).block_until_ready()
+base = rss("VmRSS")
+with tempfile.TemporaryDirectory() as d:
+    w = stream.StreamWriter(d)
+    experiment.run_phase2(cfg, sink=w.add)
+    w.close()
+print(json.dumps({"base": base, "peak": rss("VmHWM")}))
+"""
+
+
+@pytest.mark.skipif(not pathlib.Path("/proc/self/status").exists(), reason="needs /proc (Linux)")
+def test_peak_memory_of_8_chunks_is_not_8_times_one_chunk():
+    chunk = 1024  # a chunk's carry (model + prior per seed) is ~140 MB: visible above the runtime
+    env = dict(os.environ, PYTHONPATH=str(pathlib.Path(__file__).resolve().parents[1]))
+
+    def measure(n):
+        proc = subprocess.run([sys.executable, "-c", _RSS_SCRIPT, str(n), str(chunk)], env=env,
+                              capture_output=True, text=True, timeout=900)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return json.loads(proc.stdout.strip().splitlines()[-1])
+
+    one, eight = measure(chunk), measure(8 * chunk)
+    grow1, grow8 = one["peak"] - one["base"], eight["peak"] - eight["base"]
+    assert grow1 > 50, one  # the chunk itself is measurable
+    # Kept in memory, 8 chunks would need ~8x one chunk's growth; streamed, about the same.
+    assert grow8 < 1.5 * grow1, (one, eight)
