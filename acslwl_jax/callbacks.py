@@ -4,8 +4,10 @@ Registered in ``conf/config.yaml`` as ``hydra.callbacks.sweep``; Hydra instantia
 launching process of every run (single runs ignore it) and pickles it to the launcher's workers.
 
 * ``on_multirun_start`` (before any job is launched, in the launching process, whose environment
-  the joblib/loky workers inherit): refuses (exit 2) a sweep in which several jobs would share one
-  directory (their overrides differ only in keys that ``hydra.job.override_dirname`` leaves out,
+  the joblib/loky workers inherit): refuses (exit 2) a sweep whose ``output.dir`` (the sweep's
+  directory: ``hydra.sweep.dir`` defaults to it) and ``hydra.sweep.dir`` disagree, and a sweep in
+  which several jobs would share one directory (their overrides differ only in keys that
+  ``hydra.job.override_dirname`` leaves out,
   such as ``experiment.seed``: the later jobs would be skipped as finished); sets
   ``XLA_PYTHON_CLIENT_PREALLOCATE=false`` (several jobs may share one GPU) and, for the joblib
   launcher, caps the BLAS/OpenMP thread pools of each worker at ``cpus // n_jobs``
@@ -96,6 +98,13 @@ class SweepCallback(Callback):
         self.limit_threads = bool(limit_threads)
 
     def on_multirun_start(self, config, **kwargs: Any) -> None:
+        out_dir = (config.get("output") or {}).get("dir")
+        sweep_dir = str(config.hydra.sweep.dir)
+        if out_dir is not None and os.path.abspath(str(out_dir)) != os.path.abspath(sweep_dir):
+            print(f"acslwl-run: error: in a sweep (-m) output.dir is the sweep's directory, but "
+                  f"hydra.sweep.dir={sweep_dir} names another one; set only one of them",
+                  file=sys.stderr, flush=True)
+            raise SystemExit(2)
         clashes = colliding_job_dirs(config)
         if clashes:
             name, n = next(iter(clashes.items()))

@@ -171,8 +171,9 @@ class OutputConfig:
     trace_seeds: int = 8  # steps.parquet holds every step of the first trace_seeds seeds
     figures: bool = False  # write PNG figures next to the tables
     resume: bool = True  # a job whose DONE exists is skipped; with false it refuses to overwrite
-    dir: str | None = None  # output directory; None = Hydra's run directory (or cwd without Hydra)
+    dir: str | None = None  # output directory; None = Hydra's run directory; in a sweep (-m): the sweep's directory
     progress: bool = True  # progress bar over chunks and epochs
+    wait: bool = False  # a run directory in use by another run: wait for it (true) or exit 2 at once (false)
 
 
 @dataclass
@@ -190,11 +191,19 @@ class Config:
     output: OutputConfig = field(default_factory=OutputConfig)
 
 
+def _first_set(*values: Any) -> Any:
+    """The first argument that is not None (the ``acslwl_or`` resolver of conf/config.yaml)."""
+    return next((v for v in values if v is not None), None)
+
+
 def register_configs() -> None:
-    """Register the schema in Hydra's ConfigStore as ``config_schema`` (used by conf/config.yaml)."""
+    """Register the schema in Hydra's ConfigStore as ``config_schema`` (used by conf/config.yaml)
+    and the ``acslwl_or`` resolver (``hydra.run.dir`` is ``output.dir`` when it is set)."""
     from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf
 
     ConfigStore.instance().store(name="config_schema", node=Config)
+    OmegaConf.register_new_resolver("acslwl_or", _first_set, replace=True)
 
 
 # ----------------------------------------------------------------------------------------------

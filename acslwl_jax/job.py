@@ -1,17 +1,21 @@
 """One job: a validated configuration in, the run directory's files out.
 
-Files (each written atomically; ``DONE`` last, so a directory without ``DONE`` is unfinished and is
-re-run on resume):
+The directory follows :class:`acslwl_jax.output.store.RunDirectory`: one owner (a lock for the whole
+job), every file written into a staging directory and moved into place at the end with ``DONE``
+last (holding a manifest and the configuration hash), a resume that checks the configuration, and a
+``FAILED`` marker when the job raises. Memory, disk and the output's writability are checked before
+anything is traced (:mod:`acslwl_jax.preflight`). Files:
 
 * ``seeds.parquet``, ``steps.parquet``, ``cpts.npz``, ``summary.json``, ``run.json``;
 * ``phase1_edges.parquet`` and ``phase1.json`` when the initial DDN is learned (phase 1);
 * ``figures/*.png`` with ``output.figures=true``;
+* ``.hydra/`` (Hydra's composed config, when run by ``acslwl-run``);
 * ``DONE``.
 """
 
 from __future__ import annotations
 
-import json
+import logging
 import os
 import pathlib
 import platform
@@ -22,10 +26,12 @@ from importlib import metadata
 
 import numpy as np
 
+from acslwl_jax import preflight
 from acslwl_jax.config import Config, config_to_dict
 from acslwl_jax.output import store
 
-DONE = "DONE"
+DONE = store.DONE
+log = logging.getLogger("acslwl_jax.run")
 
 
 class JobError(RuntimeError):
@@ -122,9 +128,10 @@ def load_prior_file(path: str):
 
 
 def check_output_dir(out_dir: pathlib.Path, resume: bool) -> bool:
-    """True when the job is already finished and should be skipped.
+    """True when ``out_dir`` holds a finished job (``DONE``) and ``resume`` is set.
 
-    Raises JobError when it is finished and ``output.resume=false`` (never overwrite results).
+    Raises JobError when it is finished and ``output.resume=false`` (never overwrite results). The
+    full check (configuration hash, lock) is :class:`acslwl_jax.output.store.RunDirectory`'s.
     """
     if (out_dir / DONE).exists():
         if resume:
@@ -134,21 +141,64 @@ def check_output_dir(out_dir: pathlib.Path, resume: bool) -> bool:
     return False
 
 
+def _say(text: str, quiet: bool) -> None:
+    """Report through logging (Hydra's console handler and the job log) or, with no logging set
+    up, on stdout."""
+    if quiet:
+        return
+    if logging.getLogger().hasHandlers():
+        log.info(text)
+    else:
+        print(text, flush=True)
+
+
 def run_job(cfg: Config, out_dir: pathlib.Path, overrides: list[str] | None = None,
-            quiet: bool = False) -> dict | None:
+            quiet: bool = False, hydra_files: dict[str, str] | None = None) -> dict | None:
     """Run one validated configuration and write its files into ``out_dir``.
 
+    Args:
+      cfg: a validated configuration.
+      out_dir: the run directory (created if needed).
+      overrides: the command-line overrides (recorded in run.json).
+      quiet: print nothing.
+      hydra_files: ``{name: YAML text}`` written to ``.hydra/`` with the job's files.
+
     Returns:
-      the summary dict, or None when the job was skipped (already finished, resume).
+      the summary dict, or None when the job was skipped (already finished with the same
+      configuration, ``output.resume=true``).
+
+    Raises:
+      ConfigError: the run does not fit the machine's memory; a bad ``agent.cpt_file``.
+      acslwl_jax.output.store.RunDirError: the directory is not writable, lacks free space, is in
+        use by another run, or holds a finished job of another configuration (or of any with
+        ``output.resume=false``).
     """
     out_dir = pathlib.Path(out_dir)
-    if check_output_dir(out_dir, cfg.output.resume):
-        if not quiet:
-            print(f"acslwl-run: {out_dir} is finished (DONE exists); skipped (output.resume=true)")
-        return None
-    set_precision(cfg)
-    if cfg.agent.initial_ddn == "file":
-        prior = load_prior_file(cfg.agent.cpt_file)  # validated before anything compiles
+    preflight.check_memory(cfg)  # before the directory is touched: a pure configuration check
+    with store.RunDirectory(out_dir, config_to_dict(cfg), resume=cfg.output.resume,
+                            wait=cfg.output.wait) as rd:
+        if rd.finished:
+            # print, not log: a skipped job must not even open its directory's log file
+            if not quiet:
+                print(f"acslwl-run: {out_dir} is finished with this configuration (DONE, same config "
+                      "hash); skipped (output.resume=true)", flush=True)
+            return None
+        preflight.check_disk(cfg, out_dir)
+        set_precision(cfg)
+        # A bad CPT file fails here, before anything compiles.
+        prior = load_prior_file(cfg.agent.cpt_file) if cfg.agent.initial_ddn == "file" else None
+        summary, run_info = _compute_and_write(cfg, rd.staging, prior, overrides, quiet)
+        for name, text in (hydra_files or {}).items():
+            store.atomic_write_bytes(rd.staging / ".hydra" / name, text.encode())
+        rd.commit({"n_seeds": summary["n_seeds"]})
+    _say(format_summary(summary, run_info, out_dir), quiet)
+    return summary
+
+
+def _compute_and_write(cfg: Config, out_dir: pathlib.Path, prior, overrides: list[str] | None,
+                       quiet: bool) -> tuple[dict, dict]:
+    """Phases 1 and 2 of one configuration (``prior``: the initial DDN of ``initial_ddn=file``); the
+    files into ``out_dir`` (the staging directory)."""
     import jax
 
     from acslwl_jax.engine import experiment
@@ -207,10 +257,7 @@ def run_job(cfg: Config, out_dir: pathlib.Path, overrides: list[str] | None = No
         from acslwl_jax.output import plots
 
         plots.run_figures(out_dir, seeds, steps, cfg)
-    store.atomic_write_bytes(out_dir / DONE, json.dumps({"finished": time.time()}).encode())
-    if not quiet:
-        print(format_summary(summary, run_info, out_dir))
-    return summary
+    return summary, run_info
 
 
 def _progress_bar(cfg: Config, quiet: bool):

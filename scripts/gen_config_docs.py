@@ -175,6 +175,7 @@ ALLOWED: dict[str, Allowed] = {
     "output.resume": ANY_BOOL,
     "output.dir": Allowed("a path, or `null`", checked="schema"),
     "output.progress": ANY_BOOL,
+    "output.wait": ANY_BOOL,
 }
 
 # Meanings of fields that have no trailing comment in config.py (tests/test_config_docs.py checks
@@ -351,10 +352,13 @@ def render() -> str:
         "",
         "| key | default | meaning |",
         "|---|---|---|",
-        "| `hydra.run.dir` | `outputs/${experiment.name}/${now:%Y-%m-%d_%H-%M-%S}` | directory of "
-        "a single run (unless `output.dir` is set) |",
-        "| `hydra.sweep.dir` | `multirun/${experiment.name}/${now:%Y-%m-%d_%H-%M-%S}` | directory "
-        "of a sweep; pass the same one again to resume it |",
+        "| `hydra.run.dir` | `output.dir`, else `outputs/${experiment.name}/${now:%Y-%m-%d_%H-%M-%S}` "
+        "| directory of a single run (its log `acslwl-run.log` included) |",
+        "| `hydra.sweep.dir` | `output.dir`, else `multirun/${experiment.name}/${now:%Y-%m-%d_%H-%M-%S}` "
+        "| directory of a sweep (one subdirectory per job); pass the same one again to resume it |",
+        "| `hydra.output_subdir` | `null` | the job writes `.hydra/` itself, with its other files, so a "
+        "skipped job's is never rewritten |",
+        "| `hydra.job.name` | `acslwl-run` | the job's name (its log file) |",
         "| `hydra.sweep.subdir` | `${hydra.job.override_dirname}` | one job's directory: its "
         "overrides, without `experiment.seed`, `experiment.name`, `experiment.chunk_size`, "
         "`output.*` flags, `hydra.launcher.n_jobs` and `sweep` |",

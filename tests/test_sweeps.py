@@ -270,14 +270,13 @@ def test_resume_runs_only_the_unfinished_job(sweep, tmp_path):
 
 
 def test_failed_aggregation_is_loud_and_exits_2(sweep, tmp_path):
-    """The only job writes elsewhere (output.dir, already finished: skipped), so the sweep
-    directory holds no finished job and the callback's aggregation fails."""
+    """Every job is finished (skipped on the re-launch), but one job's seeds.parquet was damaged
+    after its DONE, so the callback's aggregation fails."""
     src, _ = sweep
-    elsewhere = tmp_path / "finished"
-    shutil.copytree(_jobs(src)[0], elsewhere)
-    sweep_dir = tmp_path / "empty-sweep"
-    proc = _acslwl_run(["-m", "+sweep=tiny", f"output.dir={elsewhere}",
-                        f"hydra.sweep.dir={sweep_dir}"], cwd=tmp_path, timeout=120)
+    sweep_dir = tmp_path / "damaged-sweep"
+    shutil.copytree(src, sweep_dir)
+    (_jobs(sweep_dir)[0] / "seeds.parquet").write_bytes(b"not a parquet file")
+    proc = _acslwl_run(["-m", *SWEEP, f"hydra.sweep.dir={sweep_dir}"], cwd=tmp_path, timeout=120)
     assert proc.returncode == 2, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert "acslwl-run: error:" in proc.stderr and "aggregating" in proc.stderr
-    assert "no finished job" in proc.stderr and f"acslwl-aggregate {sweep_dir}" in proc.stderr
+    assert "cannot read" in proc.stderr and f"acslwl-aggregate {sweep_dir}" in proc.stderr

@@ -142,8 +142,9 @@ def expected_jobs(root: os.PathLike) -> list[str] | None:
         parser = OverridesParser.create()
         jobs = BasicSweeper.split_arguments(parser.parse_overrides(params), None)[0]
         opts = hydra_cfg.job.config.override_dirname
-        return sorted({get_overrides_dirname(parser.parse_overrides(job), list(opts.exclude_keys),
-                                             opts.item_sep, opts.kv_sep) for job in jobs})
+        names = {get_overrides_dirname(parser.parse_overrides(job), list(opts.exclude_keys),
+                                       opts.item_sep, opts.kv_sep) for job in jobs}
+        return sorted(n or "." for n in names)  # "": the job runs in the sweep directory itself
     except Exception:  # noqa: BLE001 - a report that cannot be computed must not block the table
         return None
 

@@ -474,10 +474,20 @@ class RunDirectory:
         try:
             if self.staging is not None and not self.committed:
                 _remove(self.staging)
-                if exc is not None and not isinstance(exc, SystemExit | GeneratorExit):
+                if exc is not None and not isinstance(exc, _NOT_FAILURES):
                     mark_failed(self.path, exc)
         finally:
             self._unlock()
+
+
+def _not_failures() -> tuple[type, ...]:
+    from acslwl_jax.config import ConfigError
+
+    # Refusals before compute (bad input, no room, busy) are not failed jobs: no FAILED marker.
+    return (SystemExit, GeneratorExit, RunDirError, ConfigError)
+
+
+_NOT_FAILURES = _not_failures()
 
 
 def mark_failed(path: os.PathLike, exc: BaseException) -> None:
