@@ -1,7 +1,11 @@
 """Hydra callbacks of ``acslwl-run``: launcher environment before a sweep, aggregation after it.
 
 Registered in ``conf/config.yaml`` as ``hydra.callbacks.sweep``; Hydra instantiates it in the
-launching process of every run (single runs ignore it) and pickles it to the launcher's workers.
+launching process of every run and pickles it to the launcher's workers.
+
+* ``on_run_start`` (a single run, before Hydra creates its directory): validates the configuration
+  and the memory estimate (:mod:`acslwl_jax.preflight`); a bad value exits 2 with one line and
+  leaves no directory behind.
 
 * ``on_multirun_start`` (before any job is launched, in the launching process, whose environment
   the joblib/loky workers inherit): refuses (exit 2) a sweep whose ``output.dir`` (the sweep's
@@ -96,6 +100,23 @@ class SweepCallback(Callback):
         self.figures = bool(figures)
         self.strict = bool(strict)
         self.limit_threads = bool(limit_threads)
+
+    def on_run_start(self, config, **kwargs: Any) -> None:
+        """A single run: validate the configuration (and that it fits the machine's memory) before
+        Hydra creates the run directory, so a bad value leaves no directory behind."""
+        from omegaconf import OmegaConf
+
+        from acslwl_jax import preflight
+        from acslwl_jax.config import ConfigError, load_config
+
+        try:
+            task = OmegaConf.masked_copy(config, [k for k in config if k != "hydra"])
+            preflight.check_memory(load_config(task))
+        except ConfigError as err:
+            print(f"acslwl-run: error: {err}", file=sys.stderr, flush=True)
+            raise SystemExit(2) from None
+        except Exception:  # noqa: BLE001 - anything else is reported by the job itself, as before
+            return
 
     def on_multirun_start(self, config, **kwargs: Any) -> None:
         out_dir = (config.get("output") or {}).get("dir")
