@@ -10,8 +10,8 @@ Memory (calibrated on this engine: ``acslwl-run experiment.n_seeds=256`` and ``=
 * per seed of a chunk (on the device): ``DEVICE_DDNS`` copies of a DDN (the carry's model and prior,
   EM's working tables) and ``STEP_BYTES`` per step of the epoch trace and of the EM data buffer
   (``max_epochs`` times that with ``em.data=cumulative``);
-* per seed of the whole run (on the host until the files are written): the final model and prior
-  (``HOST_DDNS`` DDNs) and one seeds-table row per epoch (``ROW_BYTES``).
+* per seed of the whole run (on the host until the files are written): the final model
+  (``HOST_DDNS`` DDN) and one seeds-table row per epoch (``ROW_BYTES``).
 
 The peak is ``BASE + chunk * device + n_seeds * host``; it must stay below the memory available
 now (``MemAvailable``, or the cgroup limit when lower). When it does not, the error proposes the
@@ -34,7 +34,7 @@ from acslwl_jax.vocab import N_BT, N_D, N_HA, N_HV, N_SA, N_SF, N_TVF
 LANES = 32  # seeds per vectorised block (engine.experiment.LANES; no JAX import here)
 BASE_BYTES = 900 * 2**20
 DEVICE_DDNS = 3
-HOST_DDNS = 2
+HOST_DDNS = 1  # the final model (the final carry holds no prior: engine.experiment)
 STEP_BYTES = 250
 ROW_BYTES = 600
 FLOAT_BYTES = {"float32": 4, "float64": 8}

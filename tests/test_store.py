@@ -118,6 +118,19 @@ def test_null_and_a_value_differ_in_the_hash():
     assert store.config_hash({"output": {"dir": "a"}, "x": {"y": 1}}) == store.config_hash({"x": {"y": 1}})
 
 
+def test_an_older_done_is_checked_against_run_json(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "DONE").write_text(json.dumps({"finished": 1.0}))  # the format before the manifest
+    store.write_json({"config": CONFIG}, out / "run.json")
+    with store.RunDirectory(out, CONFIG) as rd:
+        assert rd.finished
+    changed = {**CONFIG, "surprise": {"alpha": 0.01, "detect_threshold": None}}
+    with pytest.raises(store.ConfigMismatch, match=r"surprise.alpha \(finished: 0.05, now: 0.01\)"):
+        with store.RunDirectory(out, changed):
+            pass
+
+
 def test_resume_false_refuses_a_finished_directory(tmp_path):
     out = tmp_path / "run"
     with store.RunDirectory(out, CONFIG) as rd:

@@ -409,10 +409,15 @@ class RunDirectory:
         if not self.resume:
             raise RunDirError(f"{self.path} holds a finished job (DONE exists) and output.resume=false: "
                               "refusing to overwrite it; choose another output.dir or remove it")
+        old = done.get("config")
+        if old_hash is None and not isinstance(old, dict):
+            # A DONE of an older version: its run.json holds the resolved configuration.
+            with contextlib.suppress(OSError, ValueError, AttributeError):
+                old = json.loads((self.path / "run.json").read_text()).get("config")
+            old_hash = config_hash(old) if isinstance(old, dict) else None
         if old_hash == self.hash:
             self.finished = True
             return
-        old = done.get("config")
         if not isinstance(old, dict):
             raise ConfigMismatch(f"{self.path} holds a finished job written without a configuration "
                                  "hash (older version): cannot check that it ran this configuration; "
