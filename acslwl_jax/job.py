@@ -6,7 +6,9 @@ last (holding a manifest and the configuration hash), a resume that checks the c
 ``FAILED`` marker when the job raises. Memory, disk and the output's writability are checked before
 anything is traced (:mod:`acslwl_jax.preflight`). Files:
 
-* ``seeds.parquet``, ``steps.parquet``, ``cpts.npz``, ``summary.json``, ``run.json``;
+* ``seeds.parquet``, ``steps.parquet``, ``cpts.npz``, ``summary.json``, ``run.json``; with
+  ``experiment.chunk_size > 0`` the tables are written chunk by chunk (parquet row groups) and the
+  CPTs as shards ``cpts/part-NNNNNN.npz`` instead of ``cpts.npz`` (``acslwl_jax.output.stream``);
 * ``phase1_edges.parquet`` and ``phase1.json`` when the initial DDN is learned (phase 1);
 * ``figures/*.png`` with ``output.figures=true``;
 * ``.hydra/`` (Hydra's composed config, when run by ``acslwl-run``);
@@ -222,22 +224,32 @@ def _compute_and_write(cfg: Config, out_dir: pathlib.Path, prior, overrides: lis
         prior = None
     elif cfg.agent.initial_ddn == "paper":
         prior = experiment.make_prior(cfg)
-    batch = experiment.run_phase2(cfg, prior=prior, priors_per_seed=priors, progress=bar)
+    streamed = cfg.experiment.chunk_size > 0
+    if streamed:
+        # Streaming (output/stream.py): every chunk's rows and CPTs go to disk as it finishes, so
+        # memory grows with chunk_size; the CPTs are shards cpts/part-NNNNNN.npz.
+        from acslwl_jax.output import stream
+
+        batch, summary = stream.run_streaming(lambda sink: experiment.run_phase2(
+            cfg, prior=prior, priors_per_seed=priors, progress=bar, sink=sink), out_dir)
+    else:
+        batch = experiment.run_phase2(cfg, prior=prior, priors_per_seed=priors, progress=bar)
     if bar is not None:
         bar(None, None, None)
-    seeds = tables.seeds_table(batch)
-    steps = tables.steps_table(batch)
-    final = batch.final
-    structure = np.asarray(final.related) & np.asarray(final.hv_on)[:, None]
-    summary = tables.summarise_run(seeds, np.asarray(final.model.hv), np.asarray(final.model.cpts[2]),
-                                    structure)
-    store.write_parquet(seeds, out_dir / "seeds.parquet", table="seeds")
-    store.write_parquet(steps, out_dir / "steps.parquet", table="steps")
-    store.write_npz(out_dir / "cpts.npz", hv=np.asarray(final.model.hv),
-                      cpt_D=np.asarray(final.model.cpts[0]), cpt_HA=np.asarray(final.model.cpts[1]),
-                      cpt_BT=np.asarray(final.model.cpts[2]), cpt_TVF=np.asarray(final.model.cpts[3]),
-                      structure=structure, detect_epoch=np.asarray(final.detect_epoch),
-                      seed=np.arange(batch.seed_start, batch.seed_start + len(structure)))
+    if not streamed:
+        seeds = tables.seeds_table(batch)
+        steps = tables.steps_table(batch)
+        final = batch.final
+        structure = np.asarray(final.related) & np.asarray(final.hv_on)[:, None]
+        summary = tables.summarise_run(seeds, np.asarray(final.model.hv), np.asarray(final.model.cpts[2]),
+                                        structure)
+        store.write_parquet(seeds, out_dir / "seeds.parquet", table="seeds")
+        store.write_parquet(steps, out_dir / "steps.parquet", table="steps")
+        store.write_npz(out_dir / "cpts.npz", hv=np.asarray(final.model.hv),
+                        cpt_D=np.asarray(final.model.cpts[0]), cpt_HA=np.asarray(final.model.cpts[1]),
+                        cpt_BT=np.asarray(final.model.cpts[2]), cpt_TVF=np.asarray(final.model.cpts[3]),
+                        structure=structure, detect_epoch=np.asarray(final.detect_epoch),
+                        seed=np.arange(batch.seed_start, batch.seed_start + len(structure)))
     store.write_json(summary, out_dir / "summary.json")
     wall = time.perf_counter() - t_start
     run_info = {
@@ -256,6 +268,10 @@ def _compute_and_write(cfg: Config, out_dir: pathlib.Path, prior, overrides: lis
     if cfg.output.figures:
         from acslwl_jax.output import plots
 
+        if streamed:  # the tables are on disk only
+            import pandas as pd
+
+            seeds, steps = pd.read_parquet(out_dir / "seeds.parquet"), pd.read_parquet(out_dir / "steps.parquet")
         plots.run_figures(out_dir, seeds, steps, cfg)
     return summary, run_info
 

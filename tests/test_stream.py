@@ -75,7 +75,7 @@ def rss(field):
             return int(line.split()[1]) / 1024
 n, chunk = int(sys.argv[1]), int(sys.argv[2])
 cfg = load_config(overrides={"experiment.n_seeds": n, "experiment.chunk_size": chunk,
-                             "experiment.t_max": 20, "experiment.max_epochs": 2, "em.max_iters": 3,
+                             "experiment.t_max": 10, "experiment.max_epochs": 2, "em.max_iters": 3,
                              "output.trace_seeds": 1})
 import jax.numpy as jnp
 jnp.zeros(1).block_until_ready()
@@ -104,3 +104,21 @@ def test_peak_memory_of_8_chunks_is_not_8_times_one_chunk():
     assert grow1 > 50, one  # the chunk itself is measurable
     # Kept in memory, 8 chunks would need ~8x one chunk's growth; streamed, about the same.
     assert grow8 < 1.5 * grow1, (one, eight)
+
+
+def test_acslwl_run_streams_when_chunked(runs, tmp_path):
+    one, _, summary, _ = runs
+    out = tmp_path / "run"
+    env = dict(os.environ, PYTHONPATH=str(pathlib.Path(__file__).resolve().parents[1]))
+    over = [f"{k}={v}" for k, v in TINY.items()] + [
+        "experiment.n_seeds=80", "experiment.seed_start=8", "output.trace_seeds=40",
+        "experiment.chunk_size=32", "output.progress=false", f"output.dir={out}"]
+    proc = subprocess.run([sys.executable, "-m", "acslwl_jax.cli", *over], env=env, cwd=tmp_path,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert (out / "DONE").is_file() and not (out / "cpts.npz").exists()
+    assert len(list((out / stream.CPT_DIR).glob("part-*.npz"))) == 3
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "seeds.parquet"), tables.seeds_table(one),
+                                  check_exact=True)
+    assert json.loads((out / "summary.json").read_text()) == json.loads(json.dumps(summary))
+    np.testing.assert_array_equal(stream.read_cpts(out, keys=["hv"])["hv"], np.asarray(one.final.model.hv))

@@ -329,7 +329,9 @@ def make_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None = None) ->
 
         fn = jax.shard_map(fn, mesh=mesh, in_specs=(P("seeds"), P("seeds"), P(), P()),
                            out_specs=P("seeds"), check_vma=False)
-    return jax.jit(fn)
+    # The carry (two DDNs per seed, 140 KB) is donated: the next carry reuses its buffers, so a chunk
+    # holds one carry, not two (the caller never reads a carry it passed in).
+    return jax.jit(fn, donate_argnums=0)
 
 
 def seed_mesh() -> jax.sharding.Mesh:

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import os
 import pathlib
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
 import pandas as pd
@@ -139,6 +139,26 @@ class StreamWriter:
             except Exception:  # noqa: BLE001 - best effort on the way out
                 pass
         self.closed = True
+
+
+def run_streaming(run: Callable, directory: os.PathLike):
+    """Run phase 2 with a :class:`StreamWriter` into ``directory``: ``(run's result, summary)``.
+
+    Args:
+      run: ``run(sink) -> BatchResult``, e.g. ``lambda sink: experiment.run_phase2(..., sink=sink)``.
+      directory: where the tables and ``cpts/`` go (a run directory or its staging folder).
+
+    Returns:
+      what ``run`` returned (its ``timings``; no arrays) and the run summary (``summary.json``).
+    """
+    writer = StreamWriter(directory)
+    try:
+        result = run(writer.add)
+        summary = writer.close()
+    except BaseException:
+        writer.abort()
+        raise
+    return result, summary
 
 
 class _NoTraces:
