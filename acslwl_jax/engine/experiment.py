@@ -425,6 +425,10 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
             carry = jax.vmap(init_carry, in_axes=(0, None))(chunk_prior, static)
         else:
             carry = jax.vmap(lambda _: init_carry(prior, static))(jnp.arange(chunk))
+        # The carry is donated to the jitted epoch, so no two of its leaves may share a buffer; the
+        # initial model is the prior itself: give it its own buffers.
+        carry = carry._replace(model=jax.tree.map(lambda m, q: jnp.copy(m) if m is q else m,
+                                                  carry.model, carry.prior))
         keys, carry = put(keys), put(carry)
         per_epoch, trace_epochs = [], []
         # Traced seeds: the run's first n_traced, local [pre, pre + n_traced).
