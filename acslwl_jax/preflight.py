@@ -11,7 +11,9 @@ Memory (calibrated on this engine: ``acslwl-run experiment.n_seeds=256`` and ``=
   EM's working tables) and ``STEP_BYTES`` per step of the epoch trace and of the EM data buffer
   (``max_epochs`` times that with ``em.data=cumulative``);
 * per seed of the whole run (on the host until the files are written): the final model
-  (``HOST_DDNS`` DDN) and one seeds-table row per epoch (``ROW_BYTES``).
+  (``HOST_DDNS`` DDN) and one seeds-table row per epoch (``ROW_BYTES``); when the run streams
+  (``experiment.chunk_size > 0``) only the summary's inputs (``STREAM_SEED_BYTES`` +
+  ``STREAM_ROW_BYTES`` per epoch).
 
 The peak is ``BASE + chunk * device + n_seeds * host``; it must stay below the memory available
 now (``MemAvailable``, or the cgroup limit when lower). When it does not, the error proposes the
@@ -37,6 +39,11 @@ DEVICE_DDNS = 3
 HOST_DDNS = 1  # the final model (the final carry holds no prior: engine.experiment)
 STEP_BYTES = 250
 ROW_BYTES = 600
+# Streamed (experiment.chunk_size > 0, acslwl_jax.output.stream): per seed of the run only the
+# summary's inputs stay on the host: 17 seeds-table columns per epoch and 19 numbers per seed
+# (measured: +10 MB from 8,192 to 16,384 seeds at chunk 1,024; these are about 3 times that).
+STREAM_ROW_BYTES = 200
+STREAM_SEED_BYTES = 200
 FLOAT_BYTES = {"float32": 4, "float64": 8}
 
 
@@ -60,7 +67,10 @@ def memory_model(cfg: Config) -> tuple[int, int, int]:
     ddn = ddn_bytes(ex.precision)
     steps = ex.t_max * (1 + (ex.max_epochs if cfg.em.data == "cumulative" else 1))
     device = int(DEVICE_DDNS * ddn + STEP_BYTES * scale * steps)
-    host = int(HOST_DDNS * ddn + ROW_BYTES * ex.max_epochs)
+    if ex.chunk_size > 0:  # streamed: tables and CPTs go to disk chunk by chunk
+        host = STREAM_SEED_BYTES + STREAM_ROW_BYTES * ex.max_epochs
+    else:
+        host = int(HOST_DDNS * ddn + ROW_BYTES * ex.max_epochs)
     return BASE_BYTES, device, host
 
 

@@ -122,3 +122,13 @@ def test_acslwl_run_streams_when_chunked(runs, tmp_path):
                                   check_exact=True)
     assert json.loads((out / "summary.json").read_text()) == json.loads(json.dumps(summary))
     np.testing.assert_array_equal(stream.read_cpts(out, keys=["hv"])["hv"], np.asarray(one.final.model.hv))
+
+
+def test_memory_preflight_counts_a_streamed_run_by_its_chunk():
+    from acslwl_jax import preflight
+    from acslwl_jax.config import ConfigError
+
+    streamed = load_config(overrides={"experiment.n_seeds": 1_000_000, "experiment.chunk_size": 8192})
+    preflight.check_memory(streamed, available=8 * 2**30)  # a million seeds fit in 8 GiB when streamed
+    with pytest.raises(ConfigError, match="experiment.n_seeds"):
+        preflight.check_memory(load_config(overrides={"experiment.n_seeds": 1_000_000}), available=8 * 2**30)
