@@ -97,7 +97,7 @@ def contested(tmp_path_factory):
     second = cli(*TINY, "experiment.n_seeds=64", f"output.dir={out}", cwd=work)
     stdout, stderr = first.communicate(timeout=600)
     assert first.returncode == 0, stderr[-3000:]
-    return work, out, second, stdout
+    return work, out, second, stdout + stderr
 
 
 def test_concurrent_runs_exactly_one_finishes(contested):
@@ -120,7 +120,7 @@ def test_no_outputs_litter_modes_log_and_dictionary(contested):
         assert stat.S_IMODE(p.stat().st_mode) == 0o644, p
     log = (out / "acslwl-run.log").read_text()
     assert "detection in epoch 0" in log and "detection in epoch 0" in stdout
-    assert "Unable to initialize backend" not in log + stdout
+    assert "Unable to initialize backend" not in log + stdout  # stdout + stderr of the run
     d = schema.read_dictionary(out / "seeds.parquet")
     assert d["__schema__"]["version"] == schema.SCHEMA_VERSION and d["bumps"]["unit"] == "count"
     assert set(d) - {"__schema__"} == set(pd.read_parquet(out / "seeds.parquet").columns)
