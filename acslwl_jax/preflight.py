@@ -60,14 +60,20 @@ def chunk_seeds(cfg: Config) -> int:
     return -(-n // LANES) * LANES
 
 
-def memory_model(cfg: Config) -> tuple[int, int, int]:
-    """``(base, bytes per seed of a chunk, bytes per seed of the run)`` (module docstring)."""
+def memory_model(cfg: Config, streamed: bool | None = None) -> tuple[int, int, int]:
+    """``(base, bytes per seed of a chunk, bytes per seed of the run)`` (module docstring).
+
+    Args:
+      cfg: the configuration.
+      streamed: the run streams its outputs (default: ``experiment.chunk_size > 0``, as acslwl-run).
+    """
     ex = cfg.experiment
+    streamed = ex.chunk_size > 0 if streamed is None else streamed
     scale = FLOAT_BYTES[ex.precision] / 4
     ddn = ddn_bytes(ex.precision)
     steps = ex.t_max * (1 + (ex.max_epochs if cfg.em.data == "cumulative" else 1))
     device = int(DEVICE_DDNS * ddn + STEP_BYTES * scale * steps)
-    if ex.chunk_size > 0:  # streamed: tables and CPTs go to disk chunk by chunk
+    if streamed:
         host = STREAM_SEED_BYTES + STREAM_ROW_BYTES * ex.max_epochs
     else:
         host = int(HOST_DDNS * ddn + ROW_BYTES * ex.max_epochs)
@@ -117,7 +123,7 @@ def check_memory(cfg: Config, available: int | None = None) -> None:
     if peak <= available:
         return
     ex = cfg.experiment
-    base, device, host = memory_model(cfg)
+    base, device, host = memory_model(cfg, streamed=True)  # a proposed chunk_size > 0 streams
     room = available - base - ex.n_seeds * host
     chunk = (room // device) // LANES * LANES if room > 0 else 0
     need = f"needs about {_gib(peak)} of memory, {_gib(available)} is available"
@@ -127,7 +133,7 @@ def check_memory(cfg: Config, available: int | None = None) -> None:
                           f"experiment.chunk_size={chunk} or less (seeds per jitted call)")
     most = max(0, (available - base - LANES * device) // host)
     raise ConfigError("experiment.n_seeds", ex.n_seeds,
-                      f"the run {need} even with the smallest chunk (results of every seed stay in "
+                      f"the run {need} even with the smallest chunk (the summary inputs of every seed stay in "
                       f"memory until written): at most about {most} seeds per run here; split the run "
                       "into seed-range shards (experiment.seed_start, +sweep=shards)")
 
