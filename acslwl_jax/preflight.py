@@ -134,7 +134,7 @@ def check_memory(cfg: Config, available: int | None = None) -> None:
     most = max(0, (available - base - LANES * device) // host)
     raise ConfigError("experiment.n_seeds", ex.n_seeds,
                       f"the run {need} even with the smallest chunk (the summary inputs of every seed stay in "
-                      f"memory until written): at most about {most} seeds per run here; split the run "
+                      f"memory): at most about {most} seeds per run here; split the run "
                       "into seed-range shards (experiment.seed_start, +sweep=shards)")
 
 
