@@ -131,6 +131,31 @@ def test_an_older_done_is_checked_against_run_json(tmp_path):
             pass
 
 
+def test_overwrite_replaces_a_finished_directory_whole(tmp_path):
+    out = tmp_path / "run"
+    with store.RunDirectory(out, CONFIG) as rd:
+        store.write_json({"a": 1}, rd.staging / "summary.json")
+        store.write_json({"old": True}, rd.staging / "phase1.json")
+        rd.commit()
+    changed = {**CONFIG, "surprise": {"alpha": 0.01, "detect_threshold": None}}
+    with store.RunDirectory(out, changed, overwrite=True) as rd:
+        assert not rd.finished and not (out / "DONE").exists() and not (out / "phase1.json").exists()
+        store.write_json({"a": 2}, rd.staging / "summary.json")
+        rd.commit()
+    assert store.verify(out) == [] and store.read_done(out)["config_hash"] == store.config_hash(changed)
+    assert json.loads((out / "summary.json").read_text()) == {"a": 2}
+
+
+def test_save_directory_in_one_call(tmp_path):
+    out = tmp_path / "run"
+    record = store.save_directory(out, CONFIG, lambda d: store.write_json({"a": 1}, d / "summary.json"))
+    assert set(record["files"]) == {"summary.json"} and store.verify(out) == []
+    with pytest.raises(store.RunDirError, match="refusing to overwrite"):
+        store.save_directory(out, CONFIG, lambda d: None)
+    store.save_directory(out, CONFIG, lambda d: store.write_json({"a": 2}, d / "summary.json"), overwrite=True)
+    assert json.loads((out / "summary.json").read_text()) == {"a": 2}
+
+
 def test_resume_false_refuses_a_finished_directory(tmp_path):
     out = tmp_path / "run"
     with store.RunDirectory(out, CONFIG) as rd:

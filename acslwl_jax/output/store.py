@@ -332,6 +332,8 @@ class RunDirectory:
       resume: a finished directory with the same configuration is skipped (``rd.finished``); with
         False it is an error (never overwrite results).
       wait: block until another owner releases the lock instead of failing.
+      overwrite: a finished directory is replaced (under the lock: its ``DONE`` is removed first,
+        then its files, and the new job's files are committed); ``resume`` is then ignored.
 
     Raises (on entry):
       RunDirError: the directory cannot be created or written; finished and ``resume=False``.
@@ -340,12 +342,13 @@ class RunDirectory:
     """
 
     def __init__(self, path: os.PathLike, config: Mapping[str, Any], resume: bool = True,
-                 wait: bool = False):
+                 wait: bool = False, overwrite: bool = False):
         self.path = pathlib.Path(path)
         self.config = dict(config)
         self.hash = config_hash(self.config)
         self.resume = resume
         self.wait = wait
+        self.overwrite = overwrite
         self.finished = False
         self.committed = False
         self.staging: pathlib.Path | None = None
@@ -435,6 +438,10 @@ class RunDirectory:
         self._lock()
         try:
             done = read_done(self.path)
+            if done is not None and self.overwrite:
+                _remove(self.path / DONE)  # first: from here on the directory is unfinished
+                _fsync_dir(self.path)
+                done = None
             if done is not None:
                 self._check_finished(done)
                 return self
@@ -493,6 +500,30 @@ def _not_failures() -> tuple[type, ...]:
 
 
 _NOT_FAILURES = _not_failures()
+
+
+def save_directory(path: os.PathLike, config: Mapping[str, Any], write, *, overwrite: bool = False,
+                   wait: bool = False, extra: Mapping[str, Any] | None = None) -> dict:
+    """Write a whole run directory in one call (the protocol of :class:`RunDirectory`):
+    ``write(staging_dir)`` writes the files, then they are committed with ``DONE`` last.
+
+    Args:
+      path: the run directory.
+      config: the resolved configuration (nested dict), hashed into ``DONE``.
+      write: ``write(pathlib.Path) -> None``, writing every file into the given directory.
+      overwrite: replace a finished directory; else a finished one is an error.
+      wait: wait for another owner instead of failing.
+      extra: more fields for ``DONE``.
+
+    Returns:
+      the ``DONE`` record.
+
+    Raises:
+      RunDirError: finished and not ``overwrite``; not writable; in use (RunDirBusy).
+    """
+    with RunDirectory(path, config, resume=False, wait=wait, overwrite=overwrite) as rd:
+        write(rd.staging)
+        return rd.commit(extra)
 
 
 def mark_failed(path: os.PathLike, exc: BaseException) -> None:
