@@ -28,9 +28,9 @@ ENV = {**os.environ, "ACSLWL_CACHE_DIR": os.environ.get(
     "ACSLWL_TEST_CACHE", str(pathlib.Path.home() / ".cache" / "acslwl-jax-tests"))}
 
 # Runs the CLI with a simulated file-system fault (root ignores permission bits, and no tmpfs can be
-# mounted here): argv[1] = "rofs" (every new file under argv[2] fails with EROFS) or "enospc"
-# (shutil.disk_usage reports 4 KiB free); the engine is replaced by a tripwire, so a message
-# "COMPUTE STARTED" would show that the check came too late.
+# mounted here): argv[1] = "rofs" (every new file under argv[2] fails with EROFS), "enospc"
+# (shutil.disk_usage reports 4 KiB free) or "none"; the engine is replaced by a tripwire, so a
+# message "COMPUTE STARTED" would show that the check came too late (with "none": a job that raises).
 FAULTY = """
 import errno, shutil, sys, tempfile
 fault, target = sys.argv[1], sys.argv[2]
@@ -41,7 +41,7 @@ if fault == "rofs":
             raise OSError(errno.EROFS, "Read-only file system", str(dir))
         return real(*a, dir=dir, **k)
     tempfile.mkstemp = mkstemp
-else:
+elif fault == "enospc":
     shutil.disk_usage = lambda p: shutil._ntuple_diskusage(10**12, 10**12 - 4096, 4096)
 import acslwl_jax.engine.experiment as ex
 def tripwire(*a, **k):
@@ -218,6 +218,18 @@ def test_read_only_or_full_output_fails_before_compute(tmp_path, fault):
     one_line_error(proc, f"output directory {out}", want)
     finished, unfinished = aggregate.find_jobs(tmp_path)
     assert finished == [] and unfinished == [] and not (out / "DONE").exists()
+
+
+def test_a_job_that_raises_leaves_failed_and_the_aggregate_reports_it(tmp_path):
+    out = tmp_path / "sweep" / "job"
+    proc = subprocess.run([sys.executable, "-c", FAULTY, "none", str(out), *TINY, f"output.dir={out}"],
+                          capture_output=True, text=True, timeout=300, env=ENV, cwd=tmp_path)
+    assert proc.returncode == 1 and "COMPUTE STARTED" in proc.stderr
+    failed = store.read_failed(out)
+    assert failed["error"] == "RuntimeError" and failed["message"] == "COMPUTE STARTED"
+    assert not (out / "DONE").exists() and not list(out.glob(store.STAGING_PREFIX + "*"))
+    with pytest.raises(aggregate.AggregateError, match="1 failed job.*job: RuntimeError: COMPUTE STARTED"):
+        aggregate.aggregate_directory(tmp_path / "sweep", figures=False)
 
 
 BAD_INPUTS = [
