@@ -15,7 +15,10 @@ from acslwl_jax.config import ConfigError, load_config
 from acslwl_jax.engine import experiment
 from acslwl_jax.output import aggregate, tables
 
-TINY = {"experiment.t_max": 15, "experiment.max_epochs": 2, "em.max_iters": 3, "output.trace_seeds": 2}
+# chunk_size 32 everywhere: one compiled shape for every run of this module (results do not depend on
+# the chunk size: tests/test_experiment.py, tests/test_sharding.py).
+TINY = {"experiment.t_max": 15, "experiment.max_epochs": 2, "em.max_iters": 3, "output.trace_seeds": 2,
+        "experiment.chunk_size": 32}
 
 
 def _cfg(**over):
@@ -31,11 +34,10 @@ def single():
 def test_shards_equal_the_single_run(single):
     seeds, batch = single
     # 24 and 40 are not multiples of the 32-seed blocks: the shard aligns its blocks internally.
-    parts = [(0, 24, 0), (24, 16, 0), (40, 40, 32)]  # (seed_start, n_seeds, chunk_size)
+    parts = [(0, 24), (24, 16), (40, 40)]  # (seed_start, n_seeds)
     rows, finals = [], []
-    for start, n, chunk in parts:
-        b = experiment.run_phase2(_cfg(**{"experiment.n_seeds": n, "experiment.seed_start": start,
-                                          "experiment.chunk_size": chunk}))
+    for start, n in parts:
+        b = experiment.run_phase2(_cfg(**{"experiment.n_seeds": n, "experiment.seed_start": start}))
         t = tables.seeds_table(b)
         assert t.seed.min() == start and t.seed.max() == start + n - 1
         rows.append(t)
