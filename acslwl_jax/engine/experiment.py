@@ -450,9 +450,12 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
         chunk_final = jax.device_get(jax.tree.map(lambda x, a=a, b=b: x[a:b],
                                                   carry._replace(data=None, prior=None)))
         chunk_trace = jax.tree.map(lambda *x: np.stack(x, axis=1), *trace_epochs) if trace_epochs else None
-        del carry, per_epoch, trace_epochs
+        del carry, per_epoch, trace_epochs, trace, summary
         if sink is not None:
             sink(BatchResult(chunk_summary, chunk_final, chunk_trace, None, base + lo + a))
+            # On CPU the host arrays are views of the device buffers: drop them before the next
+            # chunk allocates its carry.
+            del chunk_summary, chunk_final, chunk_trace
             continue
         summaries.append(chunk_summary)
         finals.append(chunk_final)
