@@ -63,7 +63,9 @@ def summary_inputs(seeds: pd.DataFrame, cpts: dict) -> tuple[pd.DataFrame, np.nd
     """
     hv = np.ascontiguousarray(cpts["hv"][:, :, 0:1, :, 0:1])
     bt = np.asarray(cpts["cpt_BT"]).mean(axis=(-3, -2), keepdims=True)
-    return seeds[list(SUMMARY_COLUMNS)], hv, bt, np.asarray(cpts["structure"], bool)
+    # One shared string per set name instead of one per row (~60 B a row at a million seeds).
+    kept = seeds[list(SUMMARY_COLUMNS)].astype({"related_set": "category"})
+    return kept, hv, bt, np.asarray(cpts["structure"], bool)
 
 
 class StreamWriter:
@@ -128,6 +130,7 @@ class StreamWriter:
             w.close()
         self.closed = True
         seeds = pd.concat(self._seeds, ignore_index=True)
+        seeds["related_set"] = seeds["related_set"].astype(str)  # the categories of all chunks
         return tables.summarise_run(seeds, np.concatenate(self._hv), np.concatenate(self._bt),
                                     np.concatenate(self._structure))
 
