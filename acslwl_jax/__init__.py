@@ -22,3 +22,13 @@ def _pin_cpu_isa() -> None:
 
 
 _pin_cpu_isa()
+
+# The public API (after the pin: nothing below imports JAX at import time).
+from acslwl_jax.api import RunResult, aggregate_sweep, load_run, load_sweep, run  # noqa: E402
+from acslwl_jax.config import Config, ConfigError, load_config  # noqa: E402
+
+# TODO(#11, after rebasing on the claims helper's merge): `from acslwl_jax.output import claims`
+# and add "claims" to __all__ (acslwl_jax/output/claims.py does not exist on main yet).
+
+__all__ = ["Config", "ConfigError", "RunResult", "aggregate_sweep", "load_config", "load_run", "load_sweep",
+           "run"]

@@ -17,7 +17,7 @@ launching process of every run and pickles it to the launcher's workers.
   launcher, caps the BLAS/OpenMP thread pools of each worker at ``cpus // n_jobs``
   (``OMP_NUM_THREADS``, ``OPENBLAS_NUM_THREADS``, ``MKL_NUM_THREADS``, ...). A variable that is
   already set is left alone. XLA's own CPU thread pool has no such switch (docs/sweeps.md).
-* ``on_multirun_end`` (after the last job): :func:`acslwl_jax.output.aggregate.aggregate_directory` on
+* ``on_multirun_end`` (after the last job): :func:`acslwl_jax.api.aggregate_sweep` on
   ``hydra.sweep.dir``, printing the table. Hydra wraps callbacks in ``except Exception`` and turns
   an exception into a one-line *warning* with exit status 0, so a failure here is reported by this
   callback itself: an ``acslwl-run: error: ...`` message on stderr, then ``SystemExit(2)`` (which
@@ -151,10 +151,10 @@ class SweepCallback(Callback):
             return
         sweep_dir = pathlib.Path(str(config.hydra.sweep.dir))
         try:
-            from acslwl_jax.output import aggregate as agg
+            from acslwl_jax import api
 
-            table = agg.aggregate_directory(sweep_dir, figures=self.figures)
-            print(agg.format_table(table), flush=True)
+            table = api.aggregate_sweep(sweep_dir, figures=self.figures)
+            print(api.format_table(table), flush=True)
         except Exception as err:  # noqa: BLE001 - every failure must be reported, loudly
             print(f"acslwl-run: error: the sweep's jobs ran, but aggregating {sweep_dir} failed: "
                   f"{type(err).__name__}: {err}\n"

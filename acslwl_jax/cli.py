@@ -7,6 +7,7 @@ prints one line naming the key and exits with status 2, without a traceback and 
 
 from __future__ import annotations
 
+import logging
 import os
 import pathlib
 import sys
@@ -14,6 +15,7 @@ import sys
 from acslwl_jax.config import ConfigError, load_config, register_configs
 
 register_configs()
+log = logging.getLogger("acslwl_jax.run")
 
 
 def _fail(message: str, code: int = 2):
@@ -46,13 +48,24 @@ def _hydra_main(dcfg) -> None:
     # In a sweep every job has its own directory (output.dir, when set, is the sweep's directory).
     out_dir = runtime_dir if hydra_cfg.mode == RunMode.MULTIRUN else (cfg.output.dir or runtime_dir)
     overrides = list(hydra_cfg.overrides.task)
-    from acslwl_jax import job
+    from acslwl_jax import api
 
+    out_dir = pathlib.Path(out_dir)
+    bar = _progress_bar(cfg)
     try:
-        job.run_job(cfg, pathlib.Path(out_dir), overrides=overrides,
-                    hydra_files=_hydra_files(dcfg, hydra_cfg))
-    except (ConfigError, job.JobError, store.RunDirError) as err:
+        done = api.run_directory(cfg, out_dir, overrides=overrides, progress=bar,
+                                 hydra_files=_hydra_files(dcfg, hydra_cfg))
+    except (ConfigError, store.RunDirError) as err:
         _fail(str(err))
+    finally:
+        if bar is not None:
+            bar(None, None, None)
+    if done is None:
+        # print, not log: a skipped job must not even open its directory's log file
+        print(f"acslwl-run: {out_dir} is finished with this configuration (DONE, same config "
+              "hash); skipped (output.resume=true)", flush=True)
+        return
+    _say(format_summary(*done, out_dir))
 
 
 def _one_line(err: BaseException) -> str:
@@ -135,7 +148,7 @@ def aggregate(argv: list[str] | None = None) -> None:
     """
     import argparse
 
-    from acslwl_jax.output import aggregate as agg
+    from acslwl_jax import api
 
     parser = argparse.ArgumentParser(prog="acslwl-aggregate",
                                      description=aggregate.__doc__.splitlines()[0])
@@ -148,16 +161,73 @@ def aggregate(argv: list[str] | None = None) -> None:
                         help="do not draw the detection-rate figures")
     args = parser.parse_args(argv)
     try:
-        table = agg.aggregate_directory(pathlib.Path(args.directory), out=args.out,
-                                        figures=not args.no_figures)
-    except agg.AggregateError as err:
+        table = api.aggregate_sweep(pathlib.Path(args.directory), out=args.out, figures=not args.no_figures)
+    except api.AggregateError as err:
         print(f"acslwl-aggregate: error: {err}", file=sys.stderr)
         sys.exit(2)
-    print(agg.format_table(table))
+    print(api.format_table(table))
     unfinished = table.attrs.get("unfinished") or []
     if unfinished:
         print(f"acslwl-aggregate: warning: {len(unfinished)} unfinished job(s) skipped (no DONE)",
               file=sys.stderr)
+
+
+def _say(text: str) -> None:
+    """Report through logging (Hydra's console handler and the job log) or, with no logging set
+    up, on stdout."""
+    if logging.getLogger().hasHandlers():
+        log.info(text)
+    else:
+        print(text, flush=True)
+
+
+def _progress_bar(cfg):
+    """A tqdm bar over phase 2's chunk x epoch calls on stderr (``output.progress``), or None."""
+    if not cfg.output.progress:
+        return None
+    from tqdm.auto import tqdm
+
+    state: dict = {}
+
+    def update(done, total, text):
+        if done is None:
+            if "bar" in state:
+                state["bar"].close()
+            return
+        if "bar" not in state:
+            state["bar"] = tqdm(total=total, desc="phase 2", unit="epoch-chunk", file=sys.stderr,
+                                disable=not sys.stderr.isatty() and os.environ.get("CI") == "true")
+        state["bar"].set_postfix_str(text)
+        state["bar"].update(done - state["bar"].n)
+
+    return update
+
+
+def format_summary(summary: dict, run_info: dict, out_dir: pathlib.Path) -> str:
+    """A short human-readable summary of a job."""
+    def pct(r):
+        return f"{100 * r['rate']:.1f}% [{100 * r['lo']:.1f}, {100 * r['hi']:.1f}] ({r['k']}/{r['n']})"
+
+    lines = [f"acslwl-run: {summary['n_seeds']} seeds -> {out_dir}",
+             f"  wall {run_info['wall_time_s']:.1f} s (first call incl. compile "
+             f"{run_info['first_call_s']:.1f} s), {run_info['seed_steps_per_s']:.3g} seed-steps/s "
+             "incl. compile",
+             f"  detection in epoch 0: {pct(summary['detection_rate_epoch0'])}",
+             f"  hidden variable added: {pct(summary['hv_added_rate'])}"]
+    sets = sorted(summary["structure_sets"].items(), key=lambda kv: -kv[1]["k"])[:5]
+    lines.append("  structures: " + ", ".join(f"{k} {100 * v['rate']:.1f}%" for k, v in sets))
+    b, a = summary["before"], summary["after"]
+    lines.append(f"  epoch 0: bumps {b['bumps']['mean']:.2f}, steps {b['steps']['mean']:.1f}, "
+                 f"reached {100 * b['reached']['rate']:.1f}%")
+    if a:
+        lines.append(f"  last epoch with HV ({summary['after_n_seeds']} seeds): bumps "
+                     f"{a['bumps']['mean']:.2f}, steps {a['steps']['mean']:.1f}, reached "
+                     f"{100 * a['reached']['rate']:.1f}%")
+    per_epoch = summary.get("per_epoch") or {}
+    if per_epoch:
+        lines.append("  bumps per epoch: " + ", ".join(
+            f"{e}: {v['bumps']['mean']:.2f}" for e, v in sorted(per_epoch.items())))
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":  # pragma: no cover

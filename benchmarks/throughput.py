@@ -52,6 +52,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import acslwl_jax  # noqa: E402,F401  (pins the CPU ISA unless ACSLWL_DETERMINISTIC=0)
+from acslwl_jax import params as acslwl_params  # noqa: E402
 from acslwl_jax.config import load_config  # noqa: E402
 from acslwl_jax.engine import experiment, rollout  # noqa: E402
 from acslwl_jax.model import ddn, em, env, spaces  # noqa: E402
@@ -265,7 +266,7 @@ def bench_pipeline(n_seeds: int, smoke: bool) -> dict:
     if smoke:
         over.update({"experiment.t_max": 10, "experiment.max_epochs": 2})
     cfg = load_config(overrides=over)
-    static, params = experiment.make_static(cfg), experiment.make_params(cfg)
+    static, params = acslwl_params.phase2_static(cfg), acslwl_params.phase2_params(cfg)
     prior = ddn.paper_prior(cfg.agent.p)
     carry = jax.vmap(lambda _: experiment.init_carry(prior, static))(jnp.arange(n_seeds))
     keys = experiment.seed_keys(cfg.experiment.seed, 0, n_seeds)

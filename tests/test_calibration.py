@@ -7,8 +7,9 @@ must give an epoch false-detection rate near alpha on keys the calibration never
 import numpy as np
 import pytest
 
+from acslwl_jax import api
 from acslwl_jax.config import ConfigError, load_config
-from acslwl_jax.engine import calibration, experiment
+from acslwl_jax.engine import calibration
 
 
 def test_upper_threshold_picks_the_atom_boundary_nearest_alpha():
@@ -33,17 +34,18 @@ def test_calibrated_epoch_false_detection_rate_is_near_alpha():
         "surprise.calibration": "model_world", "surprise.calibration_seeds": 1024,
         "output.trace_seeds": 0,
     })
-    batch = experiment.run_phase2(cfg)
-    calib = batch.timings["calibration"]
-    rate = float(np.mean(batch.summary.detected[:, 0]))
+    run = api.run(cfg)  # the initial DDN and the calibration are chosen by the API
+    calib = run.info["calibration"]
+    rate = float(run.seeds[run.seeds.epoch == 0].detected.mean())
     assert alpha / 2 <= rate <= 2 * alpha, (rate, calib)
     assert alpha / 2 <= calib["epoch_size"] <= 2 * alpha
     assert calib["cu_critical"] >= 1.959  # never below SPEC's per-step threshold z_{0.975}
     # Without calibration the same rule is anti-conservative at the epoch level.
-    plain = experiment.run_phase2(load_config(overrides={**{k: v for k, v in [
+    plain = api.run(load_config(overrides={**{k: v for k, v in [
         ("env.kind", "model_world"), ("world.effect", 0.0), ("experiment.max_epochs", 1),
         ("experiment.n_seeds", 1024), ("experiment.seed", 7), ("output.trace_seeds", 0)]}}))
-    assert float(np.mean(plain.summary.detected[:, 0])) >= rate
+    assert float(plain.seeds[plain.seeds.epoch == 0].detected.mean()) >= rate
+    assert plain.info["calibration"] is None
 
 
 def test_calibration_refuses_per_seed_priors():

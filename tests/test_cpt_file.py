@@ -4,7 +4,7 @@ error naming agent.cpt_file, and a valid file gives the same DDN as the paper pr
 import numpy as np
 import pytest
 
-from acslwl_jax import job
+from acslwl_jax import params
 from acslwl_jax.config import ConfigError
 from acslwl_jax.model import ddn
 
@@ -21,7 +21,7 @@ def prior_arrays():
 
 
 def test_valid_file_round_trips(tmp_path, prior_arrays):
-    model = job.load_prior_file(_write(tmp_path / "prior.npz", **prior_arrays))
+    model = params.load_prior_file(_write(tmp_path / "prior.npz", **prior_arrays))
     for a, b in zip(model.cpts, ddn.paper_prior().cpts, strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-7)
     assert ddn.check_ddn(model) is None
@@ -67,6 +67,6 @@ def test_bad_file_names_the_key(tmp_path, prior_arrays, problem):
             arrays["cpt_TVF"][0, 0, 0, 0] = -0.1
         path = _write(tmp_path / "p.npz", **arrays)
     with pytest.raises(ConfigError) as err:
-        job.load_prior_file(path)
+        params.load_prior_file(path)
     assert err.value.key == "agent.cpt_file"
     assert "\n" not in str(err.value)

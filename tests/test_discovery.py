@@ -1,4 +1,4 @@
-"""Tests of phase 1, causal discovery (acslwl_jax/discovery.py; SPEC §6.1, paper §4.1)."""
+"""Tests of phase 1, causal discovery (model/discovery, engine/phase1, output/phase1; SPEC §6.1, paper §4.1)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,8 @@ import scipy.stats
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from acslwl_jax import api
+from acslwl_jax import params as P
 from acslwl_jax.config import load_config
 from acslwl_jax.model import ddn as ddn_lib
 from acslwl_jax.model import discovery as disc
@@ -246,7 +248,7 @@ def test_estimate_cpt_properties(seed, use_sf, use_sa, estimator, prior):
 
 def test_collect_restarts_and_draws_uniform_actions():
     cfg = load_config(overrides={"env.barrier": True})  # phase 1 must force it off
-    params = disc.phase1_env_params(cfg)
+    params = P.phase1_static(cfg).env_params()
     assert float(params.barrier) == 0.0
     t_max, steps = 7, 2100
     smp = jax.jit(lambda k: disc.collect(k, params, steps, t_max))(jax.random.PRNGKey(5))
@@ -273,8 +275,8 @@ def test_collect_restarts_and_draws_uniform_actions():
 @pytest.fixture(scope="module")
 def small_runs():
     base = {"experiment.n_seeds": 8, "phase1.steps": 5000, "experiment.seed": 3}
-    full = disc.run_phase1(load_config(overrides=base))
-    chunked = disc.run_phase1(load_config(overrides={**base, "experiment.chunk_size": 3}))
+    full = api.run_phase1(load_config(overrides=base))
+    chunked = api.run_phase1(load_config(overrides={**base, "experiment.chunk_size": 3}))
     return full, chunked
 
 

@@ -6,16 +6,22 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from acslwl_jax import params
 from acslwl_jax.config import load_config
 from acslwl_jax.engine import experiment
 from acslwl_jax.output import tables
+
+
+def run_phase2(cfg):
+    """Phase 2 of a configuration with the paper prior (what acslwl_jax.api does for initial_ddn=paper)."""
+    return experiment.run_phase2(*params.phase2_inputs(cfg), prior=params.paper_prior(cfg))
 
 
 @pytest.fixture(scope="module")
 def default64():
     """The default configuration with 64 seeds (SPEC defaults otherwise)."""
     cfg = load_config(overrides={"experiment.n_seeds": 64, "output.trace_seeds": 4})
-    return cfg, experiment.run_phase2(cfg)
+    return cfg, run_phase2(cfg)
 
 
 def test_end_to_end_default_config(default64):
@@ -79,9 +85,9 @@ def test_stopped_seeds_no_longer_change(default64):
 def test_chunk_size_does_not_change_results():
     base = load_config(overrides={"experiment.n_seeds": 10, "experiment.t_max": 30,
                                   "experiment.max_epochs": 2, "em.max_iters": 10, "output.trace_seeds": 3})
-    full = tables.seeds_table(experiment.run_phase2(base))
+    full = tables.seeds_table(run_phase2(base))
     chunked_cfg = dataclasses.replace(base, experiment=dataclasses.replace(base.experiment, chunk_size=4))
-    chunked = tables.seeds_table(experiment.run_phase2(chunked_cfg))
+    chunked = tables.seeds_table(run_phase2(chunked_cfg))
     pd.testing.assert_frame_equal(full, chunked)
 
 
@@ -90,7 +96,7 @@ def test_model_world_kind_runs_through_the_same_loop():
     cfg = load_config(overrides={"experiment.n_seeds": 8, "experiment.t_max": 30, "experiment.max_epochs": 2,
                                  "env.kind": "model_world", "world.effect": 1.0, "em.max_iters": 10,
                                  "output.trace_seeds": 2})
-    batch = experiment.run_phase2(cfg)
+    batch = run_phase2(cfg)
     seeds = tables.seeds_table(batch)
     assert (seeds.bumps == 0).all()  # no fence in the model world
     assert np.isfinite(seeds.select_dtypes("number").to_numpy(float)).all()

@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 from PIL import Image
 
+from acslwl_jax import params
 from acslwl_jax.config import load_config
 from acslwl_jax.output import plots
 from acslwl_jax.output.tables import OBS, STEP_COLUMNS
@@ -29,11 +30,10 @@ def _check_png(path, min_side=200):
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    from acslwl_jax import job
+    from acslwl_jax import api
 
     out = tmp_path_factory.mktemp("fig") / "run"
-    cfg = load_config(overrides=TINY)
-    job.run_job(cfg, out, quiet=True)
+    api.run(load_config(overrides=TINY)).save(out)
     return out
 
 
@@ -69,7 +69,8 @@ def steps_frame(n_seeds=2, n_epochs=2, t_max=12):
 
 def test_run_figures_on_a_hand_made_table(tmp_path):
     cfg = load_config()
-    written = plots.run_figures(tmp_path, pd.DataFrame(), steps_frame(n_epochs=3), cfg)
+    written = plots.run_figures(tmp_path, pd.DataFrame(), steps_frame(n_epochs=3), params.arena(cfg),
+                                params.detect_threshold(cfg))
     assert [p.name for p in written] == ["trajectories_epoch0.png", "surprise_seed0_epoch0.png",
                                          "trajectories_epoch2.png", "surprise_seed0_epoch2.png"]
     for p in written:
@@ -78,7 +79,7 @@ def test_run_figures_on_a_hand_made_table(tmp_path):
 
 def test_no_traced_seed_no_figure(tmp_path):
     assert plots.run_figures(tmp_path, pd.DataFrame(), pd.DataFrame(columns=STEP_COLUMNS),
-                             load_config()) == []
+                             params.arena(load_config())) == []
     assert not (tmp_path / "figures").exists()
 
 
@@ -101,7 +102,7 @@ def test_trajectory_figure_draws_every_spike():
     from acslwl_jax.model import env
 
     cfg = load_config()
-    fig = plots.trajectory_figure(steps_frame(), cfg, epoch=1)
+    fig = plots.trajectory_figure(steps_frame(), params.arena(cfg), epoch=1)
     spikes, _ = env.spike_geometry(cfg.env.barrier_start, cfg.env.barrier_end,
                                    cfg.env.spike_gap, cfg.env.spike_length)
     fence = fig.axes[0].collections[0]

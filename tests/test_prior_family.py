@@ -13,8 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from acslwl_jax import params
 from acslwl_jax.config import ConfigError, load_config
-from acslwl_jax.engine import experiment, rollout
+from acslwl_jax.engine import rollout
 from acslwl_jax.model import ddn
 from acslwl_jax.model import env as env_lib
 from acslwl_jax.model import utility as u
@@ -45,9 +46,9 @@ def test_default_constants_reproduce_the_paper_tables_bit_for_bit(p):
 
 def test_config_defaults_give_the_paper_prior_and_utility():
     cfg = load_config()
-    assert experiment.prior_constants(cfg) == ddn.PAPER_PRIOR
-    assert experiment.utility_weights(cfg) == u.PAPER_UTILITY
-    for x, y in zip(experiment.make_prior(cfg).cpts, ddn.paper_prior().cpts, strict=True):
+    assert params.prior_constants(cfg) == ddn.PAPER_PRIOR
+    assert params.utility_weights(cfg) == u.PAPER_UTILITY
+    for x, y in zip(params.paper_prior(cfg).cpts, ddn.paper_prior().cpts, strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 

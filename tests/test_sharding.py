@@ -22,6 +22,7 @@ import sys
 import pandas as pd
 import pytest
 
+from acslwl_jax import params
 from acslwl_jax.config import load_config
 from acslwl_jax.engine import experiment
 from acslwl_jax.output import tables
@@ -44,13 +45,14 @@ from acslwl_jax.model import ddn
 from acslwl_jax.engine import experiment
 from acslwl_jax.output import tables
 from acslwl_jax.config import load_config
+from acslwl_jax import params as acslwl_params
 
 overrides, out, modes = json.loads(sys.argv[1]), pathlib.Path(sys.argv[2]), sys.argv[3].split(",")
 cfg = load_config(overrides=overrides)
 n, n_dev = cfg.experiment.n_seeds, jax.device_count()
 mesh = Mesh(np.array(jax.devices()), ("seeds",))
 seeds, replicated = NamedSharding(mesh, P("seeds")), NamedSharding(mesh, P())
-static = experiment.make_static(cfg)
+static = acslwl_params.phase2_static(cfg)
 prior = ddn.paper_prior(cfg.agent.p)
 lanes = getattr(experiment, "LANES", 1)
 n_pad = -(-n // (lanes * n_dev)) * lanes * n_dev  # whole blocks of seeds on every device
@@ -63,7 +65,7 @@ def run(fn):
     keys = jax.device_put(experiment.seed_keys(cfg.experiment.seed, 0, n_pad), seeds)
     carry = jax.vmap(lambda _: experiment.init_carry(prior, static))(jnp.arange(n_pad))
     carry = jax.device_put(carry, seeds)
-    params = jax.device_put(experiment.make_params(cfg), replicated)
+    params = jax.device_put(acslwl_params.phase2_params(cfg), replicated)
     summaries, traces = [], []
     for e in range(static.max_epochs):
         carry, summary, trace = fn(carry, keys, jnp.asarray(e, jnp.int32), params)
@@ -78,7 +80,8 @@ def run(fn):
 for mode in modes:
     if mode == "config":
         cfg_shard = load_config(overrides={**overrides, "experiment.shard": True})
-        table, sharding = tables.seeds_table(experiment.run_phase2(cfg_shard)), None
+        batch = experiment.run_phase2(*acslwl_params.phase2_inputs(cfg_shard), prior=prior)
+        table, sharding = tables.seeds_table(batch), None
     else:
         batched = experiment.make_batched_epoch(static)
         if mode == "shard_map":
@@ -91,6 +94,10 @@ for mode in modes:
                   "spec": None if sharding is None else str(getattr(sharding, "spec", sharding))}
 (out / "info.json").write_text(json.dumps(info))
 '''
+
+
+def _run_phase2(cfg):
+    return experiment.run_phase2(*params.phase2_inputs(cfg), prior=params.paper_prior(cfg))
 
 
 def _cfg(**experiment_fields):
@@ -120,7 +127,7 @@ def sharded(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def unsharded(sharded):  # noqa: ARG001  (requested first so that the subprocess starts early)
-    return tables.seeds_table(experiment.run_phase2(_cfg(chunk_size=0)))
+    return tables.seeds_table(_run_phase2(_cfg(chunk_size=0)))
 
 
 @pytest.fixture(scope="module")
@@ -134,7 +141,7 @@ def sharded_tables(sharded):
 
 @pytest.mark.parametrize("chunk", [7, 64])
 def test_chunk_size_does_not_change_results(unsharded, chunk):
-    table = tables.seeds_table(experiment.run_phase2(_cfg(chunk_size=chunk)))
+    table = tables.seeds_table(_run_phase2(_cfg(chunk_size=chunk)))
     pd.testing.assert_frame_equal(table, unsharded, check_exact=True)
 
 

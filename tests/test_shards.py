@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from acslwl_jax import params
 from acslwl_jax.config import ConfigError, load_config
 from acslwl_jax.engine import experiment
 from acslwl_jax.output import aggregate, tables
@@ -22,9 +23,13 @@ def _cfg(**over):
     return load_config(overrides={**TINY, **over})
 
 
+def _phase2(cfg):
+    return experiment.run_phase2(*params.phase2_inputs(cfg), prior=params.paper_prior(cfg))
+
+
 @pytest.fixture(scope="module")
 def single():
-    batch = experiment.run_phase2(_cfg(**{"experiment.n_seeds": 80}))
+    batch = _phase2(_cfg(**{"experiment.n_seeds": 80}))
     return tables.seeds_table(batch), batch
 
 
@@ -34,7 +39,7 @@ def test_shards_equal_the_single_run(single):
     parts = [(0, 24, 0), (24, 16, 0), (40, 40, 32)]  # (seed_start, n_seeds, chunk_size)
     rows, finals = [], []
     for start, n, chunk in parts:
-        b = experiment.run_phase2(_cfg(**{"experiment.n_seeds": n, "experiment.seed_start": start,
+        b = _phase2(_cfg(**{"experiment.n_seeds": n, "experiment.seed_start": start,
                                           "experiment.chunk_size": chunk}))
         t = tables.seeds_table(b)
         assert t.seed.min() == start and t.seed.max() == start + n - 1
@@ -53,8 +58,8 @@ def test_shards_equal_the_single_run(single):
 
 
 def test_a_shard_traces_its_own_first_seeds():
-    shard = experiment.run_phase2(_cfg(**{"experiment.n_seeds": 8, "experiment.seed_start": 37}))
-    one = experiment.run_phase2(_cfg(**{"experiment.n_seeds": 39, "output.trace_seeds": 39}))
+    shard = _phase2(_cfg(**{"experiment.n_seeds": 8, "experiment.seed_start": 37}))
+    one = _phase2(_cfg(**{"experiment.n_seeds": 39, "output.trace_seeds": 39}))
     steps = tables.steps_table(shard)
     assert sorted(steps.seed.unique()) == [37, 38]
     ref = tables.steps_table(one)

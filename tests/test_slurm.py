@@ -14,6 +14,7 @@ import sys
 import pandas as pd
 import pytest
 
+from acslwl_jax import params
 from acslwl_jax.config import load_config
 from acslwl_jax.engine import experiment
 from acslwl_jax.output import aggregate, tables
@@ -86,6 +87,7 @@ def test_sharded_experiment_through_sbatch_merges_to_one_run(cluster, tmp_path):
     agg = pd.read_parquet(sweep / "aggregate.parquet")
     assert (agg.n_shards == 2).all() and (agg.n == 32).all()
     merged, summary = aggregate.merge_shards(shard_dirs)
-    one = tables.seeds_table(experiment.run_phase2(load_config(overrides={**tiny, "experiment.n_seeds": 32})))
+    cfg = load_config(overrides={**tiny, "experiment.n_seeds": 32})
+    one = tables.seeds_table(experiment.run_phase2(*params.phase2_inputs(cfg), prior=params.paper_prior(cfg)))
     pd.testing.assert_frame_equal(merged, one, check_exact=True)
     assert summary["n_seeds"] == 32

@@ -11,9 +11,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from acslwl_jax import params
 from acslwl_jax.config import load_config
 from acslwl_jax.engine import experiment
 from acslwl_jax.output import stream, tables
+
+
+def _phase2(cfg, **kw):
+    return experiment.run_phase2(*params.phase2_inputs(cfg), prior=params.paper_prior(cfg), **kw)
+
 
 TINY = {"experiment.t_max": 15, "experiment.max_epochs": 2, "em.max_iters": 3}
 
@@ -22,18 +28,17 @@ TINY = {"experiment.t_max": 15, "experiment.max_epochs": 2, "em.max_iters": 3}
 def runs(tmp_path_factory):
     """The same 80 seeds (from seed 8) in memory and streamed in chunks of 32."""
     over = {**TINY, "experiment.n_seeds": 80, "experiment.seed_start": 8, "output.trace_seeds": 40}
-    one = experiment.run_phase2(load_config(overrides=over))
+    one = _phase2(load_config(overrides=over))
     out = tmp_path_factory.mktemp("stream")
     writer = stream.StreamWriter(out)
-    timing = experiment.run_phase2(load_config(overrides={**over, "experiment.chunk_size": 32}),
-                                   sink=writer.add)
+    timing = _phase2(load_config(overrides={**over, "experiment.chunk_size": 32}), sink=writer.add)
     summary = writer.close()
     return one, out, summary, timing
 
 
 def test_streamed_tables_equal_the_in_memory_tables(runs):
     one, out, _, timing = runs
-    assert timing.summary is None and timing.timings["n_chunks"] == 3
+    assert timing.summary is None and timing.timings.n_chunks == 3
     pd.testing.assert_frame_equal(pd.read_parquet(out / "seeds.parquet"), tables.seeds_table(one),
                                   check_exact=True)
     # 40 traced seeds span the first two chunks.
@@ -65,6 +70,7 @@ def test_streamed_cpts_and_summary_equal_the_in_memory_ones(runs):
 _RSS_SCRIPT = r"""
 import json, sys, tempfile
 import acslwl_jax
+from acslwl_jax import params
 from acslwl_jax.config import load_config
 from acslwl_jax.engine import experiment
 from acslwl_jax.output import stream
@@ -82,7 +88,7 @@ jnp.zeros(1).block_until_ready()
 base = rss("VmRSS")
 with tempfile.TemporaryDirectory() as d:
     w = stream.StreamWriter(d)
-    experiment.run_phase2(cfg, sink=w.add)
+    experiment.run_phase2(*params.phase2_inputs(cfg), prior=params.paper_prior(cfg), sink=w.add)
     w.close()
 print(json.dumps({"base": base, "peak": rss("VmHWM")}))
 """

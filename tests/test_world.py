@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from acslwl_jax import config
+from acslwl_jax import config, params
 from acslwl_jax.engine import experiment, rollout
 from acslwl_jax.engine import world as W
 from acslwl_jax.model import ddn, detection, em, env, surprise
@@ -38,7 +38,7 @@ def keys(seed: int, n: int):
 
 def test_effect_zero_world_is_the_prior_and_starts_at_the_detour_start():
     cfg = config.load_config()  # world.effect = 0 by default
-    w = W.make_world_params(cfg)
+    w = params.world_params(cfg)
     for t, t0 in zip(w.truth.cpts, PRIOR.cpts, strict=True):
         np.testing.assert_array_equal(np.asarray(t), np.asarray(t0))
     assert float(jnp.max(w.truth.hv)) == 0.0
@@ -52,7 +52,7 @@ def test_latent_cpt_and_switched_columns():
     cfg = config.load_config(overrides={"world.effect": 0.5, "world.latent_rate": 0.3,
                                         "world.parents": ["BT", "D"],
                                         "world.children": ["BT", "D"]})
-    truth = W.make_world_params(cfg).truth
+    truth = params.world_params(cfg).truth
     ddn.check_ddn(truth)
     hv = np.asarray(truth.hv)
     # Active cells: D in {1, 2} and BT = 0 (any HA, TVF).

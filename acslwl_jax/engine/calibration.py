@@ -150,16 +150,6 @@ def calibrate_thresholds(prior: ddn_lib.DDN, params: rollout_lib.RolloutParams, 
     )
 
 
-def calibrate(cfg, prior: ddn_lib.DDN) -> Calibration:
-    """:func:`calibrate_thresholds` for a validated configuration and its initial DDN."""
-    from acslwl_jax.engine import experiment
-
-    params = experiment.make_params(cfg)
-    start_x = world_lib.start_observation(params.rollout.env)
-    return calibrate_thresholds(prior, params.rollout, start_x, cfg.experiment.t_max,
-                                cfg.surprise.calibration_seeds, cfg.experiment.seed + CALIBRATION_SALT)
-
-
 def apply(params: rollout_lib.RolloutParams, calib: Calibration) -> rollout_lib.RolloutParams:
     """Rollout parameters with the calibrated thresholds."""
     f = jnp.asarray
@@ -167,4 +157,4 @@ def apply(params: rollout_lib.RolloutParams, calib: Calibration) -> rollout_lib.
                            critical=f(calib.critical, float), pooled_critical=f(calib.pooled_critical, float))
 
 
-__all__ = ["Calibration", "calibrate", "calibrate_thresholds", "apply", "upper_threshold", "CALIBRATION_SALT"]
+__all__ = ["Calibration", "calibrate_thresholds", "apply", "upper_threshold", "CALIBRATION_SALT"]

@@ -29,10 +29,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from acslwl_jax.config import Config, detect_threshold
 from acslwl_jax.engine import rollout, world
+from acslwl_jax.engine.batch import BatchSpec
 from acslwl_jax.model import ddn as ddn_lib
-from acslwl_jax.model import detection, em, utility
+from acslwl_jax.model import detection, em
 from acslwl_jax.types import Array
 from acslwl_jax.vocab import SA_STRAIGHT
 
@@ -108,60 +108,6 @@ class EpochSummary(NamedTuple):
     em_marginal_loglik: Array  # float: weighted marginal log-likelihood (HV summed out)
     cpt_change: Array  # float: largest CPT change made at the end of this epoch
     stopped: Array  # bool: the seed stopped learning at the end of this epoch (or before)
-
-
-def make_static(cfg: Config) -> Static:
-    """The static part of a configuration."""
-    return Static(
-        t_max=cfg.experiment.t_max, max_epochs=cfg.experiment.max_epochs, test=cfg.surprise.test,
-        min_rejections=cfg.surprise.min_rejections, em_method=cfg.em.method, em_init=cfg.em.init,
-        em_max_iters=cfg.em.max_iters, em_update_hv0=cfg.em.update_hv0, em_data=cfg.em.data,
-        em_steps=cfg.em.gradient_steps, em_learning_rate=cfg.em.learning_rate,
-        env_kind=cfg.env.kind,
-    )
-
-
-def make_env_params(cfg: Config):
-    """EnvParams of the configured world (host side)."""
-    from acslwl_jax.model import env as env_lib
-
-    e = cfg.env
-    return env_lib.make_env_params(
-        width=e.width, height=e.height, target=tuple(e.target), start=tuple(e.start),
-        orientation=e.orientation, agent_side=e.agent_side, barrier=e.barrier,
-        barrier_start=tuple(e.barrier_start), barrier_end=tuple(e.barrier_end),
-        spike_gap=e.spike_gap, spike_length=e.spike_length, tactile_range=e.tactile_range,
-        visual_range=e.visual_range, reach_radius=e.reach_radius, map_bounds=e.map_bounds,
-    )
-
-
-def prior_constants(cfg: Config) -> ddn_lib.PriorConstants:
-    """The appendix prior's constants of a configuration (``agent.*``, SPEC §2)."""
-    a = cfg.agent
-    return ddn_lib.PriorConstants(p=a.p, l_left=a.l_left, l_straight=a.l_straight, l_right=a.l_right,
-                                  c_straight=a.c_straight, c_aside=a.c_aside, d_up=a.d_up)
-
-
-def utility_weights(cfg: Config) -> utility.Utility:
-    """The utility weights of a configuration (``utility.*``, SPEC §2); static data."""
-    u = cfg.utility
-    return utility.Utility(depth=u.depth, heading=u.heading, tvf=u.tvf, bump=u.bump,
-                           energy_scale=u.energy_scale)
-
-
-def make_prior(cfg: Config) -> ddn_lib.DDN:
-    """The configured paper-family prior DDN (``agent.*``)."""
-    return ddn_lib.paper_prior(prior_constants(cfg))
-
-
-def make_params(cfg: Config) -> PhaseParams:
-    """Numeric parameters of a configuration (host side, before tracing)."""
-    s = cfg.surprise
-    rp = rollout.make_rollout_params(make_env_params(cfg), s.p_floor, s.v_floor, s.alpha,
-                                     detect_threshold(s), utility_weights(cfg))
-    return PhaseParams(rp, em.EMParams(jnp.asarray(cfg.em.kappa, float), jnp.asarray(cfg.em.tol, float)),
-                       jnp.asarray(cfg.experiment.epoch_tol, float),
-                       world.make_world_params(cfg, prior=make_prior(cfg), env_params=rp.env))
 
 
 def empty_transitions(n: int) -> em.Transitions:
@@ -344,27 +290,41 @@ def padded_size(n: int, multiple: int = LANES) -> int:
     return -(-n // multiple) * multiple
 
 
+class Phase2Timings(NamedTuple):
+    """Host timings of :func:`run_phase2` (seconds; plain Python numbers)."""
+
+    wall_s: float  # the whole chunk and epoch loop
+    first_call_s: float  # the first jitted call, compile included
+    n_chunks: int
+    chunk_size: int  # seeds per jitted call after padding to whole blocks (and devices)
+    simulated_seed_steps: int  # n_chunks * chunk_size * max_epochs * t_max (padding lanes included)
+
+
 class BatchResult(NamedTuple):
     """Host-side (numpy) results of a batch; leading axes (n_seeds, max_epochs)."""
 
     summary: EpochSummary  # each field [n_seeds, max_epochs, ...]
     final: SeedCarry  # the final carry per seed, [n_seeds, ...] (data and prior are None)
     traces: rollout.Trace  # [n_traced, max_epochs, t_max, ...] of the first trace_seeds seeds
-    timings: dict
+    timings: Phase2Timings | None  # None in the per-chunk results given to a sink
     seed_start: int = 0  # global index of row 0 (``experiment.seed_start``)
 
 
-def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: ddn_lib.DDN | None = None,
-               progress: Callable | None = None, sink: Callable | None = None) -> BatchResult:
-    """Run phase 2 for seeds ``[seed_start, seed_start + n_seeds)`` (``cfg.experiment``), in chunks.
+def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn_lib.DDN | None = None,
+               priors_per_seed: ddn_lib.DDN | None = None, progress: Callable | None = None,
+               sink: Callable | None = None) -> BatchResult:
+    """Run phase 2 for seeds ``[seed_start, seed_start + n_seeds)`` (``batch``), in chunks, on the host loop.
 
-    Seed ``i``'s key is ``fold_in(PRNGKey(experiment.seed), i)`` with ``i`` the global index, so a
+    Seed ``i``'s key is ``fold_in(PRNGKey(batch.seed), i)`` with ``i`` the global index, so a
     run split into seed ranges (``experiment.seed_start``) gives the same per-seed rows as one run.
 
     Args:
-      cfg: validated configuration.
-      prior: the initial DDN shared by all seeds (default: the paper prior with ``agent.p``).
-      priors_per_seed: optional per-seed initial DDNs (leading axis n_seeds), e.g. from phase 1.
+      static: the static part (:func:`acslwl_jax.params.phase2_static`).
+      params: the numeric parameters (:func:`acslwl_jax.params.phase2_params`; calibrated thresholds
+        already applied, see :func:`acslwl_jax.api.calibrate`).
+      batch: seeds, root seed, first seed, chunk size, sharding, traced seeds (:func:`acslwl_jax.params.batch`).
+      prior: the initial DDN shared by all seeds (exactly one of ``prior`` and ``priors_per_seed``).
+      priors_per_seed: per-seed initial DDNs (leading axis n_seeds), e.g. from phase 1.
       progress: optional callable ``progress(done_units, total_units, text)`` for a progress bar.
       sink: optional callable receiving each chunk's results as a :class:`BatchResult` of its seeds
         (``seed_start`` = the chunk's first global seed, ``timings`` None) in seed order; the chunks
@@ -374,22 +334,15 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
       a :class:`BatchResult` of numpy arrays; with ``sink``, only its ``timings`` (the other
       fields are None).
     """
-    static = make_static(cfg)
-    params = make_params(cfg)
-    if prior is None and priors_per_seed is None:
-        prior = make_prior(cfg)
-    calib = None
-    if cfg.surprise.calibration == "model_world":
-        from acslwl_jax.engine import calibration
-
-        calib = calibration.calibrate(cfg, prior)
-        params = params._replace(rollout=calibration.apply(params.rollout, calib))
-    n_seeds = cfg.experiment.n_seeds
-    mesh = seed_mesh() if cfg.experiment.shard and jax.device_count() > 1 else None
+    if (prior is None) == (priors_per_seed is None):
+        raise ValueError("run_phase2 needs exactly one of prior and priors_per_seed (the initial DDN "
+                         "is chosen by acslwl_jax.api)")
+    n_seeds = batch.n_seeds
+    mesh = seed_mesh() if batch.shard and jax.device_count() > 1 else None
     n_dev = 1 if mesh is None else mesh.size
-    chunk = padded_size(cfg.experiment.chunk_size or (n_seeds + cfg.experiment.seed_start % LANES),
+    chunk = padded_size(batch.chunk_size or (n_seeds + batch.seed_start % LANES),
                         LANES * n_dev)
-    n_traced = min(cfg.output.trace_seeds, n_seeds)
+    n_traced = min(batch.trace_seeds, n_seeds)
     batched = make_batched_epoch(static, mesh)
     if mesh is not None:
         from jax.sharding import NamedSharding
@@ -404,7 +357,7 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
     # at multiples of LANES (a seed's lane is its global index % LANES, see ``blocked``), so the
     # chunks start at ``base`` = start rounded down and the ``pre`` < LANES seeds before ``start``
     # are simulated and dropped: a shard's rows are bit-identical to the same seeds of one run.
-    start = cfg.experiment.seed_start
+    start = batch.seed_start
     base = start - start % LANES
     pre = start - base
     total = pre + n_seeds  # local indices [0, total) = global [base, start + n_seeds)
@@ -418,7 +371,7 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
         # so every chunk reuses the one compiled function. Rows kept: local [a, b) of the chunk.
         lo, hi = c * chunk, min((c + 1) * chunk, total)
         a, b = max(pre - lo, 0), hi - lo
-        keys = seed_keys(cfg.experiment.seed, base + lo, base + lo + chunk)
+        keys = seed_keys(batch.seed, base + lo, base + lo + chunk)
         if priors_per_seed is not None:
             idx = np.clip(np.arange(lo, lo + chunk) - pre, 0, n_seeds - 1)
             chunk_prior = jax.tree.map(lambda a, idx=idx: a[idx], priors_per_seed)
@@ -465,8 +418,6 @@ def run_phase2(cfg: Config, prior: ddn_lib.DDN | None = None, priors_per_seed: d
         trace = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *traces) if traces else None
     else:
         summary = final = trace = None
-    timings = {"wall_s": wall, "first_call_s": compile_s or 0.0, "n_chunks": n_chunks,
-               "chunk_size": chunk,
-               "simulated_seed_steps": n_chunks * chunk * static.max_epochs * static.t_max,
-               "calibration": None if calib is None else calib.as_dict()}
+    timings = Phase2Timings(wall_s=wall, first_call_s=compile_s or 0.0, n_chunks=n_chunks, chunk_size=chunk,
+                            simulated_seed_steps=n_chunks * chunk * static.max_epochs * static.t_max)
     return BatchResult(summary, final, trace, timings, start)

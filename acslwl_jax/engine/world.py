@@ -210,34 +210,33 @@ def start_observation(env_params: env_lib.EnvParams | None = None) -> Array:
     return jnp.asarray(x, jnp.int32)
 
 
-def make_world_params(cfg, prior: ddn_lib.DDN | None = None,
+def make_world_params(prior: ddn_lib.DDN, parents=("BT", "D"), children=("BT", "D"), effect: float = 0.0,
+                      latent_rate: float = 0.5, switch: str = DEFAULT_SWITCH,
                       env_params: env_lib.EnvParams | None = None) -> WorldParams:
-    """The model world of a configuration (host side, before tracing).
+    """The model world (host side, before tracing); :func:`acslwl_jax.params.world_params` builds it
+    from ``world.*`` and ``agent.p``.
 
     Args:
-      cfg: a validated :class:`~acslwl_jax.config.Config`; uses ``cfg.world`` (effect, parents,
-        children, latent_rate, and ``switch`` if the schema has it, else :data:`DEFAULT_SWITCH`)
-        and ``cfg.agent.p`` (the paper prior the world is built on).
-      prior: optional DDN to build the world on instead of ``paper_prior(cfg.agent.p)``.
-      env_params: optional detour geometry for the start observation (default ``EnvParams()``).
+      prior: the DDN the world is built on (the paper prior with ``agent.p``).
+      parents, children: names of L's parents and children (``world.parents``, ``world.children``).
+      effect: how far the L = 1 child columns move to the switched outcome (``world.effect``).
+      latent_rate: P(L = 1) in the active parent cells (``world.latent_rate``).
+      switch: how the L = 1 columns are built, one of :data:`SWITCHES` (``world.switch``).
+      env_params: the detour geometry of the start observation (default ``EnvParams()``).
+
     Returns:
       :class:`WorldParams`.
     """
-    w = cfg.world
-    prior = ddn_lib.paper_prior(cfg.agent.p) if prior is None else prior
-    switch = getattr(w, "switch", DEFAULT_SWITCH)  # a future world.switch key; default otherwise
-    truth = make_truth(prior, _mask(w.parents, "parents"), _mask(w.children, "children"),
-                       w.effect, w.latent_rate, switch)
+    truth = make_truth(prior, _mask(parents, "parents"), _mask(children, "children"), effect, latent_rate,
+                       switch)
     return WorldParams(truth=truth, start_x=start_observation(env_params))
 
 
 def world_from_settings(effect: float, parents=("BT", "D"), children=("BT", "D"),
                         latent_rate: float = 0.5, p: float = 0.2,
                         switch: str = DEFAULT_SWITCH) -> WorldParams:
-    """Convenience constructor without a Config (same rules as :func:`make_world_params`)."""
-    truth = make_truth(ddn_lib.paper_prior(p), _mask(parents, "parents"),
-                       _mask(children, "children"), effect, latent_rate, switch)
-    return WorldParams(truth=truth, start_x=start_observation())
+    """:func:`make_world_params` on the paper prior with ``p`` and the default geometry."""
+    return make_world_params(ddn_lib.paper_prior(p), parents, children, effect, latent_rate, switch)
 
 
 # --------------------------------------------------------------------------------------------

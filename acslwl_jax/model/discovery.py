@@ -34,7 +34,7 @@ The paper's first phase ("Learning to Detour Overall Process", 1.a-1.c):
 All estimators are plug-in estimators from counts (natural logs). Counting is a scatter-add
 (``jax.ops.segment_sum``) over a flat joint index; there is no Python loop over samples or steps.
 Everything of one seed is one jit-able function (:func:`discover_seed`), vmapped over seeds by
-:func:`run_phase1`, which loops over seed chunks on the host (``experiment.chunk_size``).
+:func:`acslwl_jax.engine.phase1.run_phase1`, which loops over seed chunks on the host (``experiment.chunk_size``).
 """
 
 from __future__ import annotations
@@ -47,7 +47,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from acslwl_jax.model import ddn as ddn_lib
 from acslwl_jax.model import env as env_lib
@@ -64,7 +63,6 @@ __all__ = [
     "PHASE1_FOLD",
     "Hyper",
     "Intratemporal",
-    "Phase1Result",
     "Samples",
     "Selection",
     "SeedDiscovery",
@@ -77,19 +75,15 @@ __all__ = [
     "entropy_from_counts",
     "entropy_of",
     "estimate_cpt",
-    "format_report",
     "forward_select",
     "chi2_sf",
     "g_statistic",
     "g_test",
     "intratemporal_graph",
     "joint_counts",
-    "make_static",
     "mutual_information",
     "norm_transfer_entropy",
-    "phase1_env_params",
     "phase1_keys",
-    "run_phase1",
     "subset_conditional_entropies",
     "to_ddn",
     "transfer_entropy",
@@ -130,7 +124,7 @@ def collect(key: Array, env_params: env_lib.EnvParams, steps: int, t_max: int) -
 
     Args:
       key: PRNG key of this agent's phase 1.
-      env_params: the world (phase 1 uses it without the fence, see :func:`phase1_env_params`).
+      env_params: the world (phase 1 uses it without the fence, see :meth:`Static.env_params`).
       steps: number of transitions (static).
       t_max: episode length limit (static), ``>= 1``.
 
@@ -566,22 +560,6 @@ class Static:
         return env_lib.make_env_params(**{**dict(self.env), "barrier": False})
 
 
-def make_static(cfg) -> Static:
-    """The :class:`Static` of a config: phase-1 shapes and the world with ``env.barrier`` off."""
-    e = cfg.env
-    env = dict(
-        width=float(e.width), height=float(e.height), target=tuple(map(float, e.target)),
-        start=tuple(map(float, e.start)), orientation=float(e.orientation),
-        agent_side=float(e.agent_side), barrier=False,
-        barrier_start=tuple(map(float, e.barrier_start)),
-        barrier_end=tuple(map(float, e.barrier_end)), spike_gap=float(e.spike_gap),
-        spike_length=float(e.spike_length), tactile_range=float(e.tactile_range),
-        visual_range=float(e.visual_range), reach_radius=float(e.reach_radius),
-    )
-    return Static(steps=int(cfg.phase1.steps), t_max=int(cfg.experiment.t_max),
-                  estimator=str(cfg.phase1.estimator), env=tuple(env.items()))
-
-
 class Hyper(NamedTuple):
     """Numeric phase-1 parameters (a pytree of scalars)."""
 
@@ -679,7 +657,7 @@ def discover_seed(key: Array, env_params: env_lib.EnvParams, hyper: Hyper, stati
 
     Args:
       key: the phase-1 PRNG key of the seed (:func:`phase1_keys`).
-      env_params: the barrier-free world (:func:`phase1_env_params`).
+      env_params: the barrier-free world (:meth:`Static.env_params`).
       hyper: :class:`Hyper` numeric parameters.
       static: :class:`Static` (steps, t_max, estimator).
 
@@ -749,11 +727,6 @@ def to_ddn(cpts) -> ddn_lib.DDN:
 # --------------------------------------------------------------------------------------------
 
 
-def phase1_env_params(cfg) -> env_lib.EnvParams:
-    """The configured world with the fence removed (``env.barrier`` forced off; SPEC §6.1)."""
-    return make_static(cfg).env_params()
-
-
 def phase1_keys(root_seed: int, start: int, stop: int) -> Array:
     """Phase-1 keys of seeds [start, stop): ``fold_in(fold_in(PRNGKey(seed), i), 2**20)``. key[n].
 
@@ -763,211 +736,3 @@ def phase1_keys(root_seed: int, start: int, stop: int) -> Array:
     root = jax.random.PRNGKey(root_seed)
     idx = jnp.arange(start, stop, dtype=jnp.uint32)
     return jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(root, i), PHASE1_FOLD))(idx)
-
-
-class Phase1Result(NamedTuple):
-    """What :func:`run_phase1` returns."""
-
-    priors: ddn_lib.DDN  # leading seed axis n_seeds: the learned initial DDNs for phase 2
-    edges: object  # pandas.DataFrame: one row per learned edge and seed (see docs/phase1.md)
-    report: dict  # JSON-able summary over seeds
-    raw: SeedDiscovery  # per-seed arrays (NumPy, leading seed axis)
-
-
-def _run_chunks(cfg) -> SeedDiscovery:
-    """Run :func:`discover_seed` for all seeds, chunk by chunk; NumPy arrays with a seed axis."""
-    ex, p1 = cfg.experiment, cfg.phase1
-    static = make_static(cfg)
-    dtype = jnp.result_type(float)
-    hyper = Hyper(*(jnp.asarray(v, dtype) for v in
-                    (p1.alpha_dep, p1.alpha_c, p1.min_gain, p1.prior_count)))
-    n = int(ex.n_seeds)
-    chunk = int(ex.chunk_size) or n
-    chunk = min(chunk, n)
-    parts = []
-    for lo in range(0, n, chunk):
-        hi = min(lo + chunk, n)
-        # Global seed indices (experiment.seed_start): a seed range learns what one run learns.
-        g = ex.seed_start + lo
-        keys = phase1_keys(ex.seed, g, g + chunk)  # pad the last chunk: one compiled shape
-        res = jax.device_get(discover_batch(keys, hyper, static))
-        parts.append(jax.tree.map(lambda a, m=hi - lo: np.asarray(a)[:m], res))
-    return jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *parts)
-
-
-def _edges_table(raw: SeedDiscovery, seed_start: int = 0):
-    """Tidy table of learned edges: one row per (seed, edge); ``seed`` is the global index."""
-    import pandas as pd
-
-    rows = []
-    n = raw.parents.shape[0]
-    intra = raw.intra
-    for s in range(n):
-        for k, (i, j) in enumerate(PAIRS):
-            if not intra.dependent[s, k]:
-                continue
-            d = int(intra.direction[s, k])
-            src, dst = (i, j) if d >= 0 else (j, i)
-            rows.append(dict(seed=s + seed_start, kind="intratemporal", source=OBS_NAMES[src],
-                             target=OBS_NAMES[dst], score=float(d if d else 1) * float(
-                                 intra.coef[s, k]),
-                             p_value=float(intra.p_value[s, k]), oriented=d != 0, rank=-1))
-        for t in range(4):
-            for c in range(len(CANDIDATE_NAMES)):
-                if raw.parents[s, t, c]:
-                    rows.append(dict(seed=s + seed_start, kind="intertemporal",
-                                     source=CANDIDATE_NAMES[c],
-                                     target=OBS_NAMES[t], score=float(raw.gain[s, t, c]),
-                                     p_value=float("nan"), oriented=True,
-                                     rank=int(raw.rank[s, t, c])))
-    columns = ["seed", "kind", "source", "target", "score", "p_value", "oriented", "rank"]
-    table = pd.DataFrame(rows, columns=columns)
-    return table.astype({"seed": "int64", "score": "float64", "p_value": "float64",
-                         "oriented": "bool", "rank": "int64"})
-
-
-def _quantiles(values) -> dict:
-    v = np.asarray(values, dtype=np.float64)
-    return {"mean": float(v.mean()), "q05": float(np.quantile(v, 0.05)),
-            "q95": float(np.quantile(v, 0.95))}
-
-
-def _report(raw: SeedDiscovery, cfg) -> dict:
-    """JSON-able summary over seeds (edge frequencies, CPT differences, G-tests)."""
-    n = raw.parents.shape[0]
-    intra = raw.intra
-    prior = ddn_lib.paper_prior(cfg.agent.p)
-    pairs = {}
-    for k, (i, j) in enumerate(PAIRS):
-        d = intra.direction[:, k]
-        pairs[f"{OBS_NAMES[i]}-{OBS_NAMES[j]}"] = {
-            "dependent": float(np.mean(intra.dependent[:, k])),
-            f"{OBS_NAMES[i]}->{OBS_NAMES[j]}": float(np.mean(d == 1)),
-            f"{OBS_NAMES[j]}->{OBS_NAMES[i]}": float(np.mean(d == -1)),
-            "undetermined": float(np.mean(intra.dependent[:, k] & (d == 0))),
-            "coef_mean": float(np.mean(intra.coef[:, k])),
-            "p_value_median": float(np.median(intra.p_value[:, k])),
-            "p_value_max": float(np.max(intra.p_value[:, k])),
-            "g_median": float(np.median(intra.g[:, k])),
-            "dof": float(intra.dof[0, k]),
-            "rejected": float(np.mean(intra.p_value[:, k] < cfg.phase1.alpha_dep)),
-        }
-    inter = {}
-    for t, name in enumerate(OBS_NAMES):
-        inter[name] = {
-            "parents": {cname: float(np.mean(raw.parents[:, t, c]))
-                        for c, cname in enumerate(CANDIDATE_NAMES)},
-            "h_next_mean": float(np.mean(raw.h_next[:, t])),
-            "h_base_mean": float(np.mean(raw.h_base[:, t])),
-            "norm_t": _quantiles(raw.norm_t[:, t]),
-        }
-        inter[name]["mean_gain_when_selected"] = {
-            cname: (float(np.mean(raw.gain[raw.parents[:, t, c], t, c]))
-                    if raw.parents[:, t, c].any() else None)
-            for c, cname in enumerate(CANDIDATE_NAMES)}
-    parent_sets = {}
-    for t, name in enumerate(OBS_NAMES):
-        labels = ["+".join(c for k, c in enumerate(CANDIDATE_NAMES) if raw.parents[s, t, k])
-                  for s in range(n)]
-        values, counts = np.unique(labels, return_counts=True)
-        parent_sets[name] = {str(v): int(c) for v, c in zip(values, counts, strict=True)}
-    cpt_diff = {}
-    for t, name in enumerate(OBS_NAMES):
-        learned = np.asarray(raw.cpts[t], np.float64)  # (n, X', X, 5, 11)
-        paper = np.asarray(prior.cpts[t][..., 0], np.float64)[None]
-        diff = np.abs(learned - paper)
-        per_col = diff.mean(axis=1)  # (n, X, 5, 11)
-        visited = raw.col_counts[t] > 0
-        vis_mean = np.array([per_col[s][visited[s]].mean() if visited[s].any() else np.nan
-                             for s in range(n)])
-        cpt_diff[name] = {
-            "all_columns": _quantiles(diff.reshape(n, -1).mean(axis=1)),
-            "visited_columns": _quantiles(vis_mean[np.isfinite(vis_mean)])
-            if np.isfinite(vis_mean).any() else None,
-            "visited_share": _quantiles(visited.reshape(n, -1).mean(axis=1)),
-            "max_abs_diff": float(diff.max()),
-        }
-    return {
-        "n_seeds": int(n),
-        "steps": int(cfg.phase1.steps),
-        "t_max": int(cfg.experiment.t_max),
-        "estimator": cfg.phase1.estimator,
-        "prior_count": float(cfg.phase1.prior_count),
-        "alpha_dep": float(cfg.phase1.alpha_dep),
-        "alpha_c": float(cfg.phase1.alpha_c),
-        "min_gain": float(cfg.phase1.min_gain),
-        "barrier": False,
-        "n_valid_mean": float(np.mean(raw.n_valid)),
-        "entropy_mean": {name: float(np.mean(intra.entropy[:, i]))
-                         for i, name in enumerate(OBS_NAMES)},
-        "norm_entropy_mean": {name: float(np.mean(intra.norm_entropy[:, i]))
-                              for i, name in enumerate(OBS_NAMES)},
-        "intratemporal": pairs,
-        "intertemporal": inter,
-        "parent_sets": parent_sets,
-        "cpt_mean_abs_diff_vs_paper": cpt_diff,
-    }
-
-
-def run_phase1(cfg) -> Phase1Result:
-    """Phase 1 for ``cfg.experiment.n_seeds`` seeds (SPEC §6.1; paper §5 phase 1).
-
-    Reads ``phase1.steps``, ``phase1.alpha_dep``, ``phase1.alpha_c``, ``phase1.min_gain``,
-    ``phase1.estimator``, ``phase1.prior_count``, ``env.*`` (geometry; ``env.barrier`` is forced
-    off), ``experiment.n_seeds``, ``experiment.seed``, ``experiment.t_max`` (episode length),
-    ``experiment.chunk_size`` (seeds per jitted call; 0 = all; the last chunk is padded so one
-    shape is compiled; results do not depend on it) and ``agent.p`` (the appendix CPTs compared
-    against in the report).
-
-    Args:
-      cfg: a validated :class:`acslwl_jax.config.Config`.
-
-    Returns:
-      :class:`Phase1Result`: ``priors`` (DDN, cpts float[n_seeds, |X|, |X|, 5, 11, 2]),
-      ``edges`` (DataFrame with columns seed, kind, source, target, score, p_value, oriented,
-      rank), ``report`` (dict), ``raw`` (:class:`SeedDiscovery` of NumPy arrays).
-    """
-    raw = _run_chunks(cfg)
-    priors = to_ddn(raw.cpts)
-    return Phase1Result(priors=priors, edges=_edges_table(raw, cfg.experiment.seed_start),
-                        report=_report(raw, cfg), raw=raw)
-
-
-def format_report(report: dict) -> str:
-    """Markdown tables of a phase-1 report: edge frequencies over seeds and CPT differences."""
-    lines = [f"n_seeds = {report['n_seeds']}, steps = {report['steps']}, "
-             f"t_max = {report['t_max']}, estimator = {report['estimator']}, "
-             f"prior_count = {report['prior_count']:g}, alpha_dep = {report['alpha_dep']:g}, "
-             f"alpha_c = {report['alpha_c']:g}, min_gain = {report['min_gain']:g}", ""]
-    h, hn = report["entropy_mean"], report["norm_entropy_mean"]
-    lines += ["| variable | mean H(X) | mean H(X)/log|X| |", "|---|---|---|"]
-    lines += [f"| {v} | {h[v]:.4f} | {hn[v]:.4f} |" for v in OBS_NAMES]
-    lines += ["", "Intratemporal pairs (share of seeds):", "",
-              "| pair | dependent | X->Y | Y->X | undetermined | mean C(X,Y) | median p | dof |",
-              "|---|---|---|---|---|---|---|---|"]
-    for pair, r in report["intratemporal"].items():
-        a, b = pair.split("-")
-        lines.append(f"| {a}, {b} | {r['dependent']:.3f} | {r[f'{a}->{b}']:.3f} | "
-                     f"{r[f'{b}->{a}']:.3f} | {r['undetermined']:.3f} | {r['coef_mean']:+.4f} | "
-                     f"{r['p_value_median']:.3g} | {r['dof']:g} |")
-    lines += ["", "Intertemporal parents of X_{t+1} (share of seeds; mean gain when selected):",
-              "", "| target | " + " | ".join(f"{c}_t" for c in CANDIDATE_NAMES)
-              + " | mean NormT [q05, q95] |", "|---" * (len(CANDIDATE_NAMES) + 2) + "|"]
-    for name, r in report["intertemporal"].items():
-        cells = []
-        for c in CANDIDATE_NAMES:
-            g = r["mean_gain_when_selected"][c]
-            cells.append(f"{r['parents'][c]:.3f}" + (f" ({g:.3f})" if g is not None else ""))
-        q = r["norm_t"]
-        lines.append(f"| {name}_t+1 | " + " | ".join(cells)
-                     + f" | {q['mean']:.3f} [{q['q05']:.3f}, {q['q95']:.3f}] |")
-    lines += ["", "Learned CPT vs the appendix CPT (paper_prior), mean |difference| per seed, "
-              "mean over seeds [q05, q95]:", "",
-              "| CPT | all columns | visited columns | share of columns visited |",
-              "|---|---|---|---|"]
-    for name, r in report["cpt_mean_abs_diff_vs_paper"].items():
-        def fmt(q):
-            return "n/a" if q is None else f"{q['mean']:.4f} [{q['q05']:.4f}, {q['q95']:.4f}]"
-        lines.append(f"| T_{name} | {fmt(r['all_columns'])} | {fmt(r['visited_columns'])} | "
-                     f"{fmt(r['visited_share'])} |")
-    return "\n".join(lines)

@@ -20,6 +20,7 @@ import math
 import os
 import pathlib
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -50,16 +51,21 @@ def save_png(fig, path: os.PathLike, dpi: int = 110) -> pathlib.Path:
     return path
 
 
-def _env_config(cfg):
-    from acslwl_jax.config import Config, EnvConfig
+class Arena(NamedTuple):
+    """The geometry a trajectory figure draws (plain floats; :func:`acslwl_jax.params.arena` builds it
+    from ``env.*``). ``Arena()`` is the paper's world (SPEC §1)."""
 
-    if cfg is None:
-        return EnvConfig()
-    if isinstance(cfg, EnvConfig):
-        return cfg
-    if isinstance(cfg, Config):
-        return cfg.env
-    raise TypeError(f"expected a Config or EnvConfig, got {type(cfg).__name__}")
+    width: float = 10.0
+    height: float = 15.0
+    target: tuple = (10.0, 7.5)
+    start: tuple = (1.0, 7.5)
+    agent_side: float = 0.75
+    barrier: bool = True
+    barrier_start: tuple = (4.5, 1.5)
+    barrier_end: tuple = (4.5, 15.0)
+    spike_gap: float = 0.5
+    spike_length: float = 0.5
+    reach_radius: float = 0.5
 
 
 def _seed_path(rows: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
@@ -72,15 +78,15 @@ def _seed_path(rows: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     return xs, ys
 
 
-def trajectory_figure(steps: pd.DataFrame, cfg=None, epoch: int = 0,
+def trajectory_figure(steps: pd.DataFrame, arena: Arena | None = None, epoch: int = 0,
                       seeds: Sequence[int] | None = None, out: os.PathLike | None = None):
     """The traced seeds' paths in one epoch, over the arena, the fence, the start and the target.
 
     Args:
       steps: a steps table (``tables.STEP_COLUMNS``): positions ``x, y`` before and
         ``x_next, y_next`` after each step, ``active``, ``bumped``, ``reached``.
-      cfg: the run's :class:`~acslwl_jax.config.Config` (or its ``EnvConfig``; None: defaults),
-        for the arena, the barrier and its spikes, the start, the target and the reach radius.
+      arena: the run's :class:`Arena` (``acslwl_jax.params.arena(config)``; None: the paper's
+        world): the arena, the barrier and its spikes, the start, the target and the reach radius.
       epoch: which epoch's steps to draw.
       seeds: the seeds to draw (default: every traced seed in ``steps``).
       out: optional PNG path.
@@ -93,7 +99,7 @@ def trajectory_figure(steps: pd.DataFrame, cfg=None, epoch: int = 0,
 
     from acslwl_jax.model import env as env_lib
 
-    env = _env_config(cfg)
+    env = Arena() if arena is None else arena
     fig = _figure(6.4, 7.2)
     ax = fig.add_subplot()
     ax.add_patch(Rectangle((0, 0), env.width, env.height, fill=False, lw=1.2, ec="black"))
@@ -197,9 +203,9 @@ def surprise_figure(steps: pd.DataFrame, seed: int, epoch: int = 0, threshold: f
     return fig
 
 
-def run_figures(out_dir: os.PathLike, seeds: pd.DataFrame, steps: pd.DataFrame,
-                cfg) -> list[pathlib.Path]:
-    """The figures of one run, in ``out_dir/figures/`` (called by the job with output.figures=true).
+def run_figures(out_dir: os.PathLike, seeds: pd.DataFrame, steps: pd.DataFrame, arena: Arena | None = None,
+                threshold: float | None = None) -> list[pathlib.Path]:
+    """The figures of one run, in ``out_dir/figures/`` (``RunResult.save`` with output.figures=true).
 
     For the first and the last traced epoch: ``trajectories_epoch<e>.png`` (every traced seed) and
     ``surprise_seed<s>_epoch<e>.png`` (the first traced seed). Nothing is drawn when no seed is
@@ -209,13 +215,12 @@ def run_figures(out_dir: os.PathLike, seeds: pd.DataFrame, steps: pd.DataFrame,
       out_dir: the run directory.
       seeds: the run's seeds table (unused by the current figures; kept for the job's call).
       steps: the run's steps table.
-      cfg: the run's :class:`~acslwl_jax.config.Config`.
+      arena: the run's :class:`Arena` (None: the paper's world).
+      threshold: the IP_HV threshold of a latent event drawn in the surprise figures (None: none).
 
     Returns:
       the PNG paths written.
     """
-    from acslwl_jax.config import detect_threshold
-
     del seeds
     fig_dir = pathlib.Path(out_dir) / "figures"
     written: list[pathlib.Path] = []
@@ -223,9 +228,8 @@ def run_figures(out_dir: os.PathLike, seeds: pd.DataFrame, steps: pd.DataFrame,
         return written
     epochs = sorted(int(e) for e in steps.epoch.unique())
     first_seed = int(steps.seed.min())
-    threshold = detect_threshold(cfg.surprise) if cfg is not None else None
     for e in dict.fromkeys((epochs[0], epochs[-1])):
-        written.append(save_png(trajectory_figure(steps, cfg, epoch=e),
+        written.append(save_png(trajectory_figure(steps, arena, epoch=e),
                                 fig_dir / f"trajectories_epoch{e}.png"))
         written.append(save_png(surprise_figure(steps, first_seed, epoch=e, threshold=threshold),
                                 fig_dir / f"surprise_seed{first_seed}_epoch{e}.png"))

@@ -1,0 +1,546 @@
+"""The public Python API: one run in memory, its run directory on disk, a sweep as one table.
+
+::
+
+    import acslwl_jax as ax
+
+    r = ax.run(overrides=["+sweep=tiny", "experiment.n_seeds=8"])   # same strings as acslwl-run
+    r.seeds, r.steps, r.summary, r.cpts, r.phase1, r.info            # tables, dicts, arrays
+    r.save("runs/tiny")                                               # the files acslwl-run writes
+    ax.load_run("runs/tiny")                                          # back as a RunResult
+    ax.load_sweep("multirun/alpha/<timestamp>")                       # every job's seeds + config
+
+:func:`run` is what ``acslwl-run`` does minus the files: the CLI calls it with the configuration
+Hydra composed, then :meth:`RunResult.save`. Overrides given to :func:`run` are composed with Hydra's
+compose API from the same embedded ``conf/`` (``+variant=NAME`` and ``+sweep=tiny`` group selections
+included) and validated by the same :func:`~acslwl_jax.config.load_config`, so ``acslwl-run k=v`` and
+``run(overrides=["k=v"])`` give identical tables. The initial DDN (``agent.initial_ddn``: paper |
+file | learned) is chosen here, in :func:`initial_ddn`, and nowhere else. Nothing here prints; a
+progress callable can be passed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from importlib import metadata
+from typing import Any, NamedTuple
+
+import numpy as np
+import pandas as pd
+
+from acslwl_jax.config import Config, ConfigError, config_to_dict, load_config
+from acslwl_jax.output.aggregate import AggregateError, format_table  # noqa: F401  (public here)
+from acslwl_jax.output.store import DONE, RunDirError
+
+#: The arrays of ``cpts.npz`` (and of :attr:`RunResult.cpts`).
+CPT_KEYS = ("hv", "cpt_D", "cpt_HA", "cpt_BT", "cpt_TVF", "structure", "detect_epoch", "seed")
+
+__all__ = ["CPT_KEYS", "DONE", "AggregateError", "Phase1Result", "Phase1Tables", "RunError", "RunResult",
+           "aggregate_sweep", "calibrate", "compose", "format_table", "initial_ddn", "is_finished", "load_run",
+           "load_sweep", "resolve", "run", "run_directory", "run_phase1", "save_run", "set_precision",
+           "write_files"]
+
+
+#: A run directory that cannot be written or read as asked (finished with another configuration, in
+#: use by another run, not writable, no DONE): :class:`acslwl_jax.output.store.RunDirError`.
+RunError = RunDirError
+
+
+# ----------------------------------------------------------------------------------------------
+# Configuration: overrides -> Config, the same way as the CLI
+
+
+def compose(overrides: Sequence[str] = ()):
+    """The Hydra ``DictConfig`` that ``acslwl-run OVERRIDES`` would see (embedded ``conf/``).
+
+    Uses Hydra's compose API on the package's config module, so the override grammar, the groups
+    (``+variant=clip``, ``+sweep=tiny``) and the defaults list are Hydra's own. An already
+    initialised Hydra (inside a Hydra app, a notebook that used ``initialize``) is restored after.
+
+    Raises:
+      ConfigError: naming ``overrides`` when Hydra rejects an override (unknown group, bad syntax).
+    """
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException
+    from hydra.initialize import get_gh_backup, restore_gh_from_backup
+    from omegaconf.errors import OmegaConfBaseException
+
+    from acslwl_jax.config import register_configs
+
+    overrides = [str(o) for o in overrides]
+    register_configs()
+    backup = get_gh_backup()
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_module(config_module="acslwl_jax.conf", version_base="1.3"):
+            return hydra_compose(config_name="config", overrides=overrides)
+    except (HydraException, OmegaConfBaseException) as err:
+        message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ConfigError("overrides", overrides, f"rejected by Hydra: {message}") from None
+    finally:
+        restore_gh_from_backup(backup)
+
+
+def resolve(config: Any = None, overrides: Sequence[str] = ()) -> Config:
+    """The validated :class:`~acslwl_jax.config.Config` of ``config`` and/or ``overrides``.
+
+    Args:
+      config: None (the embedded defaults), a :class:`Config` (validated again: a hand-built
+        ``Config`` gets the same one-line :class:`ConfigError` as the CLI), a nested mapping or a
+        ``DictConfig``.
+      overrides: Hydra-style ``"key=value"`` strings. Without ``config`` they are composed exactly as
+        the CLI does (group selections allowed); with ``config`` they are plain ``key=value``
+        assignments on top of it (parsed with Hydra's override grammar; no group selections).
+    """
+    if isinstance(overrides, str):
+        overrides = [overrides]
+    if config is None:
+        return load_config(compose(overrides))
+    if not overrides:
+        return load_config(config)
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    flat: dict[str, Any] = {}
+    for ov in OverridesParser.create().parse_overrides(list(overrides)):
+        key = ov.key_or_group
+        if ov.is_delete() or "." not in key or "/" in key or ov.is_sweep_override():
+            raise ConfigError("overrides", ov.input_line,
+                              "with a config only plain key=value assignments are allowed")
+        flat[key] = ov.value()
+    return load_config(config, overrides=flat)
+
+
+def set_precision(cfg: Config) -> None:
+    """Enable float64 when asked (must happen before any array is created), and turn on JAX's
+    persistent compilation cache (``ACSLWL_CACHE_DIR``, default ``~/.cache/acslwl-jax/xla``;
+    ``ACSLWL_CACHE_DIR=off`` disables it), so the jobs of a sweep compile each shape once."""
+    import jax
+
+    jax.config.update("jax_enable_x64", cfg.experiment.precision == "float64")
+    cache = os.environ.get("ACSLWL_CACHE_DIR", str(pathlib.Path.home() / ".cache" / "acslwl-jax" / "xla"))
+    if cache != "off" and not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Results
+
+
+class Phase1Tables(NamedTuple):
+    """Phase 1's tables in a :class:`RunResult` (``phase1_edges.parquet``, ``phase1.json``)."""
+
+    edges: pd.DataFrame  # one row per (seed, learned edge), acslwl_jax.output.phase1.EDGE_COLUMNS
+    report: dict  # JSON-able summary over seeds
+
+
+class Phase1Result(NamedTuple):
+    """What :func:`run_phase1` returns: the learned DDNs, the tables and the raw per-seed arrays."""
+
+    priors: Any  # DDN with leading seed axis n_seeds
+    edges: pd.DataFrame
+    report: dict
+    raw: Any  # acslwl_jax.model.discovery.SeedDiscovery of NumPy arrays
+
+
+@dataclasses.dataclass
+class RunResult:
+    """One run in memory: what ``acslwl-run`` writes into a run directory, as Python objects.
+
+    Attributes:
+      config: the validated :class:`~acslwl_jax.config.Config`.
+      seeds: one row per (seed, epoch), columns ``acslwl_jax.output.tables.SEED_COLUMNS``.
+      steps: every step of the first ``output.trace_seeds`` seeds, ``tables.STEP_COLUMNS``.
+      summary: ``summary.json`` (rates with Wilson intervals, behaviour before/after).
+      cpts: the final models, the arrays of ``cpts.npz`` (:data:`CPT_KEYS`), leading axis n_seeds.
+      phase1: :class:`Phase1Tables` with ``agent.initial_ddn=learned``, else None.
+      info: ``run.json``: resolved config, overrides, versions, git revision, devices, timings.
+    """
+
+    config: Config
+    seeds: pd.DataFrame
+    steps: pd.DataFrame
+    summary: dict
+    cpts: dict
+    phase1: Phase1Tables | None
+    info: dict
+
+    def save(self, directory: os.PathLike, overwrite: bool = False) -> pathlib.Path:
+        """Write the run directory (see :func:`save_run`); returns its path."""
+        return save_run(self, directory, overwrite=overwrite)
+
+
+# ----------------------------------------------------------------------------------------------
+# Running
+
+
+def run_phase1(config: Any = None, overrides: Sequence[str] = ()) -> Phase1Result:
+    """Phase 1 (causal discovery, SPEC §6.1) for ``experiment.n_seeds`` seeds of a configuration.
+
+    Returns:
+      :class:`Phase1Result`: ``priors`` (DDN, cpts float[n_seeds, |X|, |X|, 5, 11, 2]), ``edges``
+      (DataFrame), ``report`` (dict), ``raw`` (SeedDiscovery of NumPy arrays).
+    """
+    cfg = resolve(config, overrides)
+    set_precision(cfg)
+    return _phase1(cfg)
+
+
+def _phase1(cfg: Config) -> Phase1Result:
+    from acslwl_jax import params
+    from acslwl_jax.engine import phase1 as phase1_engine
+    from acslwl_jax.output import phase1 as phase1_out
+
+    learned = phase1_engine.run_phase1(params.phase1_static(cfg), params.phase1_hyper(cfg), params.batch(cfg))
+    report = phase1_out.report(learned.raw, params.phase1_settings(cfg), params.paper_prior(cfg))
+    edges = phase1_out.edges_table(learned.raw, cfg.experiment.seed_start)
+    return Phase1Result(learned.priors, edges, report, learned.raw)
+
+
+def initial_ddn(cfg: Config):
+    """The initial DDN of phase 2 (``agent.initial_ddn``), chosen in this one place.
+
+    * ``paper``: the appendix DDN with ``agent.p``, shared by every seed;
+    * ``file``: the CPTs of ``agent.cpt_file`` (:func:`acslwl_jax.params.load_prior_file`), shared;
+    * ``learned``: phase 1 per seed (:func:`run_phase1`).
+
+    Returns:
+      ``(prior, priors_per_seed, phase1)``: exactly one of ``prior`` / ``priors_per_seed`` is set;
+      ``phase1`` is the :class:`Phase1Result` for ``learned`` (else None).
+    """
+    from acslwl_jax import params
+
+    kind = cfg.agent.initial_ddn
+    if kind == "paper":
+        return params.paper_prior(cfg), None, None
+    if kind == "file":
+        return params.load_prior_file(cfg.agent.cpt_file), None, None
+    if kind == "learned":
+        learned = _phase1(cfg)
+        return None, learned.priors, learned
+    raise ConfigError("agent.initial_ddn", kind, "must be one of paper, learned, file")  # pragma: no cover
+
+
+def calibrate(cfg: Config, prior, phase_params):
+    """Calibrated detection thresholds (``surprise.calibration=model_world``) applied to phase 2's
+    parameters, from the model world under the initial DDN ``prior``
+    (:func:`acslwl_jax.engine.calibration.calibrate_thresholds`; keys from ``experiment.seed +
+    CALIBRATION_SALT``).
+
+    Returns:
+      ``(phase_params, calibration)``: unchanged parameters and None when calibration is off.
+    """
+    if cfg.surprise.calibration != "model_world":
+        return phase_params, None
+    from acslwl_jax.engine import calibration, world
+
+    rp = phase_params.rollout
+    calib = calibration.calibrate_thresholds(prior, rp, world.start_observation(rp.env), cfg.experiment.t_max,
+                                             cfg.surprise.calibration_seeds,
+                                             cfg.experiment.seed + calibration.CALIBRATION_SALT)
+    return phase_params._replace(rollout=calibration.apply(rp, calib)), calib
+
+
+def run(config: Any = None, overrides: Sequence[str] = (), *, progress: Callable | None = None) -> RunResult:
+    """Run one configuration: validation, the initial DDN, phase 1 (if learned) and phase 2.
+
+    Writes nothing and prints nothing (see :meth:`RunResult.save`).
+
+    Args:
+      config: None (the embedded defaults), a :class:`Config`, a mapping or a ``DictConfig``;
+        validated with the CLI's :func:`~acslwl_jax.config.load_config` in every case.
+      overrides: ``"key=value"`` strings as on the ``acslwl-run`` command line (see :func:`resolve`).
+      progress: optional ``progress(done, total, text)`` called after every jitted epoch call.
+
+    Returns:
+      the :class:`RunResult`.
+
+    Raises:
+      ConfigError: an invalid value (one line naming the key and the allowed range), before anything
+        is compiled.
+    """
+    if isinstance(overrides, str):
+        overrides = [overrides]
+    cfg = resolve(config, overrides)
+    return _run(cfg, list(overrides), progress)
+
+
+def _run(cfg: Config, overrides: list[str], progress: Callable | None, stream_dir: pathlib.Path | None = None
+         ) -> RunResult:
+    """Phases 1 and 2 of a validated configuration. With ``stream_dir`` phase 2 streams each chunk's
+    rows and CPTs into that directory (:func:`acslwl_jax.output.stream.run_streaming`: memory grows
+    with ``experiment.chunk_size``, not with ``n_seeds``) and the result holds no tables (None)."""
+    set_precision(cfg)
+    import jax
+
+    from acslwl_jax import params
+    from acslwl_jax.engine import experiment
+    from acslwl_jax.output import tables
+
+    t_start = time.perf_counter()
+    prior, priors, learned = initial_ddn(cfg)  # a bad agent.cpt_file fails here, before compiling
+    phase1_s = time.perf_counter() - t_start if learned is not None else 0.0
+    static, phase_params, spec = params.phase2_inputs(cfg)
+    phase_params, calib = calibrate(cfg, prior, phase_params)
+
+    def phase2(sink=None):
+        return experiment.run_phase2(static, phase_params, spec, prior=prior, priors_per_seed=priors,
+                                     progress=progress, sink=sink)
+
+    seeds = steps = cpts = None
+    if stream_dir is None:
+        batch = phase2()
+        seeds = tables.seeds_table(batch)
+        steps = tables.steps_table(batch)
+        final = batch.final
+        structure = np.asarray(final.related) & np.asarray(final.hv_on)[:, None]
+        cpts = {"hv": np.asarray(final.model.hv), "cpt_D": np.asarray(final.model.cpts[0]),
+                "cpt_HA": np.asarray(final.model.cpts[1]), "cpt_BT": np.asarray(final.model.cpts[2]),
+                "cpt_TVF": np.asarray(final.model.cpts[3]), "structure": structure,
+                "detect_epoch": np.asarray(final.detect_epoch),
+                "seed": np.arange(batch.seed_start, batch.seed_start + len(structure))}
+        summary = tables.summarise_run(seeds, cpts["hv"], cpts["cpt_BT"], structure)
+    else:
+        from acslwl_jax.output import stream
+
+        batch, summary = stream.run_streaming(phase2, stream_dir)
+    wall = time.perf_counter() - t_start
+    timings = batch.timings
+    info = {
+        "config": config_to_dict(cfg), "overrides": list(overrides), "versions": _versions(),
+        "git_revision": _git_revision(), "devices": [str(d) for d in jax.devices()],
+        "argv": list(sys.argv), "wall_time_s": wall, "phase2_wall_s": timings.wall_s,
+        "first_call_s": timings.first_call_s, "phase1_wall_s": phase1_s,
+        "n_chunks": timings.n_chunks, "chunk_size": timings.chunk_size,
+        # Simulated seed-steps (padding lanes and masked steps included) per second of phase 2,
+        # the first call's compile included.
+        "seed_steps_per_s": timings.simulated_seed_steps / max(timings.wall_s, 1e-9),
+        "calibration": None if calib is None else calib.as_dict(),
+    }
+    phase1 = None
+    if learned is not None:
+        report = _json_native(learned.report)
+        info["phase1"] = report
+        phase1 = Phase1Tables(learned.edges, report)
+    return RunResult(cfg, seeds, steps, _json_native(summary), cpts, phase1, _json_native(info))
+
+
+def _json_native(obj):
+    """``obj`` as it reads back from JSON (tuples -> lists, NaN -> None), so that
+    ``load_run(save(r))`` gives back equal dicts."""
+    from acslwl_jax.output import store
+
+    return json.loads(json.dumps(store._jsonable(obj), allow_nan=False))
+
+
+def _versions() -> dict:
+    out = {"python": platform.python_version()}
+    for pkg in ("acslwl-jax", "jax", "jaxlib", "numpy", "optax", "chex", "hydra-core", "pandas"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def _git_revision() -> str | None:
+    try:
+        here = pathlib.Path(__file__).resolve().parent
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
+                             timeout=5)
+        return rev.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+# ----------------------------------------------------------------------------------------------
+# Run directories
+
+
+def is_finished(directory: os.PathLike) -> bool:
+    """True when ``directory`` holds a finished run (its ``DONE`` exists)."""
+    return (pathlib.Path(directory) / DONE).exists()
+
+
+def write_files(result: RunResult, directory: os.PathLike) -> None:
+    """Every file of a run into ``directory`` (a staging directory of the run-directory protocol),
+    each atomically (``acslwl_jax.output.store``), ``DONE`` not included.
+
+    Files: ``phase1_edges.parquet`` and ``phase1.json`` (learned initial DDN), ``seeds.parquet``,
+    ``steps.parquet``, ``cpts.npz`` (unless streamed there already: ``result.seeds is None``),
+    ``summary.json``, ``run.json``, ``figures/*.png`` (with ``output.figures``).
+    """
+    from acslwl_jax.output import store
+
+    out = pathlib.Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    if result.phase1 is not None:
+        store.write_parquet(result.phase1.edges, out / "phase1_edges.parquet")
+        store.write_json(result.phase1.report, out / "phase1.json")
+    seeds, steps = result.seeds, result.steps
+    if seeds is not None:
+        store.write_parquet(seeds, out / "seeds.parquet", table="seeds")
+        store.write_parquet(steps, out / "steps.parquet", table="steps")
+        store.write_npz(out / "cpts.npz", **{k: result.cpts[k] for k in CPT_KEYS})
+    store.write_json(result.summary, out / "summary.json")
+    store.write_json(result.info, out / "run.json")
+    if result.config.output.figures:
+        from acslwl_jax import params
+        from acslwl_jax.output import plots
+
+        if seeds is None:  # streamed: the tables are on disk only
+            seeds, steps = pd.read_parquet(out / "seeds.parquet"), pd.read_parquet(out / "steps.parquet")
+        plots.run_figures(out, seeds, steps, params.arena(result.config), params.detect_threshold(result.config))
+
+
+def save_run(result: RunResult, directory: os.PathLike, overwrite: bool = False) -> pathlib.Path:
+    """Write a run directory through the run-directory protocol (:func:`acslwl_jax.output.store.
+    save_directory`: an exclusive lock, the files written into a staging directory by
+    :func:`write_files`, then moved into place with ``DONE`` last, holding the configuration hash).
+
+    Raises:
+      RunError: ``directory`` holds a finished run and ``overwrite`` is False; it is in use by
+        another run; it is not writable.
+    """
+    from acslwl_jax.output import store
+
+    out = pathlib.Path(directory)
+    store.save_directory(out, result.info["config"], lambda staging: write_files(result, staging),
+                         overwrite=overwrite, extra={"n_seeds": result.summary["n_seeds"]})
+    return out
+
+
+def run_directory(cfg: Config, directory: os.PathLike, overrides: Sequence[str] = (), *,
+                  progress: Callable | None = None, hydra_files: Mapping[str, str] | None = None):
+    """One ``acslwl-run`` job: :func:`run` into a run directory under its protocol (one owner, staged
+    files, ``DONE`` last, a resume checked against the configuration hash), with the memory, disk
+    and writability checks before anything is traced (:mod:`acslwl_jax.preflight`). With
+    ``experiment.chunk_size > 0`` phase 2 streams its rows and CPT shards (``cpts/part-*.npz``) to
+    disk chunk by chunk. Prints nothing.
+
+    Args:
+      cfg: a validated configuration; directory: the run directory.
+      overrides: the command line's overrides (recorded in run.json).
+      progress: optional ``progress(done, total, text)``.
+      hydra_files: ``{name: YAML text}`` written to ``.hydra/`` with the job's files.
+
+    Returns:
+      ``(summary, info)``, or None when the directory is finished with this configuration
+      (``output.resume=true``: skipped).
+
+    Raises:
+      ConfigError: the run does not fit the machine's memory; a bad ``agent.cpt_file``.
+      RunError: not writable, no free space, in use by another run, or finished with another
+        configuration (or with any, under ``output.resume=false``).
+    """
+    from acslwl_jax import preflight
+    from acslwl_jax.output import store
+
+    out = pathlib.Path(directory)
+    preflight.check_memory(cfg)  # before the directory is touched: a pure configuration check
+    with store.RunDirectory(out, config_to_dict(cfg), resume=cfg.output.resume, wait=cfg.output.wait) as rd:
+        if rd.finished:
+            return None
+        preflight.check_disk(cfg, out)
+        stream_dir = rd.staging if cfg.experiment.chunk_size > 0 else None
+        result = _run(cfg, list(overrides), progress, stream_dir=stream_dir)
+        write_files(result, rd.staging)
+        for name, text in (hydra_files or {}).items():
+            store.atomic_write_bytes(rd.staging / ".hydra" / name, text.encode())
+        rd.commit({"n_seeds": result.summary["n_seeds"]})
+    return result.summary, result.info
+
+
+def load_run(directory: os.PathLike) -> RunResult:
+    """A saved run directory back as a :class:`RunResult` (the config re-validated from ``run.json``).
+
+    Raises:
+      RunError: the directory has no ``DONE`` or lacks one of its files.
+    """
+    d = pathlib.Path(directory)
+    if not is_finished(d):
+        raise RunError(f"{d} is not a finished run (no DONE)")
+    try:
+        info = json.loads((d / "run.json").read_text())
+        summary = json.loads((d / "summary.json").read_text())
+        seeds = pd.read_parquet(d / "seeds.parquet")
+        steps = pd.read_parquet(d / "steps.parquet")
+        from acslwl_jax.output import stream
+
+        cpts = stream.read_cpts(d)  # cpts.npz, or the shards cpts/part-*.npz of a streamed run
+    except FileNotFoundError as err:
+        raise RunError(f"{d} holds DONE but lacks {pathlib.Path(err.filename).name}") from None
+    phase1 = None
+    if (d / "phase1.json").is_file():
+        phase1 = Phase1Tables(pd.read_parquet(d / "phase1_edges.parquet"),
+                              json.loads((d / "phase1.json").read_text()))
+    return RunResult(load_config(info["config"]), seeds, steps, summary, cpts, phase1, info)
+
+
+# ----------------------------------------------------------------------------------------------
+# Sweeps
+
+
+def _flatten(tree: Mapping, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in tree.items():
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = tuple(v) if isinstance(v, list) else v
+    return out
+
+
+def load_sweep(directory: os.PathLike) -> pd.DataFrame:
+    """Every finished job's ``seeds`` rows under ``directory``, with the job's resolved configuration.
+
+    Returns:
+      one row per (job, seed, epoch): ``job`` (the job directory relative to ``directory``), the
+      seeds columns (``tables.SEED_COLUMNS``), then one column per configuration key with its dotted
+      name (``surprise.alpha``, ``env.target``, ...; lists as tuples) holding the value the job ran
+      with (``run.json`` ``"config"``, defaults included). ``df.attrs["unfinished"]`` lists the jobs
+      without ``DONE`` (skipped).
+
+    Raises:
+      AggregateError: no finished job, or a job's files are unreadable.
+    """
+    from acslwl_jax.output import aggregate as agg
+
+    root = pathlib.Path(directory)
+    if not root.is_dir():
+        raise AggregateError(f"{root} is not a directory")
+    finished, unfinished = agg.find_jobs(root)
+    if not finished:
+        raise AggregateError(f"no finished job (a directory holding DONE) under {root}")
+    frames = []
+    for path in finished:
+        seeds, info = agg._read_job(path)
+        config = _flatten(info.get("config") or {})
+        frame = seeds.copy()
+        frame.insert(0, "job", path.relative_to(root).as_posix() or ".")
+        for key, value in config.items():
+            frame[key] = [value] * len(frame)
+        frames.append(frame)
+    df = pd.concat(frames, ignore_index=True)
+    df.attrs["unfinished"] = [p.relative_to(root).as_posix() for p in unfinished]
+    return df
+
+
+def aggregate_sweep(directory: os.PathLike, out: os.PathLike | None = None, figures: bool = False
+                    ) -> pd.DataFrame:
+    """The sweep's aggregate table, one row per (finished job, epoch): rates with Wilson intervals and
+    behaviour means (:func:`acslwl_jax.output.aggregate.aggregate_directory`, what
+    ``acslwl-aggregate`` prints); also written to ``out`` (default ``DIRECTORY/aggregate.parquet``)."""
+    from acslwl_jax.output import aggregate as agg
+
+    return agg.aggregate_directory(directory, out=out, figures=figures)

@@ -1,0 +1,217 @@
+"""The one translation of a validated :class:`~acslwl_jax.config.Config` into what the code below runs.
+
+Every phase gets its inputs here, once: static data (shapes, code selection; hashable, fixed before
+tracing) and numeric pytrees (traced). No module under ``model/``, ``engine/`` or ``output/`` sees a
+``Config``; they receive these values.
+
+==========================  =====================================================================
+:func:`env_params`          the detour world (``env.*``), :class:`~acslwl_jax.model.env.EnvParams`
+:func:`phase2_static`       phase 2 shapes and code paths, :class:`~acslwl_jax.engine.experiment.Static`
+:func:`phase2_params`       phase 2 numbers (rollout, EM, epoch_tol, world), ``PhaseParams``
+:func:`world_params`        the model world (``world.*``, ``agent.p``), ``WorldParams``
+:func:`batch`               the host loop (seeds, root seed, chunks, shards, traces), ``BatchSpec``
+:func:`phase1_static`       phase 1 shapes and its barrier-free world (``env.*`` incl. ``map_bounds``)
+:func:`phase1_hyper`        phase 1 numbers (``phase1.alpha_dep``, ``alpha_c``, ``min_gain``, ...)
+:func:`phase1_settings`     what the phase-1 report records (plain values)
+:func:`arena`               figure geometry (``env.*``), :class:`~acslwl_jax.output.plots.Arena`
+:func:`detect_threshold`    the IP_HV threshold of a latent event (SPEC §4)
+:func:`paper_prior`         the ``paper`` initial DDN (``agent.*``: :func:`prior_constants`)
+:func:`utility_weights`     the utility weights (``utility.*``; static)
+:func:`load_prior_file`     the ``file`` initial DDN (``agent.cpt_file``), checked before compiling
+==========================  =====================================================================
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import jax.numpy as jnp
+import numpy as np
+
+from acslwl_jax import config as config_lib
+from acslwl_jax.config import Config, ConfigError
+from acslwl_jax.engine import experiment, rollout, world
+from acslwl_jax.engine.batch import BatchSpec
+from acslwl_jax.model import ddn as ddn_lib
+from acslwl_jax.model import discovery, em, utility
+from acslwl_jax.model import env as env_lib
+from acslwl_jax.output.plots import Arena
+
+__all__ = ["arena", "batch", "detect_threshold", "env_kwargs", "env_params", "load_prior_file", "paper_prior",
+           "phase1_hyper", "phase1_settings", "phase1_static", "phase2_inputs", "phase2_params",
+           "phase2_static", "prior_constants", "utility_weights", "world_params"]
+
+
+def detect_threshold(cfg: Config) -> float:
+    """The IP_HV threshold of a latent event: ``surprise.detect_threshold`` or ``1 - alpha/2`` (SPEC §4)."""
+    return config_lib.detect_threshold(cfg.surprise)
+
+
+def prior_constants(cfg: Config) -> ddn_lib.PriorConstants:
+    """The appendix prior's constants of a configuration (``agent.*``, SPEC §2)."""
+    a = cfg.agent
+    return ddn_lib.PriorConstants(p=a.p, l_left=a.l_left, l_straight=a.l_straight, l_right=a.l_right,
+                                  c_straight=a.c_straight, c_aside=a.c_aside, d_up=a.d_up)
+
+
+def utility_weights(cfg: Config) -> utility.Utility:
+    """The utility weights of a configuration (``utility.*``, SPEC §2); static data."""
+    u = cfg.utility
+    return utility.Utility(depth=u.depth, heading=u.heading, tvf=u.tvf, bump=u.bump,
+                           energy_scale=u.energy_scale)
+
+
+def paper_prior(cfg: Config) -> ddn_lib.DDN:
+    """The configured paper-family prior DDN (``agent.*``): the ``paper`` initial DDN and the model
+    world's base."""
+    return ddn_lib.paper_prior(prior_constants(cfg))
+
+
+def env_kwargs(cfg: Config, barrier: bool | None = None) -> dict:
+    """Keyword arguments of :func:`~acslwl_jax.model.env.make_env_params` for ``env.*`` (plain floats
+    and tuples, hashable once made a tuple of items); ``barrier`` overrides ``env.barrier``."""
+    e = cfg.env
+    return dict(
+        width=float(e.width), height=float(e.height), target=tuple(map(float, e.target)),
+        start=tuple(map(float, e.start)), orientation=float(e.orientation),
+        agent_side=float(e.agent_side), barrier=bool(e.barrier if barrier is None else barrier),
+        barrier_start=tuple(map(float, e.barrier_start)), barrier_end=tuple(map(float, e.barrier_end)),
+        spike_gap=float(e.spike_gap), spike_length=float(e.spike_length),
+        tactile_range=float(e.tactile_range), visual_range=float(e.visual_range),
+        reach_radius=float(e.reach_radius), map_bounds=str(e.map_bounds),
+    )
+
+
+def env_params(cfg: Config, barrier: bool | None = None) -> env_lib.EnvParams:
+    """The configured detour world (SPEC §1); ``barrier=False`` gives phase 1's barrier-free world."""
+    return env_lib.make_env_params(**env_kwargs(cfg, barrier))
+
+
+def phase2_static(cfg: Config) -> experiment.Static:
+    """Phase 2's static part: steps, epochs, test mode, EM code path, environment kind."""
+    return experiment.Static(
+        t_max=cfg.experiment.t_max, max_epochs=cfg.experiment.max_epochs, test=cfg.surprise.test,
+        min_rejections=cfg.surprise.min_rejections, em_method=cfg.em.method, em_init=cfg.em.init,
+        em_max_iters=cfg.em.max_iters, em_update_hv0=cfg.em.update_hv0, em_data=cfg.em.data,
+        em_steps=cfg.em.gradient_steps, em_learning_rate=cfg.em.learning_rate,
+        env_kind=cfg.env.kind,
+    )
+
+
+def world_params(cfg: Config, env: env_lib.EnvParams | None = None) -> world.WorldParams:
+    """The model world (``world.*`` on the configured paper prior; start observation from ``env``)."""
+    w = cfg.world
+    return world.make_world_params(paper_prior(cfg), parents=w.parents, children=w.children,
+                                   effect=w.effect, latent_rate=w.latent_rate, switch=w.switch,
+                                   env_params=env_params(cfg) if env is None else env)
+
+
+def phase2_params(cfg: Config) -> experiment.PhaseParams:
+    """Phase 2's numeric pytree: rollout (world, floors, alpha, threshold), EM, epoch_tol, world."""
+    s = cfg.surprise
+    rp = rollout.make_rollout_params(env_params(cfg), s.p_floor, s.v_floor, s.alpha, detect_threshold(cfg),
+                                     utility_weights(cfg))
+    return experiment.PhaseParams(
+        rp, em.EMParams(jnp.asarray(cfg.em.kappa, float), jnp.asarray(cfg.em.tol, float)),
+        jnp.asarray(cfg.experiment.epoch_tol, float), world_params(cfg, env=rp.env))
+
+
+def batch(cfg: Config) -> BatchSpec:
+    """The host loop of both phases (``experiment.n_seeds/seed/seed_start/chunk_size/shard``,
+    ``output.trace_seeds``)."""
+    ex = cfg.experiment
+    return BatchSpec(n_seeds=int(ex.n_seeds), seed=int(ex.seed), seed_start=int(ex.seed_start),
+                     chunk_size=int(ex.chunk_size),
+                     shard=bool(ex.shard), trace_seeds=int(cfg.output.trace_seeds))
+
+
+def phase2_inputs(cfg: Config) -> tuple[experiment.Static, experiment.PhaseParams, BatchSpec]:
+    """``(phase2_static, phase2_params, batch)`` of a configuration, the positional inputs of
+    :func:`~acslwl_jax.engine.experiment.run_phase2`."""
+    return phase2_static(cfg), phase2_params(cfg), batch(cfg)
+
+
+def phase1_static(cfg: Config) -> discovery.Static:
+    """Phase 1's static part: steps, episode length, estimator and the configured world with the
+    fence removed (``env.barrier`` forced off, SPEC §6.1; every other ``env`` key, ``map_bounds``
+    included, as configured)."""
+    return discovery.Static(steps=int(cfg.phase1.steps), t_max=int(cfg.experiment.t_max),
+                            estimator=str(cfg.phase1.estimator),
+                            env=tuple(env_kwargs(cfg, barrier=False).items()))
+
+
+def phase1_hyper(cfg: Config) -> discovery.Hyper:
+    """Phase 1's numeric pytree (``phase1.alpha_dep``, ``alpha_c``, ``min_gain``, ``prior_count``)."""
+    p1 = cfg.phase1
+    dtype = jnp.result_type(float)
+    return discovery.Hyper(*(jnp.asarray(v, dtype) for v in
+                             (p1.alpha_dep, p1.alpha_c, p1.min_gain, p1.prior_count)))
+
+
+def phase1_settings(cfg: Config) -> dict:
+    """The settings a phase-1 report records (plain values; see :mod:`acslwl_jax.output.phase1`)."""
+    p1 = cfg.phase1
+    return {"steps": int(p1.steps), "t_max": int(cfg.experiment.t_max), "estimator": str(p1.estimator),
+            "prior_count": float(p1.prior_count), "alpha_dep": float(p1.alpha_dep),
+            "alpha_c": float(p1.alpha_c), "min_gain": float(p1.min_gain)}
+
+
+def arena(cfg: Config) -> Arena:
+    """The geometry a trajectory figure draws (arena, fence, start, target, reach radius)."""
+    e = cfg.env
+    return Arena(width=float(e.width), height=float(e.height), target=tuple(map(float, e.target)),
+                 start=tuple(map(float, e.start)), agent_side=float(e.agent_side), barrier=bool(e.barrier),
+                 barrier_start=tuple(map(float, e.barrier_start)),
+                 barrier_end=tuple(map(float, e.barrier_end)), spike_gap=float(e.spike_gap),
+                 spike_length=float(e.spike_length), reach_radius=float(e.reach_radius))
+
+
+def load_prior_file(path: str):
+    """The ``file`` initial DDN (``agent.cpt_file``): an ``.npz`` with ``cpt_D``, ``cpt_HA``, ``cpt_BT``, ``cpt_TVF``.
+
+    Each array is ``T_X[x_next, x_prev, sf, sa]`` (column-stochastic) or already has the HV axis.
+    Raises ConfigError naming ``agent.cpt_file`` on a missing file, a wrong shape or a column
+    that does not sum to 1.
+    """
+    key = "agent.cpt_file"
+    p = pathlib.Path(path)
+    if not p.is_file():
+        raise ConfigError(key, path, "must be an existing .npz file")
+    names = [f"cpt_{name}" for name in ("D", "HA", "BT", "TVF")]
+    arrays = {}
+    try:
+        # Every array is read (and its zip CRC checked) here, not lazily later; no pickles.
+        with np.load(p, allow_pickle=False) as data:
+            for arr_name in names:
+                if arr_name not in data:
+                    raise ConfigError(key, path, f"must contain the array {arr_name}")
+                arrays[arr_name] = data[arr_name]
+    except ConfigError:
+        raise
+    except ValueError as err:
+        if "allow_pickle" in str(err):  # an object array
+            raise ConfigError(key, path, "holds an object array; every cpt_* must be a numeric array") from None
+        raise ConfigError(key, path, f"could not be read as .npz ({err})") from None
+    except Exception as err:  # noqa: BLE001 - any unreadable file (bad zip, bad CRC) is an input error
+        raise ConfigError(key, path, f"could not be read as .npz ({type(err).__name__}: {err})") from None
+    prior = ddn_lib.paper_prior()
+    cpts = []
+    for arr_name, ref in zip(names, prior.cpts, strict=True):
+        raw = arrays[arr_name]
+        if raw.dtype.kind not in "biuf":
+            raise ConfigError(key, path, f"{arr_name} must be a numeric array, got dtype {raw.dtype}")
+        arr = np.asarray(raw, dtype=np.float64)
+        if arr.shape == ref.shape[:-1]:
+            arr = np.stack([arr, arr], axis=-1)
+        if arr.shape != ref.shape:
+            raise ConfigError(key, path, f"{arr_name} must have shape {ref.shape[:-1]} "
+                                         f"(x_next, x_prev, sf, sa), got {arr.shape}")
+        if not np.all(np.isfinite(arr)) or arr.min() < 0 or arr.max() > 1:
+            raise ConfigError(key, path, f"{arr_name} entries must be probabilities in [0, 1]")
+        sums = arr.sum(axis=0)
+        if not np.allclose(sums, 1.0, atol=1e-5):
+            bad = np.argwhere(~np.isclose(sums, 1.0, atol=1e-5))[0].tolist()
+            raise ConfigError(key, path, f"every column of {arr_name} must sum to 1; column {bad} "
+                                         f"sums to {sums[tuple(bad)]:.6g}")
+        cpts.append(jnp.asarray(arr, dtype=ref.dtype))
+    return prior._replace(cpts=tuple(cpts))
