@@ -23,12 +23,26 @@ def _pin_cpu_isa() -> None:
 
 _pin_cpu_isa()
 
-# The public API (after the pin: nothing below imports JAX at import time).
-from acslwl_jax.api import RunResult, aggregate_sweep, load_run, load_sweep, run  # noqa: E402
-from acslwl_jax.config import Config, ConfigError, load_config  # noqa: E402
+# The public API, imported on first use (PEP 562), so that ``import acslwl_jax`` (and every submodule
+# import, which runs this file first) stays cheap: no pandas, SciPy or JAX until a name is used.
+_API = {"run": "acslwl_jax.api", "RunResult": "acslwl_jax.api", "load_run": "acslwl_jax.api",
+        "load_sweep": "acslwl_jax.api", "aggregate_sweep": "acslwl_jax.api",
+        "load_config": "acslwl_jax.config", "Config": "acslwl_jax.config", "ConfigError": "acslwl_jax.config"}
+# TODO(#11, after rebasing on the claims helper's merge): add "claims": "acslwl_jax.output.claims"
+# (a module) to the public names; acslwl_jax/output/claims.py does not exist on main yet.
 
-# TODO(#11, after rebasing on the claims helper's merge): `from acslwl_jax.output import claims`
-# and add "claims" to __all__ (acslwl_jax/output/claims.py does not exist on main yet).
+__all__ = sorted(_API)
 
-__all__ = ["Config", "ConfigError", "RunResult", "aggregate_sweep", "load_config", "load_run", "load_sweep",
-           "run"]
+
+def __getattr__(name: str):
+    if name in _API:
+        import importlib
+
+        value = getattr(importlib.import_module(_API[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'acslwl_jax' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_API))
