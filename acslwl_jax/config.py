@@ -17,6 +17,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from acslwl_jax.errors import ConfigError  # noqa: F401  (defined in a leaf module, re-exported here)
+
 ENV_KINDS = ("detour", "model_world")
 WORLD_SWITCHES = ("least_likely", "blocked")
 INITIAL_DDNS = ("paper", "learned", "file")
@@ -31,14 +33,6 @@ MAP_BOUNDS = ("skip", "clip")
 # The number of spikes K is a static shape of every step (K swept-box tests per move), so a
 # degenerate fence (a tiny env.spike_gap along a long barrier) would compile a huge program.
 MAX_SPIKES = 1000
-
-
-class ConfigError(ValueError):
-    """An invalid configuration value; the message names the key, the value and what is allowed."""
-
-    def __init__(self, key: str, value: Any, allowed: str):
-        self.key, self.value, self.allowed = key, value, allowed
-        super().__init__(f"invalid config value {key}={value!r}: {allowed}")
 
 
 @dataclass

@@ -9,14 +9,15 @@ import re
 
 PKG = pathlib.Path(__file__).resolve().parents[1] / "acslwl_jax"
 
-#: What each layer may import inside the package (besides itself). Leaves: vocab, types.
+#: What each layer may import inside the package (besides itself). Leaves: vocab, types, errors.
 ALLOWED = {
-    "model": {"model", "vocab", "types"},
-    "engine": {"model", "engine", "vocab", "types"},
-    "output": {"model", "engine", "output", "vocab", "types"},
+    "model": {"model", "vocab", "types", "errors"},
+    "engine": {"model", "engine", "vocab", "types", "errors"},
+    "output": {"model", "engine", "output", "vocab", "types", "errors"},
     "reference": {"reference", "vocab"},
     "vocab": set(),
     "types": set(),
+    "errors": set(),
 }
 #: Modules that may print (the Hydra edge).
 EDGE = {"acslwl_jax.cli", "acslwl_jax.callbacks"}

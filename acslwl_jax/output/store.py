@@ -493,7 +493,7 @@ class RunDirectory:
 
 
 def _not_failures() -> tuple[type, ...]:
-    from acslwl_jax.config import ConfigError
+    from acslwl_jax.errors import ConfigError
 
     # Refusals before compute (bad input, no room, busy) are not failed jobs: no FAILED marker.
     return (SystemExit, GeneratorExit, RunDirError, ConfigError)
