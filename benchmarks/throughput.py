@@ -59,7 +59,7 @@ from acslwl_jax.model import ddn, em, env, spaces  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-import reference_numpy as ref  # noqa: E402
+from acslwl_jax.reference import numpy_reference as ref  # noqa: E402
 
 SCHEMA = "acslwl-throughput/1"
 FULL_MASK = np.ones(4, bool)
@@ -684,7 +684,7 @@ def bench_reference_em(data: em.Transitions, n_ref: int, n_literal: int) -> dict
     if n_literal > 0:
         try:
             sys.path.insert(0, str(HERE.parent / "tests"))
-            import em_reference  # the literal loop of the EM tests (pure Python)
+            from acslwl_jax.reference import numpy_reference as em_reference  # the literal loop
         except ImportError:
             return out
         t0 = time.perf_counter()

@@ -1,8 +1,8 @@
 """docs/configuration.md is generated from the schema, covers every key, and its ranges are true."""
 
 import dataclasses
-import importlib.util
 import pathlib
+import subprocess
 import sys
 
 import pytest
@@ -10,22 +10,14 @@ from hydra import compose, initialize_config_dir
 
 import acslwl_jax
 import acslwl_jax.cli  # noqa: F401  (registers the config schema)
+from acslwl_jax import config_docs
 from acslwl_jax.config import ConfigError, load_config
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 CONF = pathlib.Path(acslwl_jax.__file__).parent / "conf"
 
 
-def _load_generator():
-    spec = importlib.util.spec_from_file_location("gen_config_docs",
-                                                  ROOT / "scripts" / "gen_config_docs.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up while the file executes
-    spec.loader.exec_module(mod)
-    return mod
-
-
-gen = _load_generator()
+gen = config_docs
 KEYS = gen.schema_keys()
 VALIDATED = [k for k in KEYS if k in gen.ALLOWED and gen.ALLOWED[k].checked == "validator"]
 SCHEMA_ONLY = [k for k in KEYS if k in gen.ALLOWED and gen.ALLOWED[k].checked == "schema"]
@@ -34,7 +26,9 @@ SCHEMA_ONLY = [k for k in KEYS if k in gen.ALLOWED and gen.ALLOWED[k].checked ==
 def test_committed_file_is_the_generator_output():
     assert (ROOT / "docs" / "configuration.md").read_text() == gen.render(), \
         "docs/configuration.md is out of date: run python3 scripts/gen_config_docs.py"
-    assert gen.main(["--check"]) == 0
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "gen_config_docs.py"), "--check"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
 
 
 def test_every_schema_key_is_documented_once():

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import em_reference as ref
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,6 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from acslwl_jax.model import ddn, em
+from acslwl_jax.reference import numpy_reference as ref
 
 CARDS = (5, 11, 2, 2)
 BT_D = np.array([True, False, True, False])  # the paper's related set {D, BT}

@@ -1,16 +1,13 @@
-"""The engine against the plain NumPy reference (benchmarks/reference_numpy.py), in float64.
+"""The engine against the plain NumPy reference (acslwl_jax/reference/numpy_reference.py), in float64.
 
 On 256 random reachable states (agent centre in the arena, outside the fence) and a random DDN with
 an active hidden variable (and the paper prior without one): the same observation categories, MEU
 actions and values, the same environment step (positions, bumps) for random actions, and the same
 surprises (C_S and s per variable, utility, C_U, IP_HV, p-values). Hard weighted EM: the reference
-agrees with the engine and with the literal loop of tests/em_reference.py.
+agrees with the engine and with its literal loop (numpy_reference.fit_hard).
 """
 
 from __future__ import annotations
-
-import pathlib
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -19,9 +16,7 @@ import pytest
 
 from acslwl_jax.engine import rollout
 from acslwl_jax.model import ddn, em, env, spaces
-
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
-import reference_numpy as ref  # noqa: E402
+from acslwl_jax.reference import numpy_reference as ref
 
 N_STATES = 256
 CARDS = (5, 11, 2, 2)
@@ -85,7 +80,7 @@ def engine_pass(model, pos, value, action):
             x_next = spaces.discretize_observation(env.observe(new, ep), ep)
             stats = rollout.step_surprises(m, x, a, x_next, meu, params)
             return dict(x=x, eu=eu, action=a_star, meu=meu, pos_next=new.pos, bumped=info.bumped,
-                        x_next=x_next, **stats)
+                        x_next=x_next, **stats._asdict())
 
         out = jax.jit(jax.vmap(one))(jnp.asarray(pos), jnp.asarray(value), jnp.asarray(action))
         assert out["meu"].dtype == jnp.float64
@@ -204,7 +199,6 @@ def _epoch_data(seed, t_max=100):
     ([True, True, True, True], [True, True, True, True], 0.1),
 ])
 def test_em_matches_engine_and_literal_loop(parents, children, kappa):
-    import em_reference
 
     prior0 = [t[..., 0] for t in prior_model().cpts]
     d = _epoch_data(seed=2)
@@ -212,7 +206,7 @@ def test_em_matches_engine_and_literal_loop(parents, children, kappa):
     out = ref.em_fit_hard(prior0, d["x"], d["x_next"], d["action"], d["ip_hv"], d["utility"],
                           d["valid"], d["first"], parents, children, kappa, 1e-9, max_iters=50)
     assert out["iterations"] >= 1
-    lit = em_reference.fit_hard(prior0, d["x"], d["x_next"], d["action"], d["ip_hv"],
+    lit = ref.fit_hard(prior0, d["x"], d["x_next"], d["action"], d["ip_hv"],
                                 d["utility"], d["valid"], d["first"], parents, children, kappa,
                                 1e-9, max_iters=50)
     assert lit["iterations"] == out["iterations"]

@@ -90,8 +90,21 @@ class Trace(NamedTuple):
     reached: Array  # bool[T]       target reached at the end of this step
 
 
+class StepSurprises(NamedTuple):
+    """The surprise statistics of one observed transition (SPEC §3-4); a pytree of per-step arrays."""
+
+    utility: Array  # float[]    U(x_{t+1}, a_t)
+    c_u: Array  # float[]        utility surprise C_U (eq:Utility_surprise)
+    ip_hv: Array  # float[]      IP_HV = Phi(-C_U) (eq:probability_influence_HV)
+    c_s: Array  # float[4]       C_S = |s| per observation variable (eq:surprise_coefficient)
+    s: Array  # float[4]         signed standardised information per variable
+    p_value: Array  # float[4]   two-sided p-value of the per-step test
+    reject: Array  # bool[4]     the per-step test rejects at alpha
+    latent: Array  # bool[]      latent event: C_U < 0 and IP_HV >= threshold (SPEC §4)
+
+
 def step_surprises(model: ddn_lib.DDN, x: Array, action: Array, x_next: Array,
-                   meu: Array, params: RolloutParams):
+                   meu: Array, params: RolloutParams) -> StepSurprises:
     """Surprise statistics of an observed transition under the model's prediction.
 
     Args:
@@ -101,13 +114,13 @@ def step_surprises(model: ddn_lib.DDN, x: Array, action: Array, x_next: Array,
       params: floors, alpha and threshold.
 
     Returns:
-      dict with utility, c_u, ip_hv, c_s float[4], s float[4], p_value float[4], reject bool[4],
-      latent bool.
+      :class:`StepSurprises` (utility, c_u, ip_hv, c_s float[4], s float[4], p_value float[4],
+      reject bool[4], latent bool).
     """
     return step_surprises_from_tables(ddn_lib.step_tables(model, params.utility), x, action, x_next, meu, params)
 
 
-def step_surprises_from_tables(tables: ddn_lib.StepTables, x, action, x_next, meu, params):
+def step_surprises_from_tables(tables: ddn_lib.StepTables, x, action, x_next, meu, params) -> StepSurprises:
     """:func:`step_surprises` from the epoch's precomputed :class:`~acslwl_jax.model.ddn.StepTables`.
 
     Per variable X: ``C_S(x'_X || P(X' | x_t, a))`` and the signed information ``s`` under the
@@ -128,7 +141,7 @@ def step_surprises_from_tables(tables: ddn_lib.StepTables, x, action, x_next, me
     ip = surprise.influence_probability(c_u)
     # Calibrated critical values replace z_{1-alpha/2} (static choice: None or an array).
     reject = surprise.reject(c_s, params.alpha) if params.critical is None else c_s >= params.critical
-    return dict(
+    return StepSurprises(
         utility=u, c_u=c_u, ip_hv=ip, c_s=c_s, s=s,
         p_value=surprise.p_value(c_s), reject=reject,
         latent=(detection.latent_events(c_u, ip, True, params.detect_threshold) if params.cu_critical is None
@@ -163,10 +176,10 @@ def rollout(key: Array, model: ddn_lib.DDN, params: RolloutParams, t_max: int) -
         stats = step_surprises_from_tables(tables, x, action, x_next, meu, params)
         out = Trace(
             pos=state.pos, pos_next=new_state.pos, x=x, x_next=x_next, action=action,
-            action_value=value, bumped=info.bumped & active, utility=stats["utility"], meu=meu,
-            c_u=stats["c_u"], ip_hv=stats["ip_hv"], hv_prob=tables.hv[x[0], x[1], x[2], x[3]],
-            c_s=stats["c_s"], s=stats["s"], p_value=stats["p_value"],
-            reject=stats["reject"] & active, latent=stats["latent"] & active, active=active,
+            action_value=value, bumped=info.bumped & active, utility=stats.utility, meu=meu,
+            c_u=stats.c_u, ip_hv=stats.ip_hv, hv_prob=tables.hv[x[0], x[1], x[2], x[3]],
+            c_s=stats.c_s, s=stats.s, p_value=stats.p_value,
+            reject=stats.reject & active, latent=stats.latent & active, active=active,
             reached=new_state.done,
         )
         return new_state, out

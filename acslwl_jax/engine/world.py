@@ -293,10 +293,10 @@ def world_rollout_with_latent(key: Array, model: ddn_lib.DDN, world: WorldParams
         zeros2 = jnp.zeros((2,), dtype)
         out = rollout_lib.Trace(
             pos=zeros2, pos_next=zeros2, x=x, x_next=x_next, action=action,
-            action_value=value, bumped=jnp.zeros((), bool), utility=stats["utility"], meu=meu,
-            c_u=stats["c_u"], ip_hv=stats["ip_hv"], hv_prob=ddn_lib.hv_probability(model, x),
-            c_s=stats["c_s"], s=stats["s"], p_value=stats["p_value"],
-            reject=stats["reject"] & active, latent=stats["latent"] & active, active=active,
+            action_value=value, bumped=jnp.zeros((), bool), utility=stats.utility, meu=meu,
+            c_u=stats.c_u, ip_hv=stats.ip_hv, hv_prob=ddn_lib.hv_probability(model, x),
+            c_s=stats.c_s, s=stats.s, p_value=stats.p_value,
+            reject=stats.reject & active, latent=stats.latent & active, active=active,
             reached=new_done,
         )
         return (x_next, new_done), (out, latent & active)
