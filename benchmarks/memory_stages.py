@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 import acslwl_jax  # noqa: F401  (the CPU ISA pin, as in a run)
+from acslwl_jax import params as acslwl_params
 from acslwl_jax.config import load_config
 from acslwl_jax.engine import experiment
 
@@ -33,8 +34,8 @@ def main() -> None:
     args = p.parse_args()
     n = experiment.padded_size(args.seeds)
     cfg = load_config(overrides={"experiment.n_seeds": n, "experiment.max_epochs": args.epochs})
-    static, params = experiment.make_static(cfg), experiment.make_params(cfg)
-    prior = experiment.make_prior(cfg)
+    static, params = acslwl_params.phase2_static(cfg), acslwl_params.phase2_params(cfg)
+    prior = acslwl_params.paper_prior(cfg)
     print("start", rss())
     batched = experiment.make_batched_epoch(static)
     keys = experiment.seed_keys(cfg.experiment.seed, 0, n)
