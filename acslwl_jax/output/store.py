@@ -472,12 +472,14 @@ class RunDirectory:
             if target.exists():
                 _remove(target)
             os.replace(self.staging / name, target)
+        # The staging directory is empty now: remove it before DONE, so that a kill between the two
+        # can never leave a DONE beside a staging directory.
+        _remove(self.staging)
         _fsync_dir(self.path)
         record = {"format": DONE_FORMAT, "finished": time.time(), "run_id": self.run_id,
                   "config_hash": self.hash, "config": self.config, "files": files, **(extra or {})}
         write_json(record, self.path / DONE)
         _remove(self.path / JOURNAL)
-        _remove(self.staging)
         _fsync_dir(self.path)
         self.committed = True
         return record
