@@ -25,8 +25,13 @@ INITIAL_DDNS = ("paper", "learned", "file")
 TEST_MODES = ("per_step", "pooled")
 EM_METHODS = ("hard", "gradient")
 EM_INITS = ("threshold", "sample")
-EM_DATA = ("epoch", "cumulative")
 CALIBRATIONS = ("none", "model_world")
+EM_DATA = ("epoch", "cumulative", "posterior")
+HV_ESTIMATORS = ("map", "mle")
+STOP_RULES = ("visited_tv", "max_change", "policy")
+CONTROLS = ("none", "no_fence")
+# em.data=cumulative keeps t_max * max_epochs transitions per seed (about 50 bytes each on device).
+CUMULATIVE_MAX_TRANSITIONS = 1_000_000
 PHASE1_ESTIMATORS = ("mle", "map")
 PRECISIONS = ("float32", "float64")
 MAP_BOUNDS = ("skip", "clip")
@@ -125,7 +130,8 @@ class EMConfig:
     update_hv0: bool = False  # re-estimate the HV = 0 slice of children CPTs too
     tol: float = 1e-6  # stop when the largest parameter change is below this
     max_iters: int = 100
-    data: str = "epoch"  # epoch | cumulative
+    data: str = "cumulative"  # epoch | cumulative (all epochs' transitions) | posterior (counts join the prior)
+    hv_estimator: str = "map"  # map: P(HV=1|pa) = (n_1 + kappa/2) / (n + kappa) | mle: n_1 / n
     learning_rate: float = 0.05  # gradient method: Adam step size
     gradient_steps: int = 200  # gradient method: optimiser steps
 
@@ -139,8 +145,10 @@ class ExperimentConfig:
     seed: int = 0  # root PRNG seed; seed i's key is fold_in(PRNGKey(seed), i)
     seed_start: int = 0  # global index of the first seed: the run holds seeds [seed_start, seed_start + n_seeds)
     t_max: int = 100  # steps per epoch
-    max_epochs: int = 5
-    epoch_tol: float = 1e-3  # stop a seed when its largest CPT change between epochs is below this
+    max_epochs: int = 10
+    stop: str = "visited_tv"  # visited_tv | max_change | policy (SPEC §6 convergence between epochs)
+    epoch_tol: float = 0.05  # visited_tv / max_change: a seed stops when the metric is below this
+    control: str | None = None  # none | no_fence (the same seeds, no fence, one epoch); null = no_fence if env.barrier
     chunk_size: int = 0  # seeds per jitted call; 0 = all at once
     precision: str = "float32"  # float32 | float64
     shard: bool = False  # shard the seed axis over all local devices
@@ -327,6 +335,7 @@ def _validate(cfg: Config) -> None:
     _choice("em.method", em.method, EM_METHODS)
     _choice("em.init", em.init, EM_INITS)
     _choice("em.data", em.data, EM_DATA)
+    _choice("em.hv_estimator", em.hv_estimator, HV_ESTIMATORS)
     _interval("em.kappa", em.kappa, 0.0, 1e9)
     _interval("em.tol", em.tol, 0.0, 1.0, lo_open=True)
     _positive_int("em.max_iters", em.max_iters)
@@ -344,6 +353,13 @@ def _validate(cfg: Config) -> None:
     _check(ex.t_max <= 100_000, "experiment.t_max", ex.t_max, "must be <= 100000")
     _positive_int("experiment.max_epochs", ex.max_epochs)
     _interval("experiment.epoch_tol", ex.epoch_tol, 0.0, 1.0)
+    _choice("experiment.stop", ex.stop, STOP_RULES)
+    if ex.control is not None:
+        _choice("experiment.control", ex.control, CONTROLS)
+    if em.data == "cumulative":
+        _check(ex.t_max * ex.max_epochs <= CUMULATIVE_MAX_TRANSITIONS, "experiment.max_epochs", ex.max_epochs,
+               f"with em.data=cumulative, experiment.t_max * experiment.max_epochs must be <= "
+               f"{CUMULATIVE_MAX_TRANSITIONS} (the per-seed EM buffer); use em.data=posterior for longer runs")
     _positive_int("experiment.chunk_size", ex.chunk_size, minimum=0)
     _choice("experiment.precision", ex.precision, PRECISIONS)
 
@@ -420,6 +436,14 @@ def load_config(cfg: Any = None, overrides: Mapping[str, Any] | None = None) -> 
 def config_to_dict(cfg: Config) -> dict[str, Any]:
     """Plain nested dict of a configuration (for run.json)."""
     return dataclasses.asdict(cfg)
+
+
+def control_mode(cfg: Config) -> str:
+    """The resolved ``experiment.control``: null means ``no_fence`` for the detour world with the
+    fence (claim 0 needs it) and ``none`` otherwise (no fence to remove, or the model world)."""
+    if cfg.experiment.control is not None:
+        return cfg.experiment.control
+    return "no_fence" if (cfg.env.barrier and cfg.env.kind == "detour") else "none"
 
 
 def detect_threshold(cfg: SurpriseConfig) -> float:

@@ -12,10 +12,19 @@ Per seed and epoch e:
 3. the first epoch whose latent events relate at least one variable switches the hidden variable on
    with the XM structure (parents = children = related variables; §5.1.4); the structure is then
    kept (the paper's step "repeat (a) and (b), skipping (b.i)");
-4. while the HV is on, EM re-estimates its CPTs from the prior on the epoch's (or all epochs')
-   transitions; a seed stops when the largest CPT change between epochs is below
-   ``experiment.epoch_tol`` (its later epochs are still simulated in lock-step but marked inactive
-   and change nothing).
+4. while the HV is on, EM re-estimates its CPTs from the prior on the data of ``em.data``
+   (``epoch``: this epoch; ``cumulative``: every epoch so far, a buffer of ``t_max * max_epochs``
+   transitions per seed; ``posterior``: this epoch, with the previous fits' counts in the prior);
+5. a seed stops (``experiment.stop``, SPEC §6) when, after a fit made with the HV already on,
+   ``visited_tv``: the visit-weighted mean TV distance between the two fits' CPT columns visited in
+   both epochs (``em.visited_tv``) is below ``experiment.epoch_tol``; ``max_change``: the largest
+   CPT entry change is below it; ``policy``: the MEU action of every state visited in this or the
+   previous epoch is the same under both fits. Its later epochs are still simulated in lock-step
+   but marked inactive and change nothing.
+
+The no-fence control (``experiment.control = no_fence``, claim 0 of SPEC §7) plays epoch 0 of the
+same seeds (same keys) with ``env.barrier = false``: the same compiled epoch with other numeric
+parameters, so it costs one epoch and no compilation.
 """
 
 from __future__ import annotations
@@ -32,9 +41,9 @@ import numpy as np
 from acslwl_jax.engine import rollout, world
 from acslwl_jax.engine.batch import BatchSpec
 from acslwl_jax.model import ddn as ddn_lib
-from acslwl_jax.model import detection, em
+from acslwl_jax.model import detection, em, surprise
 from acslwl_jax.types import Array
-from acslwl_jax.vocab import SA_STRAIGHT
+from acslwl_jax.vocab import OBS_CARDS, SA_STRAIGHT
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,9 +62,12 @@ class Static:
     em_steps: int
     em_learning_rate: float
     env_kind: str = "detour"  # detour | model_world (observations sampled from a known DDN)
+    em_hv_estimator: str = "map"  # map | mle (SPEC §5)
+    stop: str = "visited_tv"  # visited_tv | max_change | policy (SPEC §6)
 
     @property
     def n_data(self) -> int:
+        """Transitions in the EM buffer: ``t_max * max_epochs`` for cumulative, else ``t_max``."""
         return self.t_max * (self.max_epochs if self.em_data == "cumulative" else 1)
 
 
@@ -78,6 +90,10 @@ class SeedCarry(NamedTuple):
     related: Array  # bool[4]: the HV's parents = children (XM)
     stopped: Array  # bool: CPTs converged between epochs; later epochs change nothing
     data: em.Transitions  # EM data buffer (n_data transitions)
+    stop_epoch: Array  # int32: epoch at whose end the seed stopped (-1: not stopped)
+    visits: em.Visits  # visit counts of the last epoch played (visited_tv, policy)
+    counts: em.Counts | None  # em.data=posterior: the previous fits' weighted counts (else None)
+    em_visits: Array  # float[5, 11, 2, 2]: transitions per state x_t in the data of the last fit
 
 
 class EpochSummary(NamedTuple):
@@ -108,6 +124,14 @@ class EpochSummary(NamedTuple):
     em_marginal_loglik: Array  # float: weighted marginal log-likelihood (HV summed out)
     cpt_change: Array  # float: largest CPT change made at the end of this epoch
     stopped: Array  # bool: the seed stopped learning at the end of this epoch (or before)
+    visited_tv: Array  # float: em.visited_tv of this epoch's fit against the previous (-1: no fit)
+    policy_change: Array  # float: share of states visited in this/previous epoch whose MEU action changed (-1: no fit)
+    stop_metric: Array  # float: the metric of experiment.stop (-1: no fit)
+    fence_steps: Array  # int32: executed steps with the agent still left of the fence (x < fence x)
+    reject_share: Array  # float[5]: share of executed steps whose test rejects (D, HA, BT, TVF, |C_U|)
+    n_impossible: Array  # int32[5]: executed steps whose outcome had model probability 0 (before floors)
+    cs_median: Array  # float[5]: median C_S (|C_U|) over executed steps with a possible outcome
+    cs_trimmed: Array  # float[5]: 10 % trimmed mean of the same
 
 
 def empty_transitions(n: int) -> em.Transitions:
@@ -128,8 +152,12 @@ def trace_transitions(trace: rollout.Trace) -> em.Transitions:
 
 def init_carry(prior: ddn_lib.DDN, static: Static) -> SeedCarry:
     """The carry of one seed before its first epoch."""
+    dtype = prior.hv.dtype
+    visits = em.visit_counts(empty_transitions(1), dtype)
+    counts = em.zero_counts(dtype) if static.em_data == "posterior" else None
     return SeedCarry(prior, prior, jnp.array(False), jnp.array(-1, jnp.int32), jnp.zeros(4, bool),
-                     jnp.array(False), empty_transitions(static.n_data))
+                     jnp.array(False), empty_transitions(static.n_data), jnp.array(-1, jnp.int32),
+                     visits, counts, jnp.zeros(OBS_CARDS, dtype))
 
 
 def _masked_mean(values, mask):
@@ -137,7 +165,67 @@ def _masked_mean(values, mask):
     return jnp.sum(jnp.where(mask, values, 0.0), axis=0) / n
 
 
-def summarise(trace: rollout.Trace, related: Array) -> dict:
+TRIM = 0.1  # share cut from each end for the trimmed mean (scipy.stats.trim_mean(., 0.1))
+
+
+def masked_median_trimmed(values: Array, mask: Array) -> tuple[Array, Array]:
+    """Median and 10 % trimmed mean of ``values[mask]`` (0 when the mask is empty). float[T] -> 2 scalars.
+
+    The median is the mean of the two middle order statistics; the trimmed mean drops
+    ``floor(0.1 k)`` values from each end of the k selected ones (``scipy.stats.trim_mean``).
+    """
+    k = jnp.sum(mask).astype(jnp.int32)
+    big = jnp.finfo(values.dtype).max
+    srt = jnp.sort(jnp.where(mask, values, big))
+    lo, hi = jnp.maximum((k - 1) // 2, 0), jnp.maximum(k // 2, 0)
+    median = 0.5 * (srt[lo] + srt[hi])
+    g = k // 10  # floor(TRIM * k) in integers (TRIM = 0.1)
+    idx = jnp.arange(values.shape[0])
+    keep = (idx >= g) & (idx < k - g)
+    trimmed = jnp.sum(jnp.where(keep, srt, 0.0)) / jnp.maximum(jnp.sum(keep), 1)
+    empty = k == 0
+    return jnp.where(empty, 0.0, median), jnp.where(empty, 0.0, trimmed)
+
+
+def floor_invariant(trace: rollout.Trace, alpha) -> dict:
+    """Floor-invariant surprise statistics of an epoch (SPEC §7), for D, HA, BT, TVF and |C_U|.
+
+    Over executed steps: ``reject_share`` = share whose test rejects (|C_U|: ``|C_U| >=
+    z_{1-alpha/2}``); ``n_impossible`` = count whose observed outcome had model probability 0 before
+    any floor (its C_S is set by ``surprise.p_floor``/``v_floor``); ``cs_median`` / ``cs_trimmed`` =
+    median / 10 % trimmed mean of C_S (|C_U|) over the other steps. None depends on the floors.
+    """
+    act = trace.active
+    n = jnp.maximum(jnp.sum(act), 1)
+    abs_cu = jnp.abs(trace.c_u)
+    values = jnp.concatenate([trace.c_s, abs_cu[:, None]], axis=1)  # [T, 5]
+    probs = jnp.concatenate([trace.p_obs, trace.p_u_obs[:, None]], axis=1)
+    rejects = jnp.concatenate([trace.reject, surprise.reject(abs_cu, alpha)[:, None]], axis=1)
+    possible = act[:, None] & (probs > 0)
+    med, trim = jax.vmap(masked_median_trimmed, in_axes=(1, 1))(values, possible)
+    return dict(
+        reject_share=jnp.sum(rejects & act[:, None], axis=0) / n,
+        n_impossible=jnp.sum(act[:, None] & (probs <= 0), axis=0).astype(jnp.int32),
+        cs_median=med, cs_trimmed=trim,
+    )
+
+
+def policy_actions(model: ddn_lib.DDN) -> Array:
+    """MEU action (flat index sf * 11 + sa) of every state x_t. int32[5, 11, 2, 2]."""
+    tables = ddn_lib.step_tables(model)
+    grid = jnp.stack(jnp.meshgrid(*(jnp.arange(k) for k in (5, 11, 2, 2)), indexing="ij"), -1)
+    flat = grid.reshape(-1, 4)
+    action, _ = jax.vmap(lambda x: ddn_lib.argmax_action(ddn_lib.expected_utility_from_tables(tables, x)))(flat)
+    return (action[:, 0] * 11 + action[:, 1]).reshape(5, 11, 2, 2)
+
+
+def policy_change(new: ddn_lib.DDN, old: ddn_lib.DDN, visited: Array) -> Array:
+    """Share of the ``visited`` states (bool[5, 11, 2, 2]) whose MEU action differs between two DDNs."""
+    changed = (policy_actions(new) != policy_actions(old)) & visited
+    return jnp.sum(changed) / jnp.maximum(jnp.sum(visited), 1)
+
+
+def summarise(trace: rollout.Trace, related: Array, alpha=0.05, fence_x=4.5) -> dict:
     """Epoch statistics of one trace (the behavioural and surprise columns of a row)."""
     act = trace.active
     n = jnp.maximum(jnp.sum(act), 1)
@@ -159,6 +247,8 @@ def summarise(trace: rollout.Trace, related: Array) -> dict:
         mean_cs=_masked_mean(trace.c_s, act[:, None]),
         mean_abs_cu=_masked_mean(jnp.abs(trace.c_u), act),
         mean_cu=_masked_mean(trace.c_u, act),
+        fence_steps=jnp.sum(act & (trace.pos[:, 0] < fence_x)).astype(jnp.int32),
+        **floor_invariant(trace, alpha),
     )
 
 
@@ -183,7 +273,8 @@ def epoch_step(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, 
     related = detection.related_variables(trace.reject, trace.s, trace.latent, params.rollout.alpha,
                                           test=static.test, min_rejections=static.min_rejections,
                                           pooled_critical=params.rollout.pooled_critical)
-    stats = summarise(trace, related)
+    fence_x = jnp.mean(params.rollout.env.spike_centres[:, 0])
+    stats = summarise(trace, related, params.rollout.alpha, fence_x)
     learning = ~carry.stopped
 
     # Structure (§5.1.4): the first epoch whose latent events relate a variable adds the HV.
@@ -203,23 +294,52 @@ def epoch_step(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, 
     fitted, result = em.fit(key_em, carry.prior, data, mask, mask, params.em, method=static.em_method,
                             init=static.em_init, max_iters=static.em_max_iters,
                             update_hv0=static.em_update_hv0, steps=static.em_steps,
-                            learning_rate=static.em_learning_rate, track_objective=False)
+                            learning_rate=static.em_learning_rate, track_objective=False,
+                            extra=carry.counts, hv_estimator=static.em_hv_estimator)
     run_em = learning & hv_on
     model = jax.tree.map(lambda a, b: jnp.where(run_em, a, b), fitted, carry.model)
+    counts = carry.counts
+    if static.em_data == "posterior":
+        # This fit's counts under its final imputation join the prior of the next fit.
+        weights = em.transition_weights(data.utility, data.valid, data.first).astype(model.hv.dtype)
+        fit_counts = em.sufficient_counts(data, weights, result.hv_assign, model.hv.dtype)
+        counts = jax.tree.map(lambda c, f: jnp.where(run_em, c + f, c), carry.counts, fit_counts)
+
+    # Convergence between epochs (SPEC §6): every metric is reported, experiment.stop picks one.
+    visits = em.visit_counts(new, model.hv.dtype)
+    fit_visits = em.visit_counts(data, model.hv.dtype).hv  # the states the fit saw (claim 3)
+    if static.em_data == "posterior":
+        fit_visits = fit_visits + carry.counts.hv_total
     change = jnp.where(run_em, em.max_parameter_change(model, carry.model), 0.0)
-    # A seed stops when EM changed its CPTs by less than epoch_tol after the HV was already on.
-    stopped = carry.stopped | (learning & carry.hv_on & (change < params.epoch_tol))
+    tv = jnp.where(run_em, em.visited_tv(model, carry.model, carry.visits, visits), -1.0)
+    visited_states = (carry.visits.hv > 0) | (visits.hv > 0)
+    pol = jnp.where(run_em, policy_change(model, carry.model, visited_states), -1.0)
+    if static.stop == "visited_tv":
+        metric, converged = tv, tv < params.epoch_tol
+    elif static.stop == "max_change":
+        metric, converged = change, change < params.epoch_tol
+    elif static.stop == "policy":
+        metric, converged = pol, pol <= 0.0
+    else:
+        raise ValueError(f"experiment.stop must be visited_tv, max_change or policy, got {static.stop!r}")
+    metric = jnp.where(run_em, metric, -1.0)
+    # A seed stops after a fit made with the HV already on (the first fit compares with no HV).
+    stop_now = learning & carry.hv_on & run_em & converged
+    stopped = carry.stopped | stop_now
 
     summary = EpochSummary(
         epoch_active=learning, hv_active=carry.hv_on, hv_added=add, em_ran=run_em,
         em_iterations=jnp.where(run_em, result.iterations, 0).astype(jnp.int32),
         em_loglik=jnp.where(run_em, result.final_loglik, 0.0),
         em_marginal_loglik=jnp.where(run_em, result.marginal_loglik, 0.0),
-        cpt_change=change, stopped=stopped, **stats,
+        cpt_change=change, stopped=stopped, visited_tv=tv, policy_change=pol, stop_metric=metric,
+        **stats,
     )
     new_carry = SeedCarry(model, carry.prior, hv_on,
                           jnp.where(add, epoch, carry.detect_epoch).astype(jnp.int32), mask, stopped,
-                          data if static.em_data == "cumulative" else carry.data)
+                          data if static.em_data == "cumulative" else carry.data,
+                          jnp.where(stop_now, epoch, carry.stop_epoch).astype(jnp.int32), visits, counts,
+                          jnp.where(run_em, fit_visits, carry.em_visits))
     return new_carry, summary, trace
 
 
@@ -308,11 +428,12 @@ class BatchResult(NamedTuple):
     traces: rollout.Trace  # [n_traced, max_epochs, t_max, ...] of the first trace_seeds seeds
     timings: Phase2Timings | None  # None in the per-chunk results given to a sink
     seed_start: int = 0  # global index of row 0 (``experiment.seed_start``)
+    control: EpochSummary | None = None  # experiment.control=no_fence: epoch 0 without the fence, [n_seeds, 1, ...]
 
 
 def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn_lib.DDN | None = None,
                priors_per_seed: ddn_lib.DDN | None = None, progress: Callable | None = None,
-               sink: Callable | None = None) -> BatchResult:
+               sink: Callable | None = None, control_params: PhaseParams | None = None) -> BatchResult:
     """Run phase 2 for seeds ``[seed_start, seed_start + n_seeds)`` (``batch``), in chunks, on the host loop.
 
     Seed ``i``'s key is ``fold_in(PRNGKey(batch.seed), i)`` with ``i`` the global index, so a
@@ -329,6 +450,9 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
       sink: optional callable receiving each chunk's results as a :class:`BatchResult` of its seeds
         (``seed_start`` = the chunk's first global seed, ``timings`` None) in seed order; the chunks
         are then not kept (streaming: :class:`acslwl_jax.output.stream.StreamWriter`).
+      control_params: optional parameters of the no-fence control (``experiment.control=no_fence``,
+        :func:`acslwl_jax.params.control_params`): each chunk's seeds also play epoch 0 with them
+        (same keys, same initial carry); the result's ``control`` holds those rows.
 
     Returns:
       a :class:`BatchResult` of numpy arrays; with ``sink``, only its ``timings`` (the other
@@ -339,6 +463,7 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
                          "is chosen by acslwl_jax.api)")
     n_seeds = batch.n_seeds
     mesh = seed_mesh() if batch.shard and jax.device_count() > 1 else None
+    with_control = control_params is not None
     n_dev = 1 if mesh is None else mesh.size
     chunk = padded_size(batch.chunk_size or (n_seeds + batch.seed_start % LANES),
                         LANES * n_dev)
@@ -349,6 +474,8 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
         from jax.sharding import PartitionSpec as P
 
         params = jax.device_put(params, NamedSharding(mesh, P()))
+        if with_control:
+            control_params = jax.device_put(control_params, NamedSharding(mesh, P()))
         put = lambda tree: jax.device_put(tree, NamedSharding(mesh, P("seeds")))  # noqa: E731
     else:
         put = lambda tree: tree  # noqa: E731
@@ -362,7 +489,7 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
     pre = start - base
     total = pre + n_seeds  # local indices [0, total) = global [base, start + n_seeds)
 
-    summaries, finals, traces = [], [], []
+    summaries, finals, traces, controls = [], [], [], []
     compile_s, t0 = None, time.perf_counter()
     n_chunks = -(-total // chunk)
     total_units = n_chunks * static.max_epochs
@@ -383,6 +510,7 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
         carry = carry._replace(model=jax.tree.map(lambda m, q: jnp.copy(m) if m is q else m,
                                                   carry.model, carry.prior))
         keys, carry = put(keys), put(carry)
+        carry0 = carry
         per_epoch, trace_epochs = [], []
         # Traced seeds: the run's first n_traced, local [pre, pre + n_traced).
         ta, tb = a, min(pre + n_traced, hi) - lo
@@ -399,21 +527,30 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
                 progress(c * static.max_epochs + e + 1, total_units,
                          f"seeds {base + lo + a}-{base + hi - 1} epoch {e + 1}/{static.max_epochs}")
         chunk_summary = jax.tree.map(lambda *x: np.stack(x, axis=1), *per_epoch)
-        # The final carry without the data buffer and the prior (the initial model, 70 KB a seed).
+        chunk_control = None
+        if with_control:
+            # Epoch 0 of the same seeds (same keys, same initial carry) without the fence.
+            _, ctrl, _ = batched(carry0, keys, jnp.asarray(0, jnp.int32), control_params)
+            chunk_control = jax.device_get(jax.tree.map(lambda x, a=a, b=b: x[a:b, None], ctrl))
+            del carry0
+        # The final carry without the data buffer, the prior (the initial model, 70 KB a seed) and
+        # the posterior counts.
         chunk_final = jax.device_get(jax.tree.map(lambda x, a=a, b=b: x[a:b],
-                                                  carry._replace(data=None, prior=None)))
+                                                  carry._replace(data=None, prior=None, counts=None)))
         chunk_trace = jax.tree.map(lambda *x: np.stack(x, axis=1), *trace_epochs) if trace_epochs else None
         del carry, per_epoch, trace_epochs, trace, summary
         if sink is not None:
-            sink(BatchResult(chunk_summary, chunk_final, chunk_trace, None, base + lo + a))
+            sink(BatchResult(chunk_summary, chunk_final, chunk_trace, None, base + lo + a, chunk_control))
             # On CPU the host arrays are views of the device buffers: drop them before the next
             # chunk allocates its carry.
-            del chunk_summary, chunk_final, chunk_trace
+            del chunk_summary, chunk_final, chunk_trace, chunk_control
             continue
         summaries.append(chunk_summary)
         finals.append(chunk_final)
         if chunk_trace is not None:
             traces.append(chunk_trace)
+        if chunk_control is not None:
+            controls.append(chunk_control)
     wall = time.perf_counter() - t0
     if sink is None:
         summary = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *summaries)
@@ -423,4 +560,5 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
         summary = final = trace = None
     timings = Phase2Timings(wall_s=wall, first_call_s=compile_s or 0.0, n_chunks=n_chunks, chunk_size=chunk,
                             simulated_seed_steps=n_chunks * chunk * static.max_epochs * static.t_max)
-    return BatchResult(summary, final, trace, timings, start)
+    control = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *controls) if controls else None
+    return BatchResult(summary, final, trace, timings, start, control)

@@ -86,6 +86,8 @@ class Trace(NamedTuple):
     p_value: Array  # float[T, 4]   p-value of the per-step test
     reject: Array  # bool[T, 4]    per-step test rejects H0 at alpha
     latent: Array  # bool[T]       latent event: C_U < 0 and IP_HV >= threshold (SPEC §4)
+    p_obs: Array  # float[T, 4]   model probability of each observed x'_X before any floor (0: impossible)
+    p_u_obs: Array  # float[T]      P_U of the observed utility value before any floor
     active: Array  # bool[T]       step executed before the episode ended
     reached: Array  # bool[T]       target reached at the end of this step
 
@@ -101,6 +103,8 @@ class StepSurprises(NamedTuple):
     p_value: Array  # float[4]   two-sided p-value of the per-step test
     reject: Array  # bool[4]     the per-step test rejects at alpha
     latent: Array  # bool[]      latent event: C_U < 0 and IP_HV >= threshold (SPEC §4)
+    p_obs: Array  # float[4]     model probability of each observed x'_X before any floor (SPEC §7)
+    p_u_obs: Array  # float[]    P_U of the observed utility value before any floor
 
 
 def step_surprises(model: ddn_lib.DDN, x: Array, action: Array, x_next: Array,
@@ -115,7 +119,8 @@ def step_surprises(model: ddn_lib.DDN, x: Array, action: Array, x_next: Array,
 
     Returns:
       :class:`StepSurprises` (utility, c_u, ip_hv, c_s float[4], s float[4], p_value float[4],
-      reject bool[4], latent bool).
+      reject bool[4], latent bool, p_obs float[4]: the unfloored probability of each observed x'_X,
+      p_u_obs: the unfloored P_U of the observed utility value).
     """
     return step_surprises_from_tables(ddn_lib.step_tables(model, params.utility), x, action, x_next, meu, params)
 
@@ -137,7 +142,11 @@ def step_surprises_from_tables(tables: ddn_lib.StepTables, x, action, x_next, me
     p_u_h = utility.utility_distribution_factorised(*cols, w=w)  # [2 (h), G]
     p_u = p_u_h[0] * (1.0 - ph) + p_u_h[1] * ph
     u = utility.utility(x_next, action, w)
-    c_u = surprise.utility_surprise(p_u, utility.utility_group(x_next, w), u, meu, pf, vf)
+    group = utility.utility_group(x_next, w)
+    c_u = surprise.utility_surprise(p_u, group, u, meu, pf, vf)
+    # Unfloored probabilities of what was observed: the floor-invariant statistics (SPEC §7)
+    # count p = 0 outcomes apart and take medians over the others.
+    p_obs = jnp.stack([m[x_next[i]] for i, m in enumerate(marginals)])
     ip = surprise.influence_probability(c_u)
     # Calibrated critical values replace z_{1-alpha/2} (static choice: None or an array).
     reject = surprise.reject(c_s, params.alpha) if params.critical is None else c_s >= params.critical
@@ -146,6 +155,7 @@ def step_surprises_from_tables(tables: ddn_lib.StepTables, x, action, x_next, me
         p_value=surprise.p_value(c_s), reject=reject,
         latent=(detection.latent_events(c_u, ip, True, params.detect_threshold) if params.cu_critical is None
                 else (c_u < 0) & (c_u <= -params.cu_critical)),
+        p_obs=p_obs, p_u_obs=p_u[group],
     )
 
 
@@ -180,7 +190,7 @@ def rollout(key: Array, model: ddn_lib.DDN, params: RolloutParams, t_max: int) -
             c_u=stats.c_u, ip_hv=stats.ip_hv, hv_prob=tables.hv[x[0], x[1], x[2], x[3]],
             c_s=stats.c_s, s=stats.s, p_value=stats.p_value,
             reject=stats.reject & active, latent=stats.latent & active, active=active,
-            reached=new_state.done,
+            reached=new_state.done, p_obs=stats.p_obs, p_u_obs=stats.p_u_obs,
         )
         return new_state, out
 

@@ -297,7 +297,7 @@ def world_rollout_with_latent(key: Array, model: ddn_lib.DDN, world: WorldParams
             c_u=stats.c_u, ip_hv=stats.ip_hv, hv_prob=ddn_lib.hv_probability(model, x),
             c_s=stats.c_s, s=stats.s, p_value=stats.p_value,
             reject=stats.reject & active, latent=stats.latent & active, active=active,
-            reached=new_done,
+            reached=new_done, p_obs=stats.p_obs, p_u_obs=stats.p_u_obs,
         )
         return (x_next, new_done), (out, latent & active)
 

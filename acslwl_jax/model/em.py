@@ -44,6 +44,30 @@ decreases; with ``kappa = 0`` J is the complete-data log-likelihood itself.
 weighted *marginal* log-likelihood (HV summed out, ``marginal_loglik``) plus the same pseudo-count
 prior by Adam on logits.
 
+**HV estimator** (``hv_estimator``, SPEC §5): ``"map"`` is the blend above; ``"mle"`` drops the
+uniform pseudo-count of the HV table only, ``theta_HV[pa] = n_HV[pa, 1] / n_HV[pa]`` (0.5 where
+``n_HV[pa] = 0``); the children keep their ``kappa`` blend.
+
+**Data across epochs** (``em.data``, SPEC §6; the engine passes the data and ``extra``):
+
+* ``epoch``: the fit sees the last epoch's N = T transitions only;
+* ``cumulative``: the fit sees every epoch's transitions since epoch 0 (a buffer of
+  ``T * max_epochs`` transitions per seed, bounded by ``experiment.max_epochs``), and every E-step
+  re-imputes HV for all of them;
+* ``posterior`` (sequential Bayesian updating): the fit sees the last epoch only, and the weighted
+  counts of every previous fit, taken under that fit's *final* hard imputation, join the prior as
+  pseudo-counts ``N^{(e-1)} = sum_{q < e} n^{(q)}(z^{(q)})`` (:class:`Counts`, ``extra``)::
+
+      theta_HV[pa]     = (n_HV[pa, 1] + N_HV[pa, 1] + kappa / 2) / (n_HV[pa] + N_HV[pa] + kappa)
+      T_c[:, x, a, h]  = (n_c[:, x, a, h] + N_c[:, x, a, h] + kappa T0_c[:, x, a])
+                         / (n_c[., x, a, h] + N_c[., x, a, h] + kappa)
+
+  (``mle``: the HV table without ``kappa / 2`` and ``kappa``). It differs from ``cumulative`` only
+  in that old transitions keep the imputation of the fit they entered: memory is O(table size), not
+  O(epochs * T), and old data are never re-imputed under the new parameters. When the hard
+  imputations of the old transitions would not change, the two give the same parameters
+  (``tests/test_em.py``).
+
 All logs are natural and take ``max(p, 1e-12)`` (SPEC §3 numerical policy). Every function is
 jit-able and vmap-able over seeds (masks, kappa and tol are data; ``init``, ``method``,
 ``max_iters``, ``steps`` are static), and dtype-agnostic (the prior's float dtype is used).
@@ -65,6 +89,7 @@ from acslwl_jax.vocab import N_SA, N_SF, OBS_CARDS
 
 P_FLOOR = 1e-12  # probability floor before every log (SPEC §3)
 INITS = ("threshold", "sample")
+HV_ESTIMATORS = ("map", "mle")
 METHODS = ("hard", "gradient")
 
 
@@ -102,6 +127,43 @@ class EMParams(NamedTuple):
     tol: Array
 
 
+class Counts(NamedTuple):
+    """Weighted sufficient statistics of a fit under a hard imputation (``em.data = posterior``).
+
+    Attributes:
+      hv_total: float[5, 11, 2, 2], ``sum_i w_i 1[x_i = x]`` over the full joint of x_t.
+      hv_ones: float[5, 11, 2, 2], ``sum_i w_i HV_i 1[x_i = x]``.
+      child: 4 arrays ``n_c`` float[|X_c|, |X_c|, 5, 11, 2] (x', x, sf, sa, h).
+    """
+
+    hv_total: Array
+    hv_ones: Array
+    child: tuple
+
+
+def zero_counts(dtype=float) -> Counts:
+    """All-zero :class:`Counts` (no previous fit)."""
+    return Counts(jnp.zeros(OBS_CARDS, dtype), jnp.zeros(OBS_CARDS, dtype),
+                  tuple(jnp.zeros((k, k, N_SF, N_SA, 2), dtype) for k in OBS_CARDS))
+
+
+def add_counts(a: Counts, b: Counts) -> Counts:
+    """Elementwise sum of two :class:`Counts`."""
+    return jax.tree.map(jnp.add, a, b)
+
+
+def sufficient_counts(data: "Transitions", weights, hv_assign, dtype=None) -> Counts:
+    """Weighted counts of ``data`` under the hard imputation ``hv_assign`` (see :class:`Counts`)."""
+    dtype = dtype or jnp.asarray(weights).dtype
+    x = data.x
+    w = jnp.asarray(weights).astype(dtype)
+    idx = (x[:, 0], x[:, 1], x[:, 2], x[:, 3])
+    total = jnp.zeros(OBS_CARDS, dtype).at[idx].add(w)
+    ones = jnp.zeros(OBS_CARDS, dtype).at[idx].add(w * jnp.asarray(hv_assign).astype(dtype))
+    child = tuple(_child_counts(data, w, jnp.asarray(hv_assign, jnp.int32), c, dtype) for c in range(4))
+    return Counts(total, ones, child)
+
+
 class EMResult(NamedTuple):
     """Diagnostics of one fit.
 
@@ -118,6 +180,8 @@ class EMResult(NamedTuple):
       objective: float[max_iters + 1] (``fit_gradient``: [steps + 1]), the objective that the
         method maximises, per iteration like ``loglik``: hard EM the MAP objective
         ``map_objective`` (non-decreasing), gradient the marginal MAP objective.
+      hv_assign: int32[N], the final hard imputation (hard: the one the final M-step used;
+        gradient: ``e_step`` of the final parameters); ``em.data = posterior`` keeps its counts.
     """
 
     iterations: Array
@@ -127,6 +191,7 @@ class EMResult(NamedTuple):
     converged: Array
     max_change: Array
     objective: Array
+    hv_assign: Array
 
 
 # --------------------------------------------------------------------------------------------
@@ -157,6 +222,16 @@ def _replication(mask, dtype):
     """Number of full-joint cells per masked-parent configuration: ``prod_{k unmasked} |X_k|``."""
     cards = jnp.asarray(OBS_CARDS, dtype=dtype)
     return jnp.prod(jnp.where(mask, jnp.ones_like(cards), cards))
+
+
+def _hv_raw_counts(data: Transitions, weights, hv_assign, dtype):
+    """Weighted counts over the full joint of x_t: ``(total, ones)``, each float[5, 11, 2, 2]."""
+    x = data.x
+    w = weights.astype(dtype)
+    idx = (x[:, 0], x[:, 1], x[:, 2], x[:, 3])
+    total = jnp.zeros(OBS_CARDS, dtype).at[idx].add(w)
+    ones = jnp.zeros(OBS_CARDS, dtype).at[idx].add(w * hv_assign.astype(dtype))
+    return total, ones
 
 
 def _hv_cell_counts(data: Transitions, weights, hv_assign, parents, dtype):
@@ -218,11 +293,17 @@ def _scores(model: DDN, data: Transitions):
 
 
 def _log_prior_from_logs(log_hv0, log_hv1, log_cpts, prior: DDN, parents, children, kappa,
-                         update_hv0):
-    """MAP pseudo-count term of the objective, from log tables (see module docstring)."""
+                         update_hv0, hv_kappa=None, extra: Counts | None = None):
+    """MAP pseudo-count term of the objective, from log tables (see module docstring).
+
+    ``hv_kappa`` (default ``kappa``) weighs the HV table's uniform prior (0 for ``mle``);
+    ``extra`` (``em.data = posterior``) adds ``sum N log theta`` of the previous fits' counts.
+    """
     dtype = log_hv1.dtype
     rep = _replication(parents, dtype)
-    hv_term = jnp.sum(0.5 * (log_hv0 + log_hv1)) / rep  # each masked-parent configuration once
+    hv_kappa = kappa if hv_kappa is None else hv_kappa
+    # each masked-parent configuration once
+    hv_term = jnp.asarray(hv_kappa, dtype) * jnp.sum(0.5 * (log_hv0 + log_hv1)) / rep
     child_term = jnp.zeros((), dtype)
     for c, lt in enumerate(log_cpts):
         p0 = prior.cpts[c][..., 0]
@@ -230,7 +311,14 @@ def _log_prior_from_logs(log_hv0, log_hv1, log_cpts, prior: DDN, parents, childr
         h0 = jnp.sum(p0 * lt[..., 0])
         term = h1 + jnp.where(update_hv0, h0, jnp.zeros_like(h0))
         child_term = child_term + jnp.where(children[c], term, jnp.zeros_like(term))
-    return jnp.asarray(kappa, dtype) * (hv_term + child_term)
+    total = hv_term + jnp.asarray(kappa, dtype) * child_term
+    if extra is not None:
+        # log tables are constant along unmasked parent axes, so full-joint counts pool exactly.
+        total = total + jnp.sum(extra.hv_ones * log_hv1 + (extra.hv_total - extra.hv_ones) * log_hv0)
+        for c, lt in enumerate(log_cpts):
+            term = jnp.sum(extra.child[c] * lt)
+            total = total + jnp.where(children[c], term, jnp.zeros_like(term))
+    return total
 
 
 # --------------------------------------------------------------------------------------------
@@ -283,7 +371,7 @@ def initial_assignment(key, ip_hv, valid, init: str = "threshold") -> Array:
 
 
 def m_step(prior: DDN, data: Transitions, weights, hv_assign, parents, children, kappa,
-           update_hv0=False) -> DDN:
+           update_hv0=False, extra: Counts | None = None, hv_estimator: str = "map") -> DDN:
     """M-step of Algorithm 1: weighted counts and MAP blend (SPEC §5).
 
     HV CPT over the joint of the masked parents (unmasked axes summed out, broadcast back to
@@ -306,6 +394,9 @@ def m_step(prior: DDN, data: Transitions, weights, hv_assign, parents, children,
       data: Transitions [N]; weights: float[N]; hv_assign: int32[N] in {0, 1}.
       parents, children: bool[4] masks over (D, HA, BT, TVF).
       kappa: float scalar >= 0; update_hv0: bool (Python or traced).
+      extra: optional :class:`Counts` added to the counts before the blend (``em.data =
+        posterior``: the previous fits' counts as pseudo-counts of the prior).
+      hv_estimator: static, ``"map"`` (blend with kappa) | ``"mle"`` (``n_1 / n`` for the HV table).
     Returns:
       DDN with the learned hv, cpts and masks ``(parents, children)``.
     """
@@ -315,16 +406,24 @@ def m_step(prior: DDN, data: Transitions, weights, hv_assign, parents, children,
     kappa = jnp.asarray(kappa, dtype)
     hv_assign = jnp.asarray(hv_assign, jnp.int32)
 
-    total, ones = _hv_cell_counts(data, weights, hv_assign, parents, dtype)
+    if hv_estimator not in HV_ESTIMATORS:
+        raise ValueError(f"em.hv_estimator must be one of {HV_ESTIMATORS}, got {hv_estimator!r}")
+    raw_total, raw_ones = _hv_raw_counts(data, weights, hv_assign, dtype)
+    if extra is not None:
+        raw_total, raw_ones = raw_total + extra.hv_total, raw_ones + extra.hv_ones
+    total, ones = _pool_unmasked(raw_total, parents), _pool_unmasked(raw_ones, parents)
+    hv_kappa = kappa if hv_estimator == "map" else jnp.zeros_like(kappa)
     has = total > 0
-    denom = jnp.where(has, total + kappa, jnp.ones_like(total))
-    hv = jnp.where(has, (ones + 0.5 * kappa) / denom, jnp.full_like(total, 0.5))
+    denom = jnp.where(has, total + hv_kappa, jnp.ones_like(total))
+    hv = jnp.where(has, (ones + 0.5 * hv_kappa) / denom, jnp.full_like(total, 0.5))
 
     cpts = []
     for c in range(4):
         p0 = prior.cpts[c][..., 0]  # (K, K, 5, 11)
         pri = jnp.stack([p0, p0], axis=-1)  # (K, K, 5, 11, 2)
         n = _child_counts(data, weights, hv_assign, c, dtype)
+        if extra is not None:
+            n = n + extra.child[c]
         tot = jnp.sum(n, axis=0, keepdims=True)
         col_has = tot > 0
         den = jnp.where(col_has, tot + kappa, jnp.ones_like(tot))
@@ -427,17 +526,19 @@ class _HardCarry(NamedTuple):
     objective: Array  # float[max_iters + 1]
 
 
-def _start(key, prior, data, parents, children, kappa, init, update_hv0):
+def _start(key, prior, data, parents, children, kappa, init, update_hv0, extra=None,
+           hv_estimator="map"):
     """Weights, E-step 0 and M-step 0 (shared by both methods)."""
     weights = transition_weights(data.utility, data.valid, data.first).astype(_float_dtype(prior))
     z0 = initial_assignment(key, data.ip_hv, data.valid, init)
-    m0 = m_step(prior, data, weights, z0, parents, children, kappa, update_hv0)
+    m0 = m_step(prior, data, weights, z0, parents, children, kappa, update_hv0, extra, hv_estimator)
     return weights, z0, m0
 
 
 def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMParams, *,
              init: str = "threshold", max_iters: int = 100, update_hv0=False,
-             track_objective: bool = True):
+             track_objective: bool = True, extra: Counts | None = None,
+             hv_estimator: str = "map"):
     """Hard weighted EM (Algorithm 1, SPEC §5) in one ``lax.while_loop``.
 
     E-step 0 from IP_HV (``init``), M-step 0; then, while the largest absolute parameter change of
@@ -454,18 +555,24 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
       track_objective: static; also record the MAP objective per iteration (it needs a log of
         every table entry, the costliest part of an iteration). Without it
         ``EMResult.objective`` equals ``loglik`` (the pseudo-count term left out).
+      extra: optional :class:`Counts` of previous fits joining the prior (``em.data=posterior``).
+      hv_estimator: static ``"map"`` | ``"mle"`` (see the module docstring).
     Returns:
       ``(model, EMResult)``; ``EMResult.loglik`` / ``objective`` are float[max_iters + 1].
     """
     def prior_term(model):
         if not track_objective:
             return jnp.zeros((), dtype)
-        return log_prior(model, prior, kappa, update_hv0)
+        log_hv0, log_hv1, log_cpts = _log_tables(model)
+        return _log_prior_from_logs(log_hv0, log_hv1, log_cpts, prior, model.parents, model.children,
+                                    kappa, update_hv0, hv_kappa, extra)
 
     dtype = _float_dtype(prior)
     kappa = jnp.asarray(params.kappa, dtype)
+    hv_kappa = kappa if hv_estimator == "map" else jnp.zeros_like(kappa)
     tol = jnp.asarray(params.tol, dtype)
-    weights, z0, m0 = _start(key, prior, data, parents, children, kappa, init, update_hv0)
+    weights, z0, m0 = _start(key, prior, data, parents, children, kappa, init, update_hv0, extra,
+                             hv_estimator)
     ll0 = complete_loglik(m0, data, weights, z0)
     obj0 = ll0 + prior_term(m0)
     steps = jnp.arange(max_iters + 1)
@@ -482,7 +589,8 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
 
     def body(c: _HardCarry) -> _HardCarry:
         z = e_step(c.model, data)
-        model = m_step(prior, data, weights, z, parents, children, kappa, update_hv0)
+        model = m_step(prior, data, weights, z, parents, children, kappa, update_hv0, extra,
+                       hv_estimator)
         change = max_parameter_change(model, c.model)
         it = c.iterations + 1
         ll = complete_loglik(model, data, weights, z)
@@ -508,6 +616,7 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
         converged=out.change <= tol,
         max_change=out.change,
         objective=out.objective,
+        hv_assign=out.hv_assign,
     )
     return out.model, result
 
@@ -519,7 +628,7 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
 
 def fit_gradient(key, prior: DDN, data: Transitions, parents, children, params: EMParams, *,
                  init: str = "threshold", steps: int = 200, learning_rate=0.05,
-                 update_hv0=False):
+                 update_hv0=False, extra: Counts | None = None, hv_estimator: str = "map"):
     """Maximise the weighted marginal log-likelihood plus the MAP prior by Adam (soft EM analogue).
 
     Start: the hard M-step-0 estimate theta_0 (as in ``fit_hard``). Free parameters, as logits
@@ -538,6 +647,10 @@ def fit_gradient(key, prior: DDN, data: Transitions, parents, children, params: 
     Columns without weight keep the fallbacks exactly: HV cells whose masked-parent configuration
     has no weighted data stay 0.5, child columns (x, sf, sa) with no weighted data stay T0_c.
 
+    With ``extra`` (``em.data = posterior``) the previous fits' counts add ``sum N log theta`` to
+    the objective and count as data for the fallbacks; ``hv_estimator = "mle"`` drops the HV
+    table's pseudo-count term.
+
     Args:
       as ``fit_hard``; steps: static int >= 1; learning_rate: Adam step size.
     Returns:
@@ -550,12 +663,17 @@ def fit_gradient(key, prior: DDN, data: Transitions, parents, children, params: 
     tol = jnp.asarray(params.tol, dtype)
     parents = jnp.asarray(parents, bool)
     children = jnp.asarray(children, bool)
-    weights, _, m0 = _start(key, prior, data, parents, children, kappa, init, update_hv0)
+    hv_kappa = kappa if hv_estimator == "map" else jnp.zeros_like(kappa)
+    weights, _, m0 = _start(key, prior, data, parents, children, kappa, init, update_hv0, extra,
+                            hv_estimator)
 
-    hv_total, _ = _hv_cell_counts(data, weights, jnp.zeros_like(data.valid, jnp.int32), parents,
-                                  dtype)
-    hv_has = hv_total > 0  # [5, 11, 2, 2]
-    col_has = [_column_weight(data, weights, c, dtype) > 0 for c in range(4)]  # [K, 5, 11]
+    hv_raw, _ = _hv_raw_counts(data, weights, jnp.zeros_like(data.valid, jnp.int32), dtype)
+    col_w = [_column_weight(data, weights, c, dtype) for c in range(4)]  # [K, 5, 11]
+    if extra is not None:
+        hv_raw = hv_raw + extra.hv_total
+        col_w = [w + jnp.sum(extra.child[c], axis=(0, -1)) for c, w in enumerate(col_w)]
+    hv_has = _pool_unmasked(hv_raw, parents) > 0  # [5, 11, 2, 2]
+    col_has = [w > 0 for w in col_w]
     free = []
     for c in range(4):
         h1 = children[c] & col_has[c]
@@ -593,7 +711,7 @@ def fit_gradient(key, prior: DDN, data: Transitions, parents, children, params: 
         s = _scores_from_logs(log_hv0, log_hv1, log_cpts, children, data)
         marg = jnp.sum(weights * jax.nn.logsumexp(s, axis=1))
         return marg + _log_prior_from_logs(log_hv0, log_hv1, log_cpts, prior, parents, children,
-                                           kappa, update_hv0)
+                                           kappa, update_hv0, hv_kappa, extra)
 
     def loglik_of(theta):
         model = model_of(theta)
@@ -627,14 +745,19 @@ def fit_gradient(key, prior: DDN, data: Transitions, parents, children, params: 
         converged=change <= tol,
         max_change=change,
         objective=objs,
+        hv_assign=e_step(model, data),
     )
     return model, result
 
 
 def fit(key, prior: DDN, data: Transitions, parents, children, params: EMParams, *,
         method: str = "hard", init: str = "threshold", max_iters: int = 100, update_hv0=False,
-        steps: int = 200, learning_rate=0.05, track_objective: bool = True):
+        steps: int = 200, learning_rate=0.05, track_objective: bool = True,
+        extra: Counts | None = None, hv_estimator: str = "map"):
     """CPT estimation by the static ``method``: "hard" (fit_hard) | "gradient" (fit_gradient).
+
+    ``extra``: previous fits' :class:`Counts` (``em.data = posterior``); ``hv_estimator``:
+    ``"map"`` | ``"mle"``.
 
     Returns:
       ``(model, EMResult)``.
@@ -642,8 +765,68 @@ def fit(key, prior: DDN, data: Transitions, parents, children, params: EMParams,
     if method == "hard":
         return fit_hard(key, prior, data, parents, children, params, init=init,
                         max_iters=max_iters, update_hv0=update_hv0,
-                        track_objective=track_objective)
+                        track_objective=track_objective, extra=extra, hv_estimator=hv_estimator)
     if method == "gradient":
         return fit_gradient(key, prior, data, parents, children, params, init=init, steps=steps,
-                            learning_rate=learning_rate, update_hv0=update_hv0)
+                            learning_rate=learning_rate, update_hv0=update_hv0, extra=extra,
+                            hv_estimator=hv_estimator)
     raise ValueError(f"em.method must be one of {METHODS}, got {method!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# Convergence between epochs (SPEC §6, experiment.stop)
+# --------------------------------------------------------------------------------------------
+
+
+class Visits(NamedTuple):
+    """Unweighted visit counts of one epoch's valid transitions (the columns a fit can move).
+
+    Attributes:
+      hv: float[5, 11, 2, 2], transitions per state x_t (the HV table's columns).
+      child: 4 arrays float[|X_c|, 5, 11], transitions per child column (x_{t,c}, sf, sa).
+    """
+
+    hv: Array
+    child: tuple
+
+
+def visit_counts(data: Transitions, dtype=float) -> Visits:
+    """:class:`Visits` of ``data`` (only ``valid`` transitions count)."""
+    w = jnp.asarray(data.valid, dtype)
+    x = data.x
+    hv = jnp.zeros(OBS_CARDS, dtype).at[x[:, 0], x[:, 1], x[:, 2], x[:, 3]].add(w)
+    return Visits(hv, tuple(_column_weight(data, w, c, dtype) for c in range(4)))
+
+
+def visited_tv(new: DDN, old: DDN, visits_prev: Visits, visits_now: Visits) -> Array:
+    """Visit-weighted mean total-variation distance between two fits (``experiment.stop=visited_tv``).
+
+    Over the columns visited in both epochs (``visits_prev > 0`` and ``visits_now > 0``), each
+    weighted by its visits in the epoch just played (``visits_now``)::
+
+        HV table, state x:        tv_x = |P_new(HV=1 | x) - P_old(HV=1 | x)|
+        child c (new.children), column (x_c, sf, sa):
+                                  tv = max_h 1/2 sum_{x'} |T_c,new[x', x_c, a, h] - T_c,old[x', x_c, a, h]|
+        metric = sum_columns w tv / sum_columns w        (1.0, the largest TV, when no column qualifies)
+
+    A column first visited in this epoch moves from the prior to its data and is left out: that
+    move is exploration, not a change of what was already learned (SPEC §6).
+
+    Args:
+      new, old: the DDNs after and before this epoch's fit; visits_prev, visits_now: :class:`Visits`.
+    Returns:
+      float scalar in [0, 1].
+    """
+    dtype = new.hv.dtype
+    both = (visits_prev.hv > 0) & (visits_now.hv > 0)
+    w = jnp.where(both, visits_now.hv, 0.0).astype(dtype)
+    num = jnp.sum(w * jnp.abs(new.hv - old.hv))
+    den = jnp.sum(w)
+    for c in range(4):
+        tv = 0.5 * jnp.sum(jnp.abs(new.cpts[c] - old.cpts[c]), axis=0)  # [K, 5, 11, 2]
+        tv = jnp.max(tv, axis=-1)
+        ok = (visits_prev.child[c] > 0) & (visits_now.child[c] > 0) & new.children[c]
+        wc = jnp.where(ok, visits_now.child[c], 0.0).astype(dtype)
+        num = num + jnp.sum(wc * tv)
+        den = den + jnp.sum(wc)
+    return jnp.where(den > 0, num / jnp.maximum(den, 1e-30), jnp.ones((), dtype))

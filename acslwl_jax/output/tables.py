@@ -5,8 +5,18 @@ Tables (DESIGN "Results are tidy tables"):
 * ``seeds.parquet``: one row per (seed, epoch), columns :data:`SEED_COLUMNS`;
 * ``steps.parquet``: one row per (seed, epoch, step) of the first ``output.trace_seeds`` seeds,
   columns :data:`STEP_COLUMNS`;
-* ``summary.json``: the cross-seed summary (:func:`summarise_run`);
-* ``cpts.npz``: every seed's final HV CPT, children CPTs and structure masks.
+* ``control.parquet``: the no-fence control (``experiment.control=no_fence``): one row per seed,
+  ``epoch = 0``, the same columns (the seed played epoch 0 with ``env.barrier=false``);
+* ``summary.json``: the cross-seed summary (:func:`summarise_run`) with ``claims`` and
+  ``convergence`` (:mod:`acslwl_jax.output.claims`);
+* ``cpts.npz``: every seed's final HV CPT, children CPTs, structure masks and ``hv_visits``.
+
+Floor-invariant surprise columns (SPEC §7), for X in D, HA, BT, TVF and CU (= |C_U|), over the
+epoch's executed steps: ``reject_share_X`` (share whose test rejects; CU: ``|C_U| >= z``),
+``n_impossible_X`` (outcomes the model gave probability 0 before any floor), ``cs_median_X`` and
+``cs_trimmed_X`` (median and 10 % trimmed mean of C_S over the other steps). The epoch means
+``mean_cs_X`` / ``mean_abs_cu`` stay, but they are floor-dependent (set by ``surprise.p_floor`` /
+``v_floor`` wherever an impossible outcome occurs).
 """
 
 from __future__ import annotations
@@ -17,8 +27,12 @@ from collections.abc import Iterable
 import numpy as np
 import pandas as pd
 
+from acslwl_jax.output import claims as claims_lib
 from acslwl_jax.output.stats import rate
 from acslwl_jax.vocab import OBS_NAMES as OBS
+
+SURPRISE_TARGETS = (*OBS, "CU")  # floor-invariant columns: the four observations and |C_U|
+FLOOR_INVARIANT = ("reject_share", "n_impossible", "cs_median", "cs_trimmed")
 
 SEED_COLUMNS = (
     ["seed", "epoch", "epoch_active", "hv_active", "steps", "reached", "bumps", "right_share",
@@ -28,6 +42,8 @@ SEED_COLUMNS = (
     + [f"n_reject_{v}" for v in OBS] + [f"mean_cs_{v}" for v in OBS]
     + ["mean_abs_cu", "mean_cu", "hv_added", "em_ran", "em_iterations", "em_loglik",
        "em_marginal_loglik", "cpt_change", "stopped", "detect_epoch", "structure_set"]
+    + ["visited_tv", "policy_change", "stop_metric", "stop_epoch", "fence_steps"]
+    + [f"{stat}_{v}" for stat in FLOOR_INVARIANT for v in SURPRISE_TARGETS]
 )
 STEP_COLUMNS = (
     ["seed", "epoch", "t", "active", "x", "y", "x_next", "y_next"]
@@ -51,7 +67,26 @@ def seeds_table(result, seed_offset: int | None = None) -> pd.DataFrame:
     """
     if seed_offset is None:
         seed_offset = getattr(result, "seed_start", 0)
-    s = result.summary
+    final = result.final
+    t_max = result.traces.active.shape[-1] if result.traces is not None else None
+    return _rows(result.summary, np.asarray(final.detect_epoch), np.asarray(final.related) &
+                 np.asarray(final.hv_on)[:, None], np.asarray(final.stop_epoch), t_max, seed_offset)
+
+
+def control_table(result, seed_offset: int | None = None) -> pd.DataFrame:
+    """The no-fence control's rows (one per seed, epoch 0); empty when the run had no control."""
+    if seed_offset is None:
+        seed_offset = getattr(result, "seed_start", 0)
+    c = result.control
+    if c is None:
+        return pd.DataFrame(columns=SEED_COLUMNS)
+    added = np.asarray(c.hv_added)[:, 0]
+    detect = np.where(added, 0, -1)
+    structure = np.asarray(c.related)[:, 0] & added[:, None]
+    return _rows(c, detect, structure, np.full(added.shape, -1), None, seed_offset)
+
+
+def _rows(s, detect_epoch, structure, stop_epoch, t_max, seed_offset) -> pd.DataFrame:
     n_seeds, n_epochs = np.asarray(s.steps).shape
     seed = np.repeat(np.arange(n_seeds) + seed_offset, n_epochs)
     epoch = np.tile(np.arange(n_epochs), n_seeds)
@@ -60,7 +95,6 @@ def seeds_table(result, seed_offset: int | None = None) -> pd.DataFrame:
     for name in ("epoch_active", "hv_active", "steps", "reached", "bumps", "right_share",
                  "aside_share", "mean_forward", "n_latent", "first_latent_step", "detected"):
         cols[name] = flat(getattr(s, name))
-    t_max = result.traces.active.shape[-1] if result.traces is not None else None
     fl = cols["first_latent_step"]
     if t_max is not None:
         cols["first_latent_step"] = np.where(fl >= t_max, -1, fl)
@@ -75,12 +109,16 @@ def seeds_table(result, seed_offset: int | None = None) -> pd.DataFrame:
         for i, v in enumerate(OBS):
             cols[prefix + v] = arr[:, i]
     for name in ("mean_abs_cu", "mean_cu", "hv_added", "em_ran", "em_iterations", "em_loglik",
-                 "em_marginal_loglik", "cpt_change", "stopped"):
+                 "em_marginal_loglik", "cpt_change", "stopped", "visited_tv", "policy_change",
+                 "stop_metric", "fence_steps"):
         cols[name] = flat(getattr(s, name))
-    final = result.final
-    cols["detect_epoch"] = np.repeat(np.asarray(final.detect_epoch), n_epochs)
-    structure = np.asarray(final.related) & np.asarray(final.hv_on)[:, None]
+    cols["detect_epoch"] = np.repeat(np.asarray(detect_epoch), n_epochs)
+    cols["stop_epoch"] = np.repeat(np.asarray(stop_epoch), n_epochs)
     cols["structure_set"] = np.repeat(np.array([set_name(m) for m in structure]), n_epochs)
+    for stat in FLOOR_INVARIANT:
+        arr = flat(getattr(s, stat))
+        for i, v in enumerate(SURPRISE_TARGETS):
+            cols[f"{stat}_{v}"] = arr[:, i]
     df = pd.DataFrame(cols)
     return df[SEED_COLUMNS]
 
@@ -128,7 +166,8 @@ def marginal_bt_table(cpt_bt: np.ndarray) -> np.ndarray:
 
 
 def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarray,
-                  structure: np.ndarray) -> dict:
+                  structure: np.ndarray, hv_visits: np.ndarray | None = None,
+                  control: pd.DataFrame | None = None) -> dict:
     """The cross-seed summary the paper reports (SPEC §7), as measured.
 
     Args:
@@ -136,9 +175,12 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
       final_hv: float[n_seeds, 5, 11, 2, 2] final P(HV=1 | x_t) per seed.
       final_bt: float[n_seeds, 2, 2, 5, 11, 2] final BT CPT per seed.
       structure: bool[n_seeds, 4] final HV parents (= children) per seed (all False without HV).
+      hv_visits: optional float[n_seeds, 5, 11, 2, 2], transitions per state in the last fit's data.
+      control: optional no-fence control rows (:func:`control_table`).
 
     Returns:
-      a JSON-able dict.
+      a JSON-able dict; ``claims`` (SPEC §7, :func:`acslwl_jax.output.claims.evaluate`) and
+      ``convergence`` (``{stopped_share, lo, hi, median_epochs, ...}``) included.
     """
     first = seeds[seeds.epoch == 0]
     n = len(first)
@@ -184,14 +226,25 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
     with_hv = seeds[seeds.hv_active.to_numpy()]
     out["with_hv_all_epochs"] = _behaviour(with_hv) if len(with_hv) else None
     out["per_epoch"] = {int(e): _behaviour(df) for e, df in seeds.groupby("epoch")}
+    if control is not None and len(control):
+        out["control_no_fence"] = {"detection_rate": rate(control.detected.to_numpy()),
+                                   **_behaviour(control)}
+    out["convergence"] = claims_lib.convergence(seeds)
+    out["claims"] = claims_lib.as_records(claims_lib.evaluate(seeds, final_hv, final_bt, structure,
+                                                              hv_visits, control))
     return out
 
 
 def _behaviour(df: pd.DataFrame) -> dict:
-    keys = ["bumps", "steps", "right_share", "aside_share", "mean_forward"] + \
-        [f"mean_cs_{v}" for v in OBS] + ["mean_abs_cu", "n_latent"]
+    """Means (± sem) of the behaviour and surprise columns. ``mean_cs_*`` and ``mean_abs_cu`` are
+    floor-dependent (see the module docstring); ``cs_median_*`` etc. are not."""
+    keys = ["bumps", "steps", "fence_steps", "right_share", "aside_share", "mean_forward"] + \
+        [f"mean_cs_{v}" for v in OBS] + ["mean_abs_cu", "n_latent"] + \
+        [f"{stat}_{v}" for stat in FLOOR_INVARIANT for v in SURPRISE_TARGETS]
+    keys = [k for k in keys if k in df.columns]
     out = {k: {"mean": float(df[k].mean()), "sem": float(df[k].std(ddof=1) / math.sqrt(len(df)))
                if len(df) > 1 else 0.0} for k in keys}
+    out["floor_dependent"] = [f"mean_cs_{v}" for v in OBS] + ["mean_abs_cu"]
     out["reached"] = rate(df.reached.to_numpy())
     return out
 
