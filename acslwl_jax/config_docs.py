@@ -144,6 +144,7 @@ ALLOWED: dict[str, Allowed] = {
     "em.tol": _interval("(0, 1]", [0.0, 1.5], [1e-12, 1.0]),
     "em.max_iters": Allowed("an integer >= 1", bad=(0, 2.5), good=(1, 1000)),
     "em.data": choice("EM_DATA"),
+    "em.hv_estimator": choice("HV_ESTIMATORS"),
     "em.learning_rate": _interval("(0, 10]", [0.0, 11.0], [1e-4, 10.0]),
     "em.gradient_steps": Allowed("an integer >= 1", bad=(0, -5), good=(1, 50)),
     # experiment
@@ -154,8 +155,13 @@ ALLOWED: dict[str, Allowed] = {
     "experiment.seed_start": Allowed("an integer in [0, 2^31 - experiment.n_seeds]",
                                      bad=(-1, 2**31, 1.5), good=(0, 4096)),
     "experiment.t_max": Allowed("an integer in [1, 100000]", bad=(0, 100_001), good=(1, 100_000)),
-    "experiment.max_epochs": Allowed("an integer >= 1", bad=(0,), good=(1, 10)),
+    "experiment.max_epochs": Allowed("an integer >= 1; with `em.data=cumulative` also `t_max * max_epochs` "
+                                     "<= 1000000 (the per-seed EM buffer)", bad=(0,), good=(1, 10)),
+    "experiment.stop": choice("STOP_RULES"),
     "experiment.epoch_tol": _interval("[0, 1]", [-0.1, 1.1], [0.0, 1.0]),
+    "experiment.control": Allowed("`null` (= `no_fence` when `env.barrier=true` and `env.kind=detour`, else "
+                                  "`none`) or one of `none`, `no_fence`", bad=("fence", ""),
+                                  good=(None, "none", "no_fence")),
     "experiment.chunk_size": Allowed("an integer >= 0 (0 = all seeds at once)", bad=(-1, 1.5),
                                      good=(0, 256)),
     "experiment.precision": choice("PRECISIONS"),

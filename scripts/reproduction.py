@@ -1,9 +1,10 @@
 """Reproduction study of the paper's learning-to-detour claims (paper §5.3-5.4, SPEC §7).
 
 For every configuration below the script runs ``acslwl-run`` (the CLI, as a subprocess, so every
-number comes from the same code path as a user's run) with 1,024 seeds and every seed traced, then
-measures each claim of the paper from the run's files (``seeds.parquet``, ``steps.parquet``,
-``cpts.npz``, ``summary.json``) and writes
+number comes from the same code path as a user's run), reads the claim verdicts that the run itself
+wrote (``summary.json["claims"]``, computed by :mod:`acslwl_jax.output.claims`: this script keeps
+no verdict logic), adds descriptive measurements from the run's files (``seeds.parquet``,
+``steps.parquet``, ``cpts.npz``) and writes
 
 * the tables of ``docs/reproduction.md`` between its ``<!-- BEGIN GENERATED: name -->`` /
   ``<!-- END GENERATED: name -->`` markers (the prose around them is left alone; nothing in a
@@ -23,7 +24,7 @@ again (``acslwl-run``'s resume), so re-generating the tables after editing the p
 the hidden variable (the epoch after the first EM, the paper's "after learning"), and, as a check
 of stability, the last epoch (``experiment.max_epochs - 1``). Rates carry Wilson 95 % intervals;
 means carry their standard error; before/after differences are paired over the seeds that have a
-hidden variable.
+hidden variable, with the one-sided Wilcoxon signed-rank p-value (``output.stats.paired_test``).
 """
 
 from __future__ import annotations
@@ -41,6 +42,9 @@ import time
 
 import numpy as np
 import pandas as pd
+
+from acslwl_jax.output import claims as claims_lib
+from acslwl_jax.output import stats
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 OBS = ("D", "HA", "BT", "TVF")
@@ -81,7 +85,9 @@ CONFIGS = (
     ),
     RunSpec("clip", ("+variant=clip",), "variant", "MapBounds clips a move at the wall"),
     RunSpec("pooled", ("+variant=pooled",), "variant", "pooled surprise test over the latent events", tiny=False),
-    RunSpec("cumulative", ("+variant=cumulative",), "variant", "EM on all epochs' transitions", tiny=False),
+    RunSpec("epoch", ("+variant=epoch",), "variant", "EM on the last epoch's transitions only", tiny=False),
+    RunSpec("posterior", ("em.data=posterior",), "variant",
+            "EM on the last epoch, the previous fits' counts in the prior", tiny=False),
     RunSpec("update_hv0", ("+variant=update_hv0",), "variant", "EM also re-estimates the HV = 0 slice", tiny=False),
     RunSpec("kappa10", ("em.kappa=10",), "variant", "MAP prior weight 10 instead of 1", tiny=False),
     RunSpec("alpha01", ("surprise.alpha=0.1",), "variant", "test level 0.1 instead of 0.05", tiny=False),
@@ -92,21 +98,15 @@ CONFIGS = (
         "the prior's HA transition weighs Step Aside more (agent.p 0.8, not the paper's 0.2)",
         tiny=False,
     ),
-    RunSpec(
-        "no_fence",
-        ("env.barrier=false", "experiment.max_epochs=1"),
-        "control",
-        "control: the paper prior without the fence (one epoch)",
-        tiny=False,
-    ),
 )
+# Every run carries its own no-fence control (experiment.control=no_fence, claim 0): control.parquet.
 
 FULL_SIZE = ("experiment.n_seeds=1024", "output.trace_seeds=1024")
 TINY_SIZE = (
     "experiment.n_seeds=6",
     "output.trace_seeds=6",
     "experiment.t_max=30",
-    "experiment.max_epochs=2",
+    "experiment.max_epochs=3",
     "em.max_iters=5",
     "phase1.steps=500",
 )
@@ -172,6 +172,7 @@ class Run:
     summary: dict
     info: dict
     arrays: dict  # name -> array [n_traced, n_epochs, t_max]
+    control: pd.DataFrame | None = None  # the no-fence control's rows (control.parquet)
 
     @property
     def n_seeds(self) -> int:
@@ -222,35 +223,23 @@ def load_run(name: str, path: pathlib.Path) -> Run:
     n_ep = int(seeds.epoch.max()) + 1
     t_max = int(info["config"]["experiment"]["t_max"])
     arrays = {c: steps[c].to_numpy().reshape(n_tr, n_ep, t_max) for c in STEP_ARRAYS} if n_tr else {}
-    return Run(name, path, seeds, steps, cpts, summary, info, arrays)
+    control = pd.read_parquet(path / "control.parquet") if (path / "control.parquet").exists() else None
+    return Run(name, path, seeds, steps, cpts, summary, info, arrays, control)
 
 
 # ----------------------------------------------------------------------------------------------
 # Statistics
 
 
-def wilson(k: int, n: int) -> tuple[float, float]:
-    from acslwl_jax.output.stats import wilson_interval
-
-    return wilson_interval(k, n)
-
-
 def rate_of(mask) -> dict:
-    mask = np.asarray(mask, bool)
-    n, k = int(mask.size), int(mask.sum())
-    lo, hi = wilson(k, n)
-    return {"value": k / n if n else math.nan, "lo": lo, "hi": hi, "k": k, "n": n, "kind": "rate"}
+    """A rate with its Wilson interval (``output.stats.rate``) in this script's format."""
+    r = stats.rate(mask)
+    return {"value": r["rate"], "lo": r["lo"], "hi": r["hi"], "k": r["k"], "n": r["n"], "kind": "rate"}
 
 
 def mean_of(values) -> dict:
-    v = np.asarray(values, np.float64)
-    v = v[np.isfinite(v)]
-    n = int(v.size)
-    if n == 0:
-        return {"value": math.nan, "sem": math.nan, "lo": math.nan, "hi": math.nan, "n": 0, "kind": "mean"}
-    sem = float(v.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
-    m = float(v.mean())
-    return {"value": m, "sem": sem, "lo": m - Z95 * sem, "hi": m + Z95 * sem, "n": n, "kind": "mean"}
+    """A mean with its normal interval (``output.stats.mean_interval``) in this script's format."""
+    return {**stats.mean_interval(values), "kind": "mean"}
 
 
 def fmt(stat: dict | None, digits: int = 3, pct: bool | None = None) -> str:
@@ -309,10 +298,8 @@ def step_measures(run: Run) -> dict[str, np.ndarray]:
     for name, values in (("cs_BT", a["cs_BT"]), ("cs_D", a["cs_D"]), ("abs_cu", np.abs(a["c_u"]))):
         v = values.astype(np.float64)
         with np.errstate(invalid="ignore"):
-            out[f"median_{name}"] = np.nanmedian(np.where(act, v, np.nan), axis=-1)
             n_f = fence.sum(-1)
             out[f"fence_{name}"] = np.where(n_f > 0, np.where(fence, v, 0).sum(-1) / np.maximum(n_f, 1), np.nan)
-    out["fence_steps"] = fence.sum(-1).astype(np.float64)
     bump = act & a["bumped"].astype(bool)
     n_b = bump.sum(-1)
     for name in ("cs_BT", "cs_D"):
@@ -376,25 +363,8 @@ def claim_hv_table(run: Run) -> dict:
     exact = struct[:, 0] & struct[:, 2] & ~struct[:, 1] & ~struct[:, 3]
     hv = run.cpts["hv"][:, :, 0, :, 0]  # [n, d, bt]
     cells = {}
-    visited = None
-    if run.arrays and em_data(run) == "epoch":
-        # The cells of the data the last EM saw (em.data=epoch: that epoch's executed steps).
-        e = _last_em_epoch(run)
-        a = run.arrays
-        n_tr = a["active"].shape[0]
-        visited = np.zeros((n_tr, 5, 2), bool)
-        for i in range(n_tr):
-            if e[i] < 0:
-                continue
-            act = a["active"][i, e[i]].astype(bool)
-            visited[i, a["D"][i, e[i]][act], a["BT"][i, e[i]][act]] = True
-    elif run.arrays:
-        a = run.arrays
-        act = a["active"].astype(bool)
-        n_tr = act.shape[0]
-        visited = np.zeros((n_tr, 5, 2), bool)
-        for i in range(n_tr):
-            visited[i, a["D"][i][act[i]], a["BT"][i][act[i]]] = True
+    # The (D, BT) cells in the data of each seed's last fit (cpts.npz hv_visits, all em.data modes).
+    visited = run.cpts["hv_visits"].sum(axis=(2, 4)) > 0 if "hv_visits" in run.cpts else None  # [n, d, bt]
     for bt in (0, 1):
         for d in range(5):
             v = hv[exact, d, bt].astype(np.float64)
@@ -478,6 +448,7 @@ def paired(run: Run, before: np.ndarray, after: np.ndarray) -> dict:
         "diff": mean_of(a - b),
         "dropped": rate_of(a < b - tol),
         "rose": rate_of(a > b + tol),
+        "wilcoxon": stats.paired_test(b, a),
     }
 
 
@@ -489,6 +460,9 @@ def claim_before_after(run: Run) -> dict:
         "mean_cs_BT": "mean C_S(BT) per step",
         "mean_cs_D": "mean C_S(D) per step",
         "mean_abs_cu": "mean |C_U| per step",
+        **{f"{stat}_{v}": stat for stat in ("cs_median", "cs_trimmed", "reject_share", "n_impossible")
+           for v in ("BT", "D", "CU")},
+        "fence_steps": "steps left of the fence",
         "bumps": "bumps per epoch",
         "right_share": "share of steps with Step Aside right",
         "mean_forward": "mean Step Forward category",
@@ -520,7 +494,7 @@ def learned_action_share(run: Run) -> dict:
     """
     a = run.arrays
     ep = after_epochs(run)["first"][: a["active"].shape[0]]
-    cumulative = em_data(run) == "cumulative"
+    cumulative = em_data(run) in ("cumulative", "posterior")  # every earlier epoch informs the fit
     shares, changed = [], []
     for i in np.flatnonzero(ep >= 0):
         e = int(ep[i])
@@ -584,6 +558,7 @@ def measure(run: Run) -> dict:
         "traced": int(run.arrays["active"].shape[0]) if run.arrays else 0,
         "wall_s": float(run.info.get("wall_time_s", math.nan)),
         "detection": claim_detection(run),
+        "control_detected": rate_of(run.control.detected) if run.control is not None else None,
         "related": claim_related(run),
     }
     if run.cpts["structure"].any():
@@ -718,86 +693,40 @@ def table_configs(results: dict, size: tuple[str, ...]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _verdict(ok: bool | None) -> str:
-    return "–" if ok is None else ("holds" if ok else "fails")
-
-
-def verdicts(r: dict) -> dict[int, tuple[str, bool | None]]:
-    """One headline number and a verdict per claim (criteria in docs/reproduction.md)."""
-    out: dict[int, tuple[str, bool | None]] = {}
-    det = r["detection"]["detected_epoch0"]
-    out[1] = (fmt(det), det["lo"] > 0.5)
-    rel = r["related"]["structure_D+BT"]
-    out[2] = (fmt(rel), rel["lo"] > 0.5)
-    hv = r.get("hv_table")
-    if hv and hv["n_exact"]:
-        c1, c2 = hv["cells"][(1, 1)], hv["cells"][(1, 2)]
-        unv = [c.get("unvisited_is_half") for c in hv["cells"].values() if c.get("unvisited_is_half")]
-        half_ok = all(u["value"] == 1.0 for u in unv) if unv else None
-        ok = c1["above_half"]["lo"] > 0.5 and c2["above_half"]["lo"] > 0.5 and half_ok is not False
-        out[3] = (f"P(HV=1|BT=1,D=1) {c1['mean']:.3f}, D=2 {c2['mean']:.3f}", ok)
-    else:
-        out[3] = ("no seed with structure D+BT", None)
-    bt = r.get("bt_table")
-    if bt and bt["n_bt"]:
-        m0, m1 = bt["uniform_more_bt1_bt0"], bt["uniform_more_bt1_bt1"]
-        out[4] = (
-            f"P(BT'=1|HV=1,BT=1) {bt['uniform'][(1, 1)]['value']:.3f} vs HV=0 {bt['uniform'][(0, 1)]['value']:.3f}",
-            m0["lo"] > 0.5 and m1["lo"] > 0.5,
-        )
-    else:
-        out[4] = ("no seed with BT in the structure", None)
-    ba = r["before_after"]["first"]
-    for key, cols in (
-        (5, ("mean_cs_BT", "mean_cs_D", "mean_abs_cu")),
-        ("5b", ("median_cs_BT", "median_cs_D", "median_abs_cu")),
-    ):
-        drops = [ba.get(c, {}).get("diff") for c in cols]
-        if all(d and d["n"] for d in drops):
-            out[key] = (
-                "Δ C_S(BT) {:+.3f}, Δ C_S(D) {:+.3g}, Δ abs C_U {:+.3f}".format(*(d["value"] for d in drops)),
-                all(d["hi"] < 0 for d in drops),
-            )
-        else:
-            out[key] = ("no seed with a hidden variable", None)
-    b, fs = ba["bumps"]["diff"], ba.get("fence_steps", {}).get("diff")
-    if b["n"] and fs and fs["n"]:
-        out[6] = (
-            f"Δ bumps {b['value']:+.2f}, Δ steps to pass the fence {fs['value']:+.2f}",
-            b["hi"] < 0 and fs["hi"] < 0,
-        )
-    else:
-        out[6] = ("–", None)
-    rb, ra = ba["reached_before"], ba["reached_after"]
-    out[7] = (
-        f"{100 * rb['value']:.1f}% before, " + (f"{100 * ra['value']:.1f}% after" if ra else "–"),
-        rb["lo"] > 0.5 and (ra is not None and ra["lo"] > 0.5),
-    )
-    return out
-
-
-CLAIMS: dict = {
-    1: "a latent variable is detected (epoch 0)",
-    2: "the related variables are BT and D",
-    3: "P(HV=1|BT,D) high at the fence (BT=1, D in {1,2}), 0.5 where unvisited",
-    4: "marginal P(BT'|HV,BT): more BT'=1 with HV=1",
-    5: "BT, D and utility surprises drop after learning (epoch means)",
-    "5b": "the same, per-seed medians of the per-step coefficients",
-    6: "fewer bumps, the fence passed sooner (earlier right Step Aside) after learning",
-    7: "the target is reached before and after",
-}
-
-
 def table_verdicts(results: dict) -> pd.DataFrame:
-    names = [n for n in _names(results) if _spec(n).role != "control"]
-    v = {n: verdicts(results[n]) for n in names}
+    """The runs' own verdicts (``summary.json["claims"]``, :mod:`acslwl_jax.output.claims`)."""
+    names = _names(results)
+    per_run = {n: {c["id"]: c for c in results[n]["claims"]} for n in names}
     rows = []
-    for c, text in CLAIMS.items():
-        row = {"claim": f"({c}) {text}"}
+    for cid, text in claims_lib.NAMES.items():
+        row = {"claim": f"({cid}) {text}"}
         for n in names:
-            num, ok = v[n][c]
-            row[f"`{n}`"] = f"**{_verdict(ok)}**: {num}"
+            c = per_run[n].get(cid)
+            if c is None:
+                row[f"`{n}`"] = "–"
+                continue
+            stat = "–" if c["statistic"] is None else f"{c['statistic']:.3g}"
+            ci = "" if c["lo"] is None else f" [{c['lo']:.3g}, {c['hi']:.3g}]"
+            row[f"`{n}`"] = f"**{c['verdict']}**: {stat}{ci} (n={c['n']})"
         rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def table_claim_measures(results: dict) -> pd.DataFrame:
+    """What each claim's statistic is, as the claims module states it (first configuration)."""
+    first = _names(results)[0]
+    return pd.DataFrame([{"claim": c["id"], "statistic of the verdict": c["measure"]}
+                         for c in results[first]["claims"]])
+
+
+def table_convergence(results: dict) -> pd.DataFrame:
+    rows = []
+    for n in _names(results):
+        c = results[n]["convergence"]
+        rows.append({"configuration": f"`{n}`",
+                     "seeds stopped (converged)": f"{100 * c['stopped_share']:.1f}% [{100 * c['lo']:.1f}, "
+                                                  f"{100 * c['hi']:.1f}] ({c['k']}/{c['n']})",
+                     "median epochs played while learning": f"{c['median_epochs']:g} of {c['max_epochs']}"})
     return pd.DataFrame(rows)
 
 
@@ -809,6 +738,7 @@ def table_detection(results: dict) -> pd.DataFrame:
             {
                 "configuration": f"`{n}`",
                 "detected in epoch 0": fmt(d["detected_epoch0"]),
+                "no-fence control: detected": fmt(results[n].get("control_detected")),
                 "HV added": fmt(d["hv_added"]),
                 "first latent event at step 0": fmt(d.get("first_latent_at_step0")),
                 "… is a BT switch-on (0 → 1)": fmt(d.get("first_latent_bt_switch_on")),
@@ -880,24 +810,32 @@ def table_bt(results: dict, names: list[str]) -> pd.DataFrame:
 
 
 BA_ROWS = (
-    ("mean_cs_BT", "C_S(BT), epoch mean", 5),
-    ("median_cs_BT", "C_S(BT), epoch median", 5),
+    ("cs_median_BT", "C_S(BT), epoch median over possible outcomes (floor-invariant)", 5),
+    ("cs_trimmed_BT", "C_S(BT), 10 % trimmed mean over possible outcomes (floor-invariant)", 5),
+    ("reject_share_BT", "share of steps where the BT test rejects (floor-invariant)", 5),
+    ("n_impossible_BT", "BT outcomes with model probability 0 (floor-invariant)", 5),
+    ("cs_median_D", "C_S(D), epoch median over possible outcomes (floor-invariant)", 5),
+    ("cs_trimmed_D", "C_S(D), 10 % trimmed mean over possible outcomes (floor-invariant)", 5),
+    ("reject_share_D", "share of steps where the D test rejects (floor-invariant)", 5),
+    ("n_impossible_D", "D outcomes with model probability 0 (floor-invariant)", 5),
+    ("cs_median_CU", "abs C_U, epoch median over possible outcomes (floor-invariant)", 5),
+    ("n_impossible_CU", "utility outcomes with model probability 0 (floor-invariant)", 5),
+    ("mean_cs_BT", "C_S(BT), epoch mean (floor-dependent)", 5),
+    ("mean_cs_D", "C_S(D), epoch mean (floor-dependent)", 5),
+    ("mean_abs_cu", "abs C_U, epoch mean (floor-dependent)", 5),
     ("fence_cs_BT", "C_S(BT), mean before passing the fence", 5),
-    ("mean_cs_D", "C_S(D), epoch mean", 5),
-    ("median_cs_D", "C_S(D), epoch median", 5),
-    ("fence_cs_D", "C_S(D), mean before passing the fence", 5),
     ("bump_cs_BT", "C_S(BT), mean at bump steps", 5),
-    ("bump_cs_D", "C_S(D), mean at bump steps", 5),
-    ("mean_abs_cu", "abs C_U, epoch mean", 5),
-    ("median_abs_cu", "abs C_U, epoch median", 5),
-    ("fence_abs_cu", "abs C_U, mean before passing the fence", 5),
     ("bumps", "bumps", 6),
-    ("first_right_t", "step of the first right Step Aside", 6),
     ("fence_steps", "steps before passing the fence", 6),
+    ("first_right_t", "step of the first right Step Aside", 6),
     ("right_share", "share of right Step Aside", 6),
     ("mean_forward", "mean SF category", 6),
     ("steps", "steps in the epoch", 7),
 )
+
+
+def _p(p: float) -> str:
+    return "–" if not math.isfinite(p) else f"{p:.2g}"
 
 
 def table_before_after(r: dict, claims: tuple[int, ...]) -> pd.DataFrame:
@@ -914,6 +852,7 @@ def table_before_after(r: dict, claims: tuple[int, ...]) -> pd.DataFrame:
                 "before (epoch 0)": fmt(f["before"]),
                 "after (first HV epoch)": fmt(f["after"]),
                 "paired Δ (first)": fmt(f["diff"]),
+                "Wilcoxon p, after < before": _p(f["wilcoxon"]["p_less"]),
                 "seeds with a drop (first)": fmt(f["dropped"]),
                 "after (last epoch)": fmt(last["after"]),
                 "paired Δ (last)": fmt(last["diff"]),
@@ -927,6 +866,7 @@ def table_before_after(r: dict, claims: tuple[int, ...]) -> pd.DataFrame:
                 "before (epoch 0)": fmt(f["reached_before"]),
                 "after (first HV epoch)": fmt(f["reached_after"]),
                 "paired Δ (first)": "",
+                "Wilcoxon p, after < before": "",
                 "seeds with a drop (first)": "",
                 "after (last epoch)": fmt(last["reached_after"]),
                 "paired Δ (last)": "",
@@ -936,30 +876,16 @@ def table_before_after(r: dict, claims: tuple[int, ...]) -> pd.DataFrame:
 
 
 def table_summary_all(results: dict) -> pd.DataFrame:
-    """Claims 5-7 across every configuration, first HV epoch vs epoch 0."""
+    """Claims 5-7 across every configuration, first HV epoch vs epoch 0 (floor-invariant medians)."""
     rows = []
     for n in _names(results):
         ba = results[n]["before_after"]["first"]
-        if _spec(n).role == "control":
-            rows.append(
-                {
-                    "configuration": f"`{n}`",
-                    "Δ C_S(BT)": "–",
-                    "Δ median C_S(D)": "–",
-                    "Δ abs C_U": "–",
-                    "bumps before → after": fmt(ba["bumps"]["before"]),
-                    "Δ first right step": "–",
-                    "reached before": fmt(ba["reached_before"]),
-                    "reached after": "–",
-                }
-            )
-            continue
         rows.append(
             {
                 "configuration": f"`{n}`",
-                "Δ C_S(BT)": fmt(ba["mean_cs_BT"]["diff"]),
-                "Δ median C_S(D)": fmt(ba.get("median_cs_D", {}).get("diff")),
-                "Δ abs C_U": fmt(ba["mean_abs_cu"]["diff"]),
+                "Δ median C_S(BT)": fmt(ba["cs_median_BT"]["diff"]),
+                "Δ median C_S(D)": fmt(ba["cs_median_D"]["diff"]),
+                "Δ median abs C_U": fmt(ba["cs_median_CU"]["diff"]),
                 "bumps before → after": f"{ba['bumps']['before']['value']:.2f} → {ba['bumps']['after']['value']:.2f}",
                 "Δ first right step": fmt(ba.get("first_right_t", {}).get("diff")),
                 "reached before": fmt(ba["reached_before"]),
@@ -1262,6 +1188,8 @@ def build_blocks(results: dict, size: tuple[str, ...], tiny: bool) -> dict[str, 
         ),
         "configs": md_table(table_configs(results, size)),
         "verdicts": md_table(table_verdicts(results)),
+        "claim-measures": md_table(table_claim_measures(results)),
+        "convergence": md_table(table_convergence(results)),
         "detection": md_table(table_detection(results)),
         "hv-table": md_table(table_hv(results, shown)),
         "bt-table": md_table(table_bt(results, shown)),
@@ -1278,7 +1206,7 @@ def build_blocks(results: dict, size: tuple[str, ...], tiny: bool) -> dict[str, 
     return blocks
 
 
-RECOMMENDED = ("clip", "cumulative", "sidestep")
+RECOMMENDED = ("clip", "epoch", "sidestep")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -1315,6 +1243,9 @@ def main(argv: list[str] | None = None) -> int:
         runs[spec.name] = run
         results[spec.name] = measure(run)
         results[spec.name]["_path"] = path
+        # The verdicts are the run's own (summary.json), never recomputed here.
+        results[spec.name]["claims"] = run.summary["claims"]
+        results[spec.name]["convergence"] = run.summary["convergence"]
     blocks = build_blocks(results, size, args.tiny)
     write_blocks(pathlib.Path(args.doc), blocks)
     long_rows(results).to_csv(assets / "claims.csv", index=False)

@@ -47,7 +47,7 @@ def study(tmp_path_factory):
     doc, assets, runs = tmp / "reproduction.md", tmp / "assets", tmp / "runs"
     proc = subprocess.run([sys.executable, str(SCRIPT), "--tiny", "--out", str(runs), "--doc",
                            str(doc), "--assets", str(assets), "--no-figures"], cwd=tmp, env=_env(),
-                          capture_output=True, text=True, timeout=300)
+                          capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-4000:]
     return {"doc": doc.read_text(), "assets": assets, "runs": runs, "tmp": tmp}
 
@@ -79,8 +79,13 @@ def test_every_block_is_a_table_with_the_documented_columns(study):
     doc = study["doc"]
     header, rows = _table(_block(doc, "verdicts"))
     assert header == ["claim"] + [f"`{n}`" for n in TINY_CONFIGS]
-    assert [r[0].split(")")[0] + ")" for r in rows] == [f"({c})" for c in repro.CLAIMS]
-    assert all(re.match(r"\*\*(holds|fails|–)\*\*", cell) for r in rows for cell in r[1:])
+    assert [r[0].split(")")[0] + ")" for r in rows] == [f"({c})" for c in range(8)]
+    assert all(re.match(r"\*\*(holds|fails|undetermined)\*\*", cell) for r in rows for cell in r[1:])
+    # the verdicts are the runs' own (summary.json["claims"]), not recomputed by the script
+    for i, name in enumerate(TINY_CONFIGS):
+        own = json.loads((study["runs"] / name / "summary.json").read_text())["claims"]
+        assert [f"**{c['verdict']}**" for c in own] == [r[1 + i].split(":")[0] for r in rows]
+    assert not hasattr(repro, "verdicts") and not hasattr(repro, "CLAIMS")
 
     header, rows = _table(_block(doc, "configs"))
     assert header == ["configuration", "what differs from SPEC", "seeds", "epochs", "wall (s)",
@@ -111,10 +116,11 @@ def test_every_block_is_a_table_with_the_documented_columns(study):
     for name in ("faithful", "learned"):
         header, rows = _table(_block(doc, f"before-after-{name}"))
         assert header == ["quantity", "before (epoch 0)", "after (first HV epoch)",
-                          "paired Δ (first)", "seeds with a drop (first)", "after (last epoch)",
-                          "paired Δ (last)"]
+                          "paired Δ (first)", "Wilcoxon p, after < before", "seeds with a drop (first)",
+                          "after (last epoch)", "paired Δ (last)"]
         assert rows[-1][0] == "target reached"
-    for name in ("summary-all", "positions", "side-step", "d-rejections", "meta"):
+    for name in ("summary-all", "positions", "side-step", "d-rejections", "meta", "convergence",
+                 "claim-measures"):
         _block(doc, name)
 
 
@@ -144,8 +150,11 @@ def test_faithful_numbers_come_from_the_cli_code_path(study):
     det = summary["detection_rate_epoch0"]
     cell = f"{100 * det['rate']:.1f}% [{100 * det['lo']:.1f}, {100 * det['hi']:.1f}] " \
            f"({det['k']}/{det['n']})"
+    header, rows = _table(_block(study["doc"], "detection"))
+    assert cell == rows[0][1]
     header, rows = _table(_block(study["doc"], "verdicts"))
-    assert cell in rows[0][1]
+    c1 = summary["claims"][1]
+    assert rows[1][1] == f"**{c1['verdict']}**: {c1['statistic']:.3g} [{c1['lo']:.3g}, {c1['hi']:.3g}] (n={c1['n']})"
     run = json.loads((study["runs"] / "faithful" / "run.json").read_text())
     assert all(o in run["overrides"] for o in repro.TINY_SIZE)
 

@@ -152,7 +152,7 @@ def add_counts(a: Counts, b: Counts) -> Counts:
     return jax.tree.map(jnp.add, a, b)
 
 
-def sufficient_counts(data: "Transitions", weights, hv_assign, dtype=None) -> Counts:
+def sufficient_counts(data: Transitions, weights, hv_assign, dtype=None) -> Counts:
     """Weighted counts of ``data`` under the hard imputation ``hv_assign`` (see :class:`Counts`)."""
     dtype = dtype or jnp.asarray(weights).dtype
     x = data.x

@@ -27,6 +27,10 @@ one row per (finished job, epoch):
   ``structure_none``: no HV); the SET columns are the union over all jobs, so every row has all;
 * behaviour means over the epoch's seeds ``bumps_mean``, ``steps_mean``, ``right_share_mean`` (with
   ``_sem``, the standard error) and the same before learning, ``*_mean_before`` (epoch 0);
+* the job's claim verdicts (SPEC §7, ``summary.json["claims"]``, :mod:`acslwl_jax.output.claims`),
+  the same on every row of the job: ``claim<id>_verdict`` (holds | fails | undetermined),
+  ``claim<id>_stat``, ``claim<id>_lo``, ``claim<id>_hi`` for id 0-7 (missing for runs written
+  before claims), so a sweep can be ranked by them;
 * ``wall_time_s`` and ``seed_steps_per_s`` of the job (``run.json``).
 
 **Seed-range shards** (``experiment.seed_start``, e.g. ``+sweep=shards``): finished jobs whose
@@ -290,6 +294,19 @@ def job_rows(seeds: pd.DataFrame, related_sets: Sequence[str],
     return rows
 
 
+def _claim_columns(path: pathlib.Path) -> dict:
+    """``claim<id>_*`` columns of one job from its summary.json (all 8 ids; missing: None / nan)."""
+    from acslwl_jax.output import claims as claims_lib
+
+    empty = {"id": None}
+    try:
+        found = {c["id"]: c for c in claims_lib.from_summary(path)}
+    except (OSError, ValueError, KeyError, TypeError):
+        found = {}
+    rows = [found.get(i, {**empty, "id": i, "verdict": None}) for i in sorted(claims_lib.NAMES)]
+    return claims_lib.claim_columns(rows)
+
+
 # ----------------------------------------------------------------------------------------------
 # Seed-range shards
 
@@ -356,12 +373,13 @@ def merge_shards(job_dirs: Iterable[os.PathLike]) -> tuple[pd.DataFrame, dict]:
         try:
             from acslwl_jax.output import stream
 
-            cpts = stream.read_cpts(d, keys=("hv", "cpt_BT", "structure"))
+            cpts = stream.read_cpts(d, keys=("hv", "cpt_BT", "structure", "hv_visits"))
             if "seed" not in cpts or len(cpts["seed"]) != seeds.seed.nunique():
                 cpts["seed"] = np.sort(seeds.seed.unique())
         except Exception as err:  # noqa: BLE001
             raise AggregateError(f"cannot read the CPTs of {d}: {type(err).__name__}: {err}") from None
-        parts.append((seeds, cpts, d))
+        control = pd.read_parquet(d / "control.parquet") if (d / "control.parquet").is_file() else None
+        parts.append((seeds, cpts, d, control))
     if not parts:
         raise AggregateError("merge_shards needs at least one job directory")
     parts.sort(key=lambda p: int(p[1]["seed"][0]))
@@ -371,8 +389,13 @@ def merge_shards(job_dirs: Iterable[os.PathLike]) -> tuple[pd.DataFrame, dict]:
     seeds = pd.concat([p[0] for p in parts], ignore_index=True)
     seeds = seeds.sort_values(["seed", "epoch"], kind="stable").reset_index(drop=True)
     order = np.argsort(seed_ids, kind="stable")
-    cat = {k: np.concatenate([p[1][k] for p in parts])[order] for k in ("hv", "cpt_BT", "structure")}
-    summary = tables.summarise_run(seeds, cat["hv"], cat["cpt_BT"], cat["structure"].astype(bool))
+    keys = ["hv", "cpt_BT", "structure"] + (["hv_visits"] if all("hv_visits" in p[1] for p in parts) else [])
+    cat = {k: np.concatenate([p[1][k] for p in parts])[order] for k in keys}
+    controls = [p[3] for p in parts]
+    control = (pd.concat(controls, ignore_index=True).sort_values("seed", kind="stable").reset_index(drop=True)
+               if all(c is not None for c in controls) else None)
+    summary = tables.summarise_run(seeds, cat["hv"], cat["cpt_BT"], cat["structure"].astype(bool),
+                                   cat.get("hv_visits"), control)
     return seeds, summary
 
 
@@ -454,6 +477,12 @@ def aggregate_directory(path: os.PathLike, out: os.PathLike | None = None,
                 if len(members) > 1 else rate[0]}
         if any(SHARD_KEY in parse_overrides(r.get("overrides") or []) for r in runs):
             meta["n_shards"] = len(members)
+        if len(members) == 1:
+            meta.update(_claim_columns(members[0][0]))
+        else:  # the claims of the experiment over all its shards' seeds
+            from acslwl_jax.output import claims as claims_lib
+
+            meta.update(claims_lib.claim_columns(merge_shards([m[0] for m in members])[1]["claims"]))
         for r in job_rows(seeds, related_sets, structure_sets):
             rows.append({**meta, **r})
             for k in keys:
@@ -463,7 +492,7 @@ def aggregate_directory(path: os.PathLike, out: os.PathLike | None = None,
         df.insert(2 + i, k, _normalise_column(override_values[k]).to_numpy())
     if "n_shards" in df.columns:
         df["n_shards"] = df["n_shards"].fillna(1).astype("int64")
-    tail = ["wall_time_s", "seed_steps_per_s"]
+    tail = [c for c in df.columns if c.startswith("claim")] + ["wall_time_s", "seed_steps_per_s"]
     df = df[[c for c in df.columns if c not in tail] + tail]
     df = df.sort_values(["job", "epoch"], kind="stable").reset_index(drop=True)
 

@@ -53,13 +53,40 @@ SEED_COLUMN_DOCS: dict[str, tuple[str, str]] = {
     "em_marginal_loglik": ("weighted marginal log-likelihood with the HV summed out (0 when EM did not "
                            "run)", "nats"),
     "cpt_change": ("largest absolute CPT entry change made at the end of this epoch", "probability"),
-    "stopped": ("the seed stopped learning at the end of this epoch or before (CPT change below "
-                "experiment.epoch_tol)", "bool"),
+    "stopped": ("the seed stopped learning at the end of this epoch or before (experiment.stop: its metric "
+                "below experiment.epoch_tol, or an unchanged policy)", "bool"),
     "detect_epoch": ("per seed (repeated on every row): the epoch whose detection added the HV; -1 "
                      "when it never was", "index"),
     "structure_set": ("per seed (repeated on every row): the final HV parents = children joined by '+'; "
                       "'none' without HV", "set"),
 }
+SEED_COLUMN_DOCS.update({
+    "visited_tv": ("visit-weighted mean total-variation distance between this epoch's fit and the previous "
+                   "one over the HV table and child columns visited in both epochs (em.visited_tv, SPEC §6); "
+                   "-1 when EM did not run", "probability"),
+    "policy_change": ("share of the states visited in this or the previous epoch whose MEU action differs "
+                      "between this epoch's fit and the previous one; -1 when EM did not run", "1"),
+    "stop_metric": ("the experiment.stop rule's metric at the end of this epoch (visited_tv, cpt_change or "
+                    "policy_change); -1 when EM did not run", "1"),
+    "stop_epoch": ("per seed (repeated on every row): the epoch at whose end the seed stopped learning "
+                   "(experiment.stop); -1 when it never stopped", "index"),
+    "fence_steps": ("executed steps with the agent centre still left of the fence (x below the spike "
+                    "centres' mean x)", "count"),
+})
+_TARGET = {**{v: v for v in OBS_NAMES}, "CU": "|C_U| (utility surprise)"}
+for _v, _name in _TARGET.items():
+    _test = "|C_U| >= z_{1-alpha/2}" if _v == "CU" else "the per-step test rejects"
+    SEED_COLUMN_DOCS[f"reject_share_{_v}"] = (f"share of executed steps where {_test} for {_name} "
+                                              "(floor-invariant, SPEC §7)", "1")
+    SEED_COLUMN_DOCS[f"n_impossible_{_v}"] = (f"executed steps whose observed {_name} outcome had model "
+                                              "probability 0 before any floor (its C_S is set by the floors)",
+                                              "count")
+    SEED_COLUMN_DOCS[f"cs_median_{_v}"] = (f"median C_S of {_name} over executed steps whose outcome had "
+                                           "positive model probability (floor-invariant; 0 without such a step)",
+                                           "1")
+    SEED_COLUMN_DOCS[f"cs_trimmed_{_v}"] = (f"10 % trimmed mean of C_S of {_name} over the same steps "
+                                            "(scipy.stats.trim_mean convention; floor-invariant)", "1")
+del _name, _test
 for _v in OBS_NAMES:
     SEED_COLUMN_DOCS[f"related_{_v}"] = (f"{_VAR[_v]} was related to the HV at this epoch's latent events",
                                          "bool")
@@ -69,7 +96,8 @@ for _v in OBS_NAMES:
                                           "(surprise.test=pooled)", "1")
     SEED_COLUMN_DOCS[f"n_reject_{_v}"] = (f"per-step test rejections for {_v} at all executed steps", "count")
     SEED_COLUMN_DOCS[f"mean_cs_{_v}"] = (f"mean surprise coefficient C_S of {_v} over executed steps "
-                                         "(|-log p - H(P)| / sqrt(V_I(P)))", "1")
+                                         "(|-log p - H(P)| / sqrt(V_I(P))); floor-dependent where an outcome "
+                                         "had probability 0 (see cs_median_*)", "1")
 
 STEP_COLUMN_DOCS: dict[str, tuple[str, str]] = {
     "seed": ("global seed index (only the first output.trace_seeds seeds are traced)", "index"),

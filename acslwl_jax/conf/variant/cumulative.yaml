@@ -1,9 +1,7 @@
 # @package _global_
-# EM on every epoch's transitions so far, not only the last epoch's (em.data: epoch -> cumulative).
-# Differs from SPEC §5/§6 defaults only in em.data. Defensible: the paper's step "repeat (a) and
-# (b) ... until convergence of new CPTs" does not say whether earlier epochs' samples are dropped;
-# keeping them is the usual reading of re-estimation and stops the CPTs from flipping between the
-# behaviours of alternate epochs (docs/reproduction.md, claim 5).
-#   acslwl-run +variant=cumulative
+# EM on every epoch's transitions so far (em.data=cumulative). Since the SPEC §6 revision this is
+# the default, so the variant changes nothing; it is kept so that old commands still run.
+#   acslwl-run +variant=cumulative      (same as acslwl-run)
+#   acslwl-run +variant=epoch           (the old default: the last epoch only)
 em:
   data: cumulative

@@ -1,0 +1,239 @@
+"""The learning loop across epochs (SPEC §5-§7): em.data=posterior, em.hv_estimator, the stopping
+metrics of experiment.stop and the floor-invariant surprise statistics."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats as st
+from test_em import BT_D, BT_ONLY, make_scripted, params, to_transitions
+
+from acslwl_jax.config import ConfigError, load_config
+from acslwl_jax.engine import experiment
+from acslwl_jax.model import ddn, em
+
+
+def _concat(a: em.Transitions, b: em.Transitions) -> em.Transitions:
+    return jax.tree.map(lambda u, v: jnp.concatenate([u, v]), a, b)
+
+
+def _split(d, n):
+    a = {k: v[:n] for k, v in d.items()}
+    b = {k: v[n:] for k, v in d.items()}
+    b["first"] = b["first"].copy()
+    b["first"][0] = True
+    return to_transitions(a), to_transitions(b)
+
+
+def _fence_data(n_up, n_down, seed):
+    """Hand-made epoch at the fence: BT_t = 1, one action; BT' = 1 (IP_HV 0.9) or 0 (IP_HV 0.1).
+
+    With the HV's parent and child {BT} the imputation HV_i = BT'_i is a fixed point of every
+    E-step (BT' = 1 is likelier under the learned h = 1 column, BT' = 0 under the prior's h = 0).
+    """
+    r = np.random.default_rng(seed)
+    n = n_up + n_down
+    bt_next = np.r_[np.ones(n_up), np.zeros(n_down)].astype(np.int32)
+    r.shuffle(bt_next)
+    x = np.tile(np.array([[2, 5, 1, 0]], np.int32), (n, 1))
+    xn = x.copy()
+    xn[:, 2] = bt_next
+    return dict(x=x, x_next=xn, action=np.tile(np.array([[1, 5]], np.int32), (n, 1)),
+                ip_hv=np.where(bt_next == 1, 0.9, 0.1), utility=np.round(r.uniform(-5, 5, n), 2),
+                valid=np.ones(n, bool), first=np.arange(n) == 0)
+
+
+@pytest.mark.parametrize("case", ["scripted_max_iters_0", "fence_max_iters_50"])
+def test_posterior_equals_cumulative_when_imputations_are_fixed(case):
+    """posterior = cumulative when the old transitions keep the imputation of the fit they entered.
+
+    ``scripted_max_iters_0``: the imputation is E-step 0 (IP_HV > 0.5) in both by construction;
+    ``fence_max_iters_50``: iterated EM on hand-made data whose imputation is a fixed point. The
+    precondition (the cumulative fit's final imputation of epoch A equals the epoch-A fit's) is
+    asserted, then the parameters must agree.
+    """
+    if case == "scripted_max_iters_0":
+        d, _ = make_scripted(3, n=600, noise=0.0)
+        a, b = _split(d, 300)
+        mask, max_iters = BT_D, 0
+    else:
+        a, b = to_transitions(_fence_data(12, 18, 0)), to_transitions(_fence_data(10, 20, 1))
+        mask, max_iters = BT_ONLY, 50
+    n_a = a.x.shape[0]
+    prior = ddn.paper_prior()
+    p = params(1.0)
+    key = jax.random.key(0)
+    fit = lambda data, extra=None: em.fit_hard(key, prior, data, mask, mask, p, max_iters=max_iters,  # noqa: E731
+                                               extra=extra, track_objective=False)
+    m_a, r_a = fit(a)
+    w_a = em.transition_weights(a.utility, a.valid, a.first)
+    counts = em.sufficient_counts(a, w_a, r_a.hv_assign)
+    m_post, _ = fit(b, counts)
+    m_cum, r_cum = fit(_concat(a, b))
+    np.testing.assert_array_equal(np.asarray(r_cum.hv_assign[:n_a]), np.asarray(r_a.hv_assign))
+    np.testing.assert_allclose(np.asarray(m_post.hv), np.asarray(m_cum.hv), atol=1e-6)
+    for tp, tc in zip(m_post.cpts, m_cum.cpts, strict=True):
+        np.testing.assert_allclose(np.asarray(tp), np.asarray(tc), atol=1e-6)
+    # and posterior differs from fitting epoch B alone (the counts matter)
+    m_b, _ = fit(b)
+    diffs = [np.max(np.abs(np.asarray(u) - np.asarray(v))) for u, v in zip(m_b.cpts, m_post.cpts, strict=True)]
+    assert max(diffs + [np.max(np.abs(np.asarray(m_b.hv) - np.asarray(m_post.hv)))]) > 1e-3
+
+
+def test_hv_estimator_mle_matches_numpy_count():
+    """em.hv_estimator=mle: P(HV=1 | BT, D) = n_1 / n over the hand-made data (0.5 where n = 0)."""
+    x = np.array([[1, 5, 1, 0], [1, 3, 1, 1], [1, 5, 1, 0], [2, 5, 1, 0], [2, 0, 0, 0], [0, 5, 0, 1]], np.int32)
+    z = np.array([1, 1, 0, 1, 0, 0], np.int32)
+    n = len(x)
+    data = em.Transitions(x=jnp.asarray(x), x_next=jnp.asarray(x), action=jnp.zeros((n, 2), jnp.int32),
+                          ip_hv=jnp.asarray(z, float), utility=jnp.zeros(n), valid=jnp.ones(n, bool),
+                          first=jnp.zeros(n, bool).at[0].set(True))
+    w = np.ones(n)
+    model = em.m_step(ddn.paper_prior(), data, jnp.asarray(w), jnp.asarray(z), BT_D, BT_D, 1.0,
+                      hv_estimator="mle")
+    expect = np.full((5, 2), 0.5)
+    for d in range(5):
+        for bt in range(2):
+            sel = (x[:, 0] == d) & (x[:, 2] == bt)
+            if sel.any():
+                expect[d, bt] = (w[sel] * z[sel]).sum() / w[sel].sum()
+    got = np.asarray(model.hv)  # [d, ha, bt, tvf], constant along HA and TVF
+    for ha in (0, 7):
+        for tvf in (0, 1):
+            np.testing.assert_allclose(got[:, ha, :, tvf], expect, atol=1e-7)
+    # map keeps the kappa/2 pseudo-count: the (D=1, BT=1) cell is (2 + 0.5) / (3 + 1)
+    m_map = em.m_step(ddn.paper_prior(), data, jnp.asarray(w), jnp.asarray(z), BT_D, BT_D, 1.0)
+    np.testing.assert_allclose(float(m_map.hv[1, 0, 1, 0]), 2.5 / 4.0, atol=1e-7)
+    np.testing.assert_allclose(float(model.hv[1, 0, 1, 0]), 2.0 / 3.0, atol=1e-7)
+def _visits(hv_cells=(), child_cols=()):
+    """Visits with 1 at the given HV states and (child, x_c, sf, sa) columns."""
+    hv = np.zeros((5, 11, 2, 2))
+    for cell in hv_cells:
+        hv[cell] = 1.0
+    child = [np.zeros((k, 5, 11)) for k in (5, 11, 2, 2)]
+    for c, xc, sf, sa in child_cols:
+        child[c][xc, sf, sa] = 1.0
+    return em.Visits(jnp.asarray(hv, jnp.float32), tuple(jnp.asarray(t, jnp.float32) for t in child))
+
+
+def test_visited_tv_on_hand_made_cpt_pairs():
+    """TV over the HV table and child columns visited in both epochs, weighted by this epoch's visits."""
+    old = ddn.with_hidden_variable(ddn.paper_prior(), BT_ONLY, BT_ONLY)
+    hv = np.asarray(old.hv).copy()
+    assert hv[2, 5, 1, 0] == 0.0  # no HV yet: P(HV=1 | .) = 0
+    hv[2, 5, 1, 0] = 0.75  # visited state: |0.75 - 0| = 0.75
+    hv[0, 0, 0, 0] = 0.9  # unvisited in the previous epoch: left out
+    bt = np.asarray(old.cpts[2]).copy()
+    bt[:, 1, 1, 5, 1] = [0.1, 0.9]  # visited column (BT=1, sf=1, sa=5), h=1
+    old_bt = np.asarray(old.cpts[2]).copy()
+    tv_col = 0.5 * np.abs(bt[:, 1, 1, 5, 1] - old_bt[:, 1, 1, 5, 1]).sum()
+    bt[:, 0, 3, 3, 1] = [0.0, 1.0]  # a column first visited now: left out
+    new = old._replace(hv=jnp.asarray(hv), cpts=(old.cpts[0], old.cpts[1], jnp.asarray(bt), old.cpts[3]))
+    prev = _visits([(2, 5, 1, 0)], [(2, 1, 1, 5)])
+    now_hv = np.zeros((5, 11, 2, 2))
+    now_hv[2, 5, 1, 0] = 3.0
+    now_hv[0, 0, 0, 0] = 2.0
+    now_child = [np.zeros((k, 5, 11)) for k in (5, 11, 2, 2)]
+    now_child[2][1, 1, 5] = 1.0
+    now_child[2][0, 3, 3] = 4.0
+    now = em.Visits(jnp.asarray(now_hv, jnp.float32), tuple(jnp.asarray(t, jnp.float32) for t in now_child))
+    got = float(em.visited_tv(new, old, prev, now))
+    assert tv_col == pytest.approx(0.5)  # prior column (0.6, 0.4) -> (0.1, 0.9)
+    expect = (3.0 * 0.75 + 1.0 * tv_col) / (3.0 + 1.0)
+    np.testing.assert_allclose(got, expect, rtol=1e-5)
+    # identical fits: 0; no column visited in both epochs: 1 (no evidence of convergence)
+    assert float(em.visited_tv(old, old, prev, now)) == 0.0
+    assert float(em.visited_tv(new, old, _visits(), now)) == 1.0
+    # a child column of a variable that is not a child of the HV does not count
+    d_only = new._replace(children=jnp.asarray([True, False, False, False]))
+    np.testing.assert_allclose(float(em.visited_tv(d_only, old, prev, now)), 0.75, rtol=1e-5)
+
+
+def test_policy_change_counts_visited_states_only():
+    prior = ddn.paper_prior()
+    visited = np.zeros((5, 11, 2, 2), bool)
+    visited[2, 5, 1, 0] = visited[3, 5, 0, 0] = True
+    assert float(experiment.policy_change(prior, prior, jnp.asarray(visited))) == 0.0
+    # make bumping certain for every action at BT=1 except (sf=0, sa=10): the MEU action there changes
+    bt = np.asarray(prior.cpts[2]).copy()
+    bt[:, 1] = np.array([0.0, 1.0])[:, None, None, None]
+    bt[:, 1, 0, 10] = np.array([1.0, 0.0])[:, None]
+    other = prior._replace(cpts=(prior.cpts[0], prior.cpts[1], jnp.asarray(bt), prior.cpts[3]))
+    a_old = experiment.policy_actions(prior)
+    a_new = experiment.policy_actions(other)
+    assert int(a_new[2, 5, 1, 0]) == 10 and int(a_old[2, 5, 1, 0]) != 10
+    np.testing.assert_allclose(float(experiment.policy_change(other, prior, jnp.asarray(visited))), 0.5)
+
+
+@pytest.mark.parametrize("k", [0, 1, 2, 7, 10, 23, 40])
+def test_masked_median_and_trimmed_mean_match_numpy_scipy(k):
+    r = np.random.default_rng(k)
+    values = r.normal(size=40).astype(np.float32)
+    mask = np.zeros(40, bool)
+    mask[r.choice(40, k, replace=False)] = True
+    med, trim = experiment.masked_median_trimmed(jnp.asarray(values), jnp.asarray(mask))
+    if k == 0:
+        assert float(med) == 0.0 and float(trim) == 0.0
+        return
+    np.testing.assert_allclose(float(med), np.median(values[mask]), rtol=1e-6)
+    np.testing.assert_allclose(float(trim), st.trim_mean(values[mask], 0.1), rtol=1e-5)
+
+
+SMALL = {"experiment.n_seeds": 32, "experiment.t_max": 30, "experiment.max_epochs": 3, "em.max_iters": 10,
+         "output.trace_seeds": 0}
+
+
+@pytest.fixture(scope="module")
+def small_runs():
+    """A small run with the default floors (1e-12) and with both floors at 1e-6."""
+    out = {}
+    for floor in (1e-12, 1e-6):
+        cfg = load_config(overrides={**SMALL, "surprise.p_floor": floor, "surprise.v_floor": floor})
+        out[floor] = experiment.run_phase2(cfg)
+    return out
+
+
+def test_floor_invariant_statistics_do_not_depend_on_the_floors(small_runs):
+    a, b = small_runs[1e-12].summary, small_runs[1e-6].summary
+    # the trajectories are the same ...
+    np.testing.assert_array_equal(a.bumps, b.bumps)
+    np.testing.assert_array_equal(a.steps, b.steps)
+    # ... every floor-invariant column is unchanged ...
+    for name in ("reject_share", "n_impossible", "cs_median", "cs_trimmed"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-5, atol=1e-6, err_msg=name)
+    # ... while the floor-dependent epoch means move where an impossible outcome occurred
+    impossible = np.asarray(a.n_impossible)[..., 0] > 0
+    assert impossible.any()
+    assert np.all(np.asarray(a.mean_cs)[..., 0][impossible] > np.asarray(b.mean_cs)[..., 0][impossible])
+
+
+def test_run_reports_stop_epoch_metric_and_control(small_runs):
+    res = small_runs[1e-12]
+    s = res.summary
+    stop = np.asarray(res.final.stop_epoch)
+    stopped = np.asarray(s.stopped)
+    for i in range(stop.size):
+        if stop[i] >= 0:
+            assert not stopped[i, stop[i] - 1] and stopped[i, stop[i]]
+            # visited_tv is the default rule: the metric at the stopping epoch is below the tolerance
+            assert 0.0 <= s.stop_metric[i, stop[i]] < 0.05
+            assert np.all(s.stop_metric[i, stop[i] + 1:] == -1.0)  # no fit after stopping
+        else:
+            assert not stopped[i].any()
+    assert res.control is not None and np.asarray(res.control.steps).shape == (32, 1)
+    # the control plays epoch 0 of the same seeds without the fence: no bump at all
+    assert int(np.asarray(res.control.bumps).sum()) == 0 and int(np.asarray(s.bumps)[:, 0].sum()) > 0
+
+
+def test_new_config_keys_are_validated():
+    for key, value in (("em.data", "all"), ("em.hv_estimator", "mode"), ("experiment.stop", "never"),
+                       ("experiment.control", "barrier")):
+        with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+            load_config(overrides={key: value})
+    with pytest.raises(ConfigError, match="experiment.max_epochs"):
+        load_config(overrides={"experiment.t_max": 100_000, "experiment.max_epochs": 11})
+    cfg = load_config()
+    assert (cfg.em.data, cfg.experiment.stop, cfg.experiment.max_epochs, cfg.experiment.epoch_tol) == (
+        "cumulative", "visited_tv", 10, 0.05)
