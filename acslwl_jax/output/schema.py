@@ -218,8 +218,9 @@ the next job that uses it.
 |---|---|
 | `seeds.parquet` | one row per (seed, epoch); columns below |
 | `steps.parquet` | one row per (seed, epoch, step) of the first `output.trace_seeds` seeds; columns below |
-| `summary.json` | the cross-seed summary (rates with Wilson 95 % intervals, behaviour before/after) |
-| `cpts.npz` | final CPTs: `hv`, `cpt_D`, `cpt_HA`, `cpt_BT`, `cpt_TVF`, `structure`, `detect_epoch`, `seed` |
+| `control.parquet` | no-fence control (`experiment.control=no_fence`): epoch 0 of the same seeds without the fence |
+| `summary.json` | cross-seed summary (Wilson 95 % rates, before/after), `claims` and `convergence` (below) |
+| `cpts.npz` | final `hv`, `cpt_D/HA/BT/TVF`, `structure`, `detect_epoch`, `seed`, `hv_visits`, `stop_epoch` |
 | `cpts/part-*.npz` | streamed runs (`experiment.chunk_size > 0`): the same arrays, a shard per chunk (`read_cpts`) |
 | `run.json` | the resolved configuration, the command-line overrides, versions, git revision, devices, timings |
 | `phase1_edges.parquet`, `phase1.json` | with `agent.initial_ddn=learned`: phase 1's edges and report |
