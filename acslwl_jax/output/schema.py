@@ -231,6 +231,12 @@ the next job that uses it.
 | `.lock` | the lock file (`fcntl.flock`) of the directory's owner; holds the owner's pid while it runs |
 | `acslwl-run.log` | the job's log (Hydra), the summary included |
 
+`control.parquet` has the seeds-table columns, one row per seed with `epoch` 0 (claim 0). In
+`cpts.npz`, `hv_visits` [n, 5, 11, 2, 2] counts the transitions per state x_t in each seed's last fit.
+`summary.json["claims"]` lists SPEC §7's claims 0-7 as `{id, name, verdict, statistic, lo, hi, n,
+measure}` with `verdict` one of `holds`, `fails`, `undetermined` (`acslwl_jax/output/claims.py`);
+`summary.json["convergence"]` is `{stopped_share, lo, hi, k, n, median_epochs, ...}` (Wilson 95 %).
+
 **Resume.** Running a job again on a directory with `DONE` skips it (nothing is touched) when the
 resolved configuration has the same hash (the keys under `output.*`, `experiment.chunk_size` and
 `experiment.shard` are left out: they change no number); a different configuration exits with
