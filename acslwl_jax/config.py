@@ -33,6 +33,7 @@ CONTROLS = ("none", "no_fence")
 # em.data=cumulative keeps t_max * max_epochs transitions per seed (about 50 bytes each on device).
 CUMULATIVE_MAX_TRANSITIONS = 1_000_000
 PHASE1_ESTIMATORS = ("mle", "map")
+PHASE1_PARENTS = ("discovered", "paper", "union")
 PRECISIONS = ("float32", "float64")
 MAP_BOUNDS = ("skip", "clip")
 # The number of spikes K is a static shape of every step (K swept-box tests per move), so a
@@ -163,6 +164,7 @@ class Phase1Config:
     alpha_c: float = 0.05  # |C(X, Y)| above this orients an intratemporal edge
     min_gain: float = 0.02  # forward selection stops when the NormT gain is below this
     estimator: str = "map"  # mle | map
+    parents: str = "discovered"  # discovered | paper (SF, SA, own value) | union (discovered + paper)
     prior_count: float = 1.0  # Dirichlet pseudo-count of MAP
 
 
@@ -369,6 +371,7 @@ def _validate(cfg: Config) -> None:
     _interval("phase1.alpha_c", p1.alpha_c, 0.0, 1.0)
     _interval("phase1.min_gain", p1.min_gain, 0.0, 1.0)
     _choice("phase1.estimator", p1.estimator, PHASE1_ESTIMATORS)
+    _choice("phase1.parents", p1.parents, PHASE1_PARENTS)
     _interval("phase1.prior_count", p1.prior_count, 0.0, 1e9)
     _check(p1.estimator == "mle" or p1.prior_count > 0, "phase1.prior_count", p1.prior_count,
            "must be > 0 when phase1.estimator=map")

@@ -237,3 +237,30 @@ def test_new_config_keys_are_validated():
     cfg = load_config()
     assert (cfg.em.data, cfg.experiment.stop, cfg.experiment.max_epochs, cfg.experiment.epoch_tol) == (
         "cumulative", "visited_tv", 10, 0.05)
+
+
+def test_phase1_parents_union_gives_bt_the_action_parents():
+    """phase1.parents=union: BT' has at least {SF, SA, BT} (discovery alone finds only BT without the
+    fence), its learned CPT depends on the action where data exist; paper: exactly SF, SA, own."""
+    from acslwl_jax.model import discovery as disc
+
+    base = {"experiment.n_seeds": 4, "phase1.steps": 2000, "experiment.seed": 3}
+    found = {}
+    for mode in ("discovered", "union", "paper"):
+        found[mode] = disc.run_phase1(load_config(overrides={**base, "phase1.parents": mode}))
+    names = disc.CANDIDATE_NAMES
+    bt = disc.OBS_NAMES.index("BT")
+    want = [names.index(c) for c in ("SF", "SA", "BT")]
+    union, discovered, paper = (found[m].raw.parents for m in ("union", "discovered", "paper"))
+    assert np.all(union[:, bt][:, want])
+    assert not np.any(discovered[:, bt, :2])  # no action parent of BT' without the fence
+    assert np.all(union >= discovered)  # union only adds
+    assert np.all(paper[:, :, :2]) and np.all(paper.sum(axis=-1) == 3)  # SF, SA and the own value only
+    # the BT' CPT at BT = 0 depends on the action with union (per-action counts), not without
+    cpt_u = np.asarray(found["union"].priors.cpts[2])[:, 1, 0, :, :, 0]  # P(BT'=1 | BT=0, sf, sa)
+    cpt_d = np.asarray(found["discovered"].priors.cpts[2])[:, 1, 0, :, :, 0]
+    assert np.all(np.ptp(cpt_u.reshape(4, -1), axis=1) > 0)
+    assert np.all(np.ptp(cpt_d.reshape(4, -1), axis=1) == 0)
+    np.testing.assert_allclose(np.asarray(found["union"].priors.cpts[2])[:, :, 1], 0.5, atol=1e-6)
+    with pytest.raises(ConfigError, match=r"phase1\.parents"):
+        load_config(overrides={"phase1.parents": "all"})

@@ -107,6 +107,7 @@ class Static:
     steps: int  # phase1.steps
     t_max: int  # experiment.t_max
     estimator: str  # phase1.estimator
+    parents: str = "discovered"  # phase1.parents: discovered | paper | union (see _intertemporal)
     env: tuple = ()  # ((name, value), ...) keyword arguments of env.make_env_params
 
     def env_params(self) -> env_lib.EnvParams:
@@ -138,8 +139,17 @@ class SeedDiscovery(NamedTuple):
     n_valid: Array  # float[]  number of valid transitions
 
 
-def _intertemporal(samples: Samples, hyper: Hyper, estimator: str):
+PARENT_MODES = ("discovered", "paper", "union")
+
+
+def _intertemporal(samples: Samples, hyper: Hyper, estimator: str, parents: str = "discovered"):
     """Forward selection and CPT of every X_{t+1} from one dense joint table per target."""
+    # phase1.parents: ``discovered`` keeps the forward selection's parents; ``paper`` uses the paper's
+    # initial-DDN parents of every X_{t+1} (SF, SA and its own X_t) instead; ``union`` adds those to
+    # the discovered ones (an added parent has rank 0 and gain 0, like the own X_t). Without the
+    # fence phase 1 never sees BT = 1, so discovery gives BT' no action parent; ``union`` does.
+    if parents not in PARENT_MODES:
+        raise ValueError(f"phase1.parents must be one of {PARENT_MODES}, got {parents!r}")
     w = samples.valid.astype(jnp.result_type(float))
     x, a, xn = samples.x, samples.action, samples.x_next
     parent_cols = [(x[:, i], OBS_CARDS[i]) for i in range(4)]
@@ -162,10 +172,17 @@ def _intertemporal(samples: Samples, hyper: Hyper, estimator: str):
         gain = jnp.stack([own if c == name else sel.gain[idx[c]] for c in CANDIDATE_NAMES])
         rank = jnp.stack([jnp.array(0, jnp.int32) if c == name else sel.rank[idx[c]]
                           for c in CANDIDATE_NAMES])
+        paper = jnp.asarray([c in ACTION_NAMES or c == name for c in CANDIDATE_NAMES])
+        if parents != "discovered":
+            added = paper & ~mask
+            mask = (mask | paper) if parents == "union" else paper
+            gain = jnp.where(added, 0.0, gain)
+            rank = jnp.where(added, 0, rank)
         rank = jnp.where(mask, rank, -1)
+        use_sf, use_sa = mask[CANDIDATE_NAMES.index("SF")], mask[CANDIDATE_NAMES.index("SA")]
         others = tuple(axis_of[o] for o in OBS_NAMES if o != name)
         reduced = jnp.sum(counts, axis=others)  # (|X'|, |X|, 5, 11)
-        cpt = estimate_cpt(reduced, sel.mask[idx["SF"]], sel.mask[idx["SA"]], estimator,
+        cpt = estimate_cpt(reduced, use_sf, use_sa, estimator,
                            hyper.prior_count)
         out["cpts"].append(cpt)
         out["col"].append(jnp.sum(reduced, axis=0))
@@ -190,7 +207,7 @@ def analyse(samples: Samples, hyper: Hyper, static: Static) -> SeedDiscovery:
       :class:`SeedDiscovery`.
     """
     intra = intratemporal_graph(samples.x, samples.valid, hyper.alpha_dep, hyper.alpha_c)
-    inter = _intertemporal(samples, hyper, static.estimator)
+    inter = _intertemporal(samples, hyper, static.estimator, static.parents)
     return SeedDiscovery(
         cpts=tuple(inter["cpts"]),
         col_counts=tuple(inter["col"]),
