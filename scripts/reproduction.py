@@ -13,7 +13,8 @@ no verdict logic), adds descriptive measurements from the run's files (``seeds.p
 
 Usage::
 
-    python scripts/reproduction.py                  # the full study (~10 min on 2 CPU cores)
+    python scripts/reproduction.py                  # the full study, 1,024 seeds per configuration
+    python scripts/reproduction.py --seeds 512      # the committed study's size (~10 min on 2 loaded cores)
     python scripts/reproduction.py --tiny --out /tmp/r --doc /tmp/r/doc.md --assets /tmp/r/assets
     python scripts/reproduction.py --only faithful,clip   # a subset (tables of the others kept out)
 
@@ -82,6 +83,13 @@ CONFIGS = (
         ("agent.initial_ddn=learned",),
         "learned",
         "phase 1 (causal discovery without the fence) learns the initial DDN",
+    ),
+    RunSpec(
+        "learned_union",
+        ("agent.initial_ddn=learned", "phase1.parents=union"),
+        "learned",
+        "phase 1 learns the initial DDN; every CPT also gets the paper's parents (SF, SA, own value)",
+        tiny=False,
     ),
     RunSpec("clip", ("+variant=clip",), "variant", "MapBounds clips a move at the wall"),
     RunSpec("pooled", ("+variant=pooled",), "variant", "pooled surprise test over the latent events", tiny=False),
@@ -1218,10 +1226,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--doc", default=str(ROOT / "docs" / "reproduction.md"))
     parser.add_argument("--assets", default=str(ROOT / "docs" / "reproduction"))
     parser.add_argument("--only", default=None, help="comma-separated configuration names")
+    parser.add_argument("--seeds", type=int, default=1024,
+                        help="seeds per configuration, all traced (default 1024; the committed study's size is in "
+                             "docs/reproduction.md)")
     parser.add_argument("--no-figures", action="store_true")
     args = parser.parse_args(argv)
 
-    size = TINY_SIZE if args.tiny else FULL_SIZE
+    size = TINY_SIZE if args.tiny else (FULL_SIZE if args.seeds == 1024 else
+                                        (f"experiment.n_seeds={args.seeds}", f"output.trace_seeds={args.seeds}"))
     chosen = [s for s in CONFIGS if (not args.tiny or s.tiny)]
     if args.only:
         wanted = set(args.only.split(","))

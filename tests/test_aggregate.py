@@ -261,3 +261,18 @@ def test_colliding_job_directories_are_detected(tmp_path):
     with pytest.raises(SystemExit) as err:
         SweepCallback().on_multirun_start(config=_cfg(tmp_path, task=["experiment.seed=0,1"]))
     assert err.value.code == 2
+
+
+def test_claim_columns_come_from_each_jobs_summary(tmp_path):
+    """claim<id>_verdict/_stat/_lo/_hi per job from summary.json["claims"]; missing: None / nan."""
+    claims = [{"id": i, "name": f"c{i}", "verdict": "holds" if i % 2 else "fails", "statistic": 0.1 * i,
+               "lo": 0.05 * i, "hi": 0.2 * i, "n": 10, "measure": ""} for i in range(8)]
+    a = make_job(tmp_path / "a", overrides=["surprise.alpha=0.1"])
+    (a / "summary.json").write_text(json.dumps({"claims": claims}))
+    make_job(tmp_path / "b", overrides=["surprise.alpha=0.2"])  # a run written before claims
+    df = aggregate.aggregate_directory(tmp_path, out=tmp_path / "t.parquet", figures=False)
+    ra, rb = df[df.job == "a"].iloc[0], df[df.job == "b"].iloc[0]
+    for i in range(8):
+        assert ra[f"claim{i}_verdict"] == ("holds" if i % 2 else "fails")
+        assert ra[f"claim{i}_stat"] == pytest.approx(0.1 * i) and ra[f"claim{i}_hi"] == pytest.approx(0.2 * i)
+        assert rb[f"claim{i}_verdict"] is None and math.isnan(rb[f"claim{i}_stat"])
