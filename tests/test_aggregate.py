@@ -275,4 +275,4 @@ def test_claim_columns_come_from_each_jobs_summary(tmp_path):
     for i in range(8):
         assert ra[f"claim{i}_verdict"] == ("holds" if i % 2 else "fails")
         assert ra[f"claim{i}_stat"] == pytest.approx(0.1 * i) and ra[f"claim{i}_hi"] == pytest.approx(0.2 * i)
-        assert rb[f"claim{i}_verdict"] is None and math.isnan(rb[f"claim{i}_stat"])
+        assert pd.isna(rb[f"claim{i}_verdict"]) and math.isnan(rb[f"claim{i}_stat"])

@@ -102,7 +102,7 @@ def test_every_block_is_a_table_with_the_documented_columns(study):
     assert header[:3] == ["HV", "BT_t", "paper P(BT'=1)"] and len(rows) == 6
 
     header, rows = _table(_block(doc, "detection"))
-    assert header[:3] == ["configuration", "detected in epoch 0", "HV added"]
+    assert header[:4] == ["configuration", "detected in epoch 0", "no-fence control: detected", "HV added"]
     assert len(rows) == len(TINY_CONFIGS)
 
     header, rows = _table(_block(doc, "single-step"))
