@@ -31,11 +31,14 @@ import pandas as pd
 
 from acslwl_jax.output import store, tables
 
-CPT_KEYS = ("hv", "cpt_D", "cpt_HA", "cpt_BT", "cpt_TVF", "structure", "detect_epoch", "seed")
+CPT_KEYS = ("hv", "cpt_D", "cpt_HA", "cpt_BT", "cpt_TVF", "structure", "detect_epoch", "seed", "hv_visits",
+            "stop_epoch")
 CPT_DIR = "cpts"
 SUMMARY_COLUMNS = ("seed", "epoch", "detected", "related_set", "hv_active", "reached", "bumps", "steps",
                    "right_share", "aside_share", "mean_forward", "mean_cs_D", "mean_cs_HA", "mean_cs_BT",
-                   "mean_cs_TVF", "mean_abs_cu", "n_latent")
+                   "mean_cs_TVF", "mean_abs_cu", "n_latent",
+                   # the claims (output/claims.py) and the convergence summary
+                   "detect_epoch", "stop_epoch", "fence_steps", "cs_median_BT", "cs_median_D", "cs_median_CU")
 
 
 def cpt_arrays(batch) -> dict[str, np.ndarray]:
@@ -50,7 +53,8 @@ def cpt_arrays(batch) -> dict[str, np.ndarray]:
     cpts = [np.asarray(c) for c in final.model.cpts]
     return {"hv": np.asarray(final.model.hv), "cpt_D": cpts[0], "cpt_HA": cpts[1], "cpt_BT": cpts[2],
             "cpt_TVF": cpts[3], "structure": structure, "detect_epoch": np.asarray(final.detect_epoch),
-            "seed": np.arange(batch.seed_start, batch.seed_start + n)}
+            "seed": np.arange(batch.seed_start, batch.seed_start + n), "hv_visits": np.asarray(final.em_visits),
+            "stop_epoch": np.asarray(final.stop_epoch)}
 
 
 def summary_inputs(seeds: pd.DataFrame, cpts: dict) -> tuple[pd.DataFrame, np.ndarray, np.ndarray, np.ndarray]:
@@ -66,6 +70,11 @@ def summary_inputs(seeds: pd.DataFrame, cpts: dict) -> tuple[pd.DataFrame, np.nd
     # One shared string per set name instead of one per row (~60 B a row at a million seeds).
     kept = seeds[list(SUMMARY_COLUMNS)].astype({"related_set": "category"})
     return kept, hv, bt, np.asarray(cpts["structure"], bool)
+
+
+def visits_input(cpts: dict) -> np.ndarray:
+    """``hv_visits`` summed over HA_t and TVF_t (axes kept): all that claim 3 reads of it."""
+    return np.asarray(cpts["hv_visits"]).sum(axis=(2, 4), keepdims=True)
 
 
 class StreamWriter:
@@ -90,15 +99,17 @@ class StreamWriter:
         self._hv: list[np.ndarray] = []
         self._bt: list[np.ndarray] = []
         self._structure: list[np.ndarray] = []
+        self._visits: list[np.ndarray] = []
+        self._control: list[pd.DataFrame] = []
         self.n_seeds = 0
         self.closed = False
 
-    def _append(self, name: str, df: pd.DataFrame) -> None:
+    def _append(self, name: str, df: pd.DataFrame, schema_name: str | None = None) -> None:
         import pyarrow.parquet as pq
 
         from acslwl_jax.output import schema
 
-        table = schema.to_arrow(df, name)
+        table = schema.to_arrow(df, schema_name or name)
         writer = self._writers.get(name)
         if writer is None:
             writer = pq.ParquetWriter(self.dir / f"{name}.parquet", table.schema)
@@ -115,6 +126,11 @@ class StreamWriter:
         shard = self.dir / CPT_DIR / f"part-{self._part:06d}.npz"
         store.write_npz(shard, **cpts)
         self._part += 1
+        if getattr(chunk, "control", None) is not None:  # the no-fence control: seeds-table columns
+            control = tables.control_table(chunk)
+            self._append("control", control, "seeds")
+            self._control.append(control)
+        self._visits.append(visits_input(cpts))
         s, hv, bt, structure = summary_inputs(seeds, cpts)
         self._seeds.append(s)
         self._hv.append(hv)
@@ -131,8 +147,9 @@ class StreamWriter:
         self.closed = True
         seeds = pd.concat(self._seeds, ignore_index=True)
         seeds["related_set"] = seeds["related_set"].astype(str)  # the categories of all chunks
+        control = pd.concat(self._control, ignore_index=True) if self._control else None
         return tables.summarise_run(seeds, np.concatenate(self._hv), np.concatenate(self._bt),
-                                    np.concatenate(self._structure))
+                                    np.concatenate(self._structure), np.concatenate(self._visits), control)
 
     def abort(self) -> None:
         """Close the open files after a failure (the caller discards the directory)."""
