@@ -510,7 +510,16 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
         carry = carry._replace(model=jax.tree.map(lambda m, q: jnp.copy(m) if m is q else m,
                                                   carry.model, carry.prior))
         keys, carry = put(keys), put(carry)
-        carry0 = carry
+        chunk_control = None
+        if with_control:
+            # Epoch 0 of the same seeds (same keys, same initial carry) without the fence, on a copy
+            # of the initial carry (the jitted epoch consumes its carry: donate_argnums).
+            t_call = time.perf_counter()
+            _, ctrl, _ = batched(jax.tree.map(jnp.copy, carry), keys, jnp.asarray(0, jnp.int32), control_params)
+            chunk_control = jax.device_get(jax.tree.map(lambda x, a=a, b=b: x[a:b, None], ctrl))
+            del ctrl
+            if compile_s is None:
+                compile_s = time.perf_counter() - t_call
         per_epoch, trace_epochs = [], []
         # Traced seeds: the run's first n_traced, local [pre, pre + n_traced).
         ta, tb = a, min(pre + n_traced, hi) - lo
@@ -527,12 +536,6 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
                 progress(c * static.max_epochs + e + 1, total_units,
                          f"seeds {base + lo + a}-{base + hi - 1} epoch {e + 1}/{static.max_epochs}")
         chunk_summary = jax.tree.map(lambda *x: np.stack(x, axis=1), *per_epoch)
-        chunk_control = None
-        if with_control:
-            # Epoch 0 of the same seeds (same keys, same initial carry) without the fence.
-            _, ctrl, _ = batched(carry0, keys, jnp.asarray(0, jnp.int32), control_params)
-            chunk_control = jax.device_get(jax.tree.map(lambda x, a=a, b=b: x[a:b, None], ctrl))
-            del carry0
         # The final carry without the data buffer, the prior (the initial model, 70 KB a seed) and
         # the posterior counts.
         chunk_final = jax.device_get(jax.tree.map(lambda x, a=a, b=b: x[a:b],
