@@ -1,0 +1,78 @@
+"""Convergence of the learning loop for every ``em.data`` x ``experiment.stop`` (issue #12, SPEC §6).
+
+Runs (unless finished: ``DONE``) one ``acslwl-run`` per combination::
+
+    acslwl-run experiment.n_seeds=1024 experiment.max_epochs=20 em.data=DATA experiment.stop=STOP \\
+        experiment.control=none output.dir=OUT/DATA_STOP
+
+and prints a markdown table of each run's own ``summary.json["convergence"]`` (share of seeds that
+stopped, Wilson 95 %, median epochs played while learning), the mean bumps and the reach rate of
+the last epoch, and the claim verdicts (``summary.json["claims"]``; claim 0 needs the control, so it
+is undetermined here). No number is computed here that the runs did not write.
+
+Usage::
+
+    python scripts/loop_matrix.py --out outputs/loop_matrix          # 9 runs, then the table
+    python scripts/loop_matrix.py --out outputs/loop_matrix --seeds 64 --epochs 6   # a quick look
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import subprocess
+import sys
+
+import pandas as pd
+
+DATA = ("cumulative", "epoch", "posterior")
+STOPS = ("visited_tv", "max_change", "policy")
+SHORT = {"holds": "H", "fails": "F", "undetermined": "–"}
+
+
+def command(data: str, stop: str, seeds: int, epochs: int, out: pathlib.Path) -> list[str]:
+    return ["acslwl-run", f"experiment.n_seeds={seeds}", f"experiment.max_epochs={epochs}", f"em.data={data}",
+            f"experiment.stop={stop}", "experiment.control=none", f"output.dir={out}"]
+
+
+def row(data: str, stop: str, path: pathlib.Path) -> dict:
+    s = json.loads((path / "summary.json").read_text())
+    c = s["convergence"]
+    last = max(int(e) for e in s["per_epoch"])
+    b = s["per_epoch"][str(last)]  # JSON keys are strings
+    return {
+        "em.data": f"`{data}`", "experiment.stop": f"`{stop}`",
+        "seeds stopped": f"{100 * c['stopped_share']:.1f}% [{100 * c['lo']:.1f}, {100 * c['hi']:.1f}]",
+        "median epochs": f"{c['median_epochs']:g}",
+        f"bumps, epoch {last}": f"{b['bumps']['mean']:.2f}",
+        f"reached, epoch {last}": f"{100 * b['reached']['rate']:.1f}%",
+        "claims 0-7": " ".join(SHORT[x["verdict"]] for x in s["claims"]),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="outputs/loop_matrix")
+    parser.add_argument("--seeds", type=int, default=1024)
+    parser.add_argument("--epochs", type=int, default=20)
+    args = parser.parse_args(argv)
+    out = pathlib.Path(args.out)
+    rows = []
+    for data in DATA:
+        for stop in STOPS:
+            path = out / f"{data}_{stop}"
+            if not (path / "DONE").exists():
+                cmd = command(data, stop, args.seeds, args.epochs, path) + ["output.progress=false"]
+                print("[loop_matrix]", " ".join(cmd), file=sys.stderr)
+                subprocess.run(cmd, check=True, capture_output=True)
+            rows.append(row(data, stop, path))
+    df = pd.DataFrame(rows)
+    lines = ["| " + " | ".join(df.columns) + " |", "|" + "---|" * len(df.columns)]
+    lines += ["| " + " | ".join(str(v) for v in r) + " |" for r in df.itertuples(index=False)]
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
