@@ -63,7 +63,11 @@ def test_streamed_cpts_and_summary_equal_the_in_memory_ones(runs):
     np.testing.assert_array_equal(sub["seed"], [9, 70])
     np.testing.assert_array_equal(sub["hv"], want["hv"][[1, 62]])
     seeds = tables.seeds_table(one)
-    full = tables.summarise_run(seeds, want["hv"], want["cpt_BT"], want["structure"])
+    full = tables.summarise_run(seeds, want["hv"], want["cpt_BT"], want["structure"], want["hv_visits"],
+                                tables.control_table(one))
+    assert summary["claims"] == full["claims"] and "control_no_fence" in summary
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "control.parquet"), tables.control_table(one),
+                                  check_exact=True)
     assert json.dumps(summary, sort_keys=True) == json.dumps(full, sort_keys=True)
 
 

@@ -37,8 +37,9 @@ CPT_DIR = "cpts"
 SUMMARY_COLUMNS = ("seed", "epoch", "detected", "related_set", "hv_active", "reached", "bumps", "steps",
                    "right_share", "aside_share", "mean_forward", "mean_cs_D", "mean_cs_HA", "mean_cs_BT",
                    "mean_cs_TVF", "mean_abs_cu", "n_latent",
-                   # the claims (output/claims.py) and the convergence summary
-                   "detect_epoch", "stop_epoch", "fence_steps", "cs_median_BT", "cs_median_D", "cs_median_CU")
+                   # the claims (output/claims.py), the convergence and the floor-invariant means
+                   "detect_epoch", "stop_epoch", "fence_steps",
+                   *(f"{stat}_{v}" for stat in tables.FLOOR_INVARIANT for v in tables.SURPRISE_TARGETS))
 
 
 def cpt_arrays(batch) -> dict[str, np.ndarray]:
