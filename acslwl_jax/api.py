@@ -41,7 +41,8 @@ from acslwl_jax.output.aggregate import AggregateError, format_table  # noqa: F4
 from acslwl_jax.output.store import DONE, RunDirError
 
 #: The arrays of ``cpts.npz`` (and of :attr:`RunResult.cpts`).
-CPT_KEYS = ("hv", "cpt_D", "cpt_HA", "cpt_BT", "cpt_TVF", "structure", "detect_epoch", "seed")
+CPT_KEYS = ("hv", "cpt_D", "cpt_HA", "cpt_BT", "cpt_TVF", "structure", "detect_epoch", "seed", "hv_visits",
+            "stop_epoch")
 
 __all__ = ["CPT_KEYS", "DONE", "AggregateError", "Phase1Result", "Phase1Tables", "RunError", "RunResult",
            "aggregate_sweep", "calibrate", "compose", "format_table", "initial_ddn", "is_finished", "load_run",
@@ -165,6 +166,8 @@ class RunResult:
       cpts: the final models, the arrays of ``cpts.npz`` (:data:`CPT_KEYS`), leading axis n_seeds.
       phase1: :class:`Phase1Tables` with ``agent.initial_ddn=learned``, else None.
       info: ``run.json``: resolved config, overrides, versions, git revision, devices, timings.
+      control: the no-fence control's rows (``control.parquet``; ``experiment.control=no_fence``),
+        else None.
     """
 
     config: Config
@@ -174,6 +177,7 @@ class RunResult:
     cpts: dict
     phase1: Phase1Tables | None
     info: dict
+    control: pd.DataFrame | None = None
 
     def save(self, directory: os.PathLike, overwrite: bool = False) -> pathlib.Path:
         """Write the run directory (see :func:`save_run`); returns its path."""
@@ -292,12 +296,13 @@ def _run(cfg: Config, overrides: list[str], progress: Callable | None, stream_di
     phase1_s = time.perf_counter() - t_start if learned is not None else 0.0
     static, phase_params, spec = params.phase2_inputs(cfg)
     phase_params, calib = calibrate(cfg, prior, phase_params)
+    control_params = params.control_params(cfg, phase_params)
 
     def phase2(sink=None):
         return experiment.run_phase2(static, phase_params, spec, prior=prior, priors_per_seed=priors,
-                                     progress=progress, sink=sink)
+                                     progress=progress, sink=sink, control_params=control_params)
 
-    seeds = steps = cpts = None
+    seeds = steps = cpts = control = None
     if stream_dir is None:
         batch = phase2()
         seeds = tables.seeds_table(batch)
@@ -308,8 +313,10 @@ def _run(cfg: Config, overrides: list[str], progress: Callable | None, stream_di
                 "cpt_HA": np.asarray(final.model.cpts[1]), "cpt_BT": np.asarray(final.model.cpts[2]),
                 "cpt_TVF": np.asarray(final.model.cpts[3]), "structure": structure,
                 "detect_epoch": np.asarray(final.detect_epoch),
-                "seed": np.arange(batch.seed_start, batch.seed_start + len(structure))}
-        summary = tables.summarise_run(seeds, cpts["hv"], cpts["cpt_BT"], structure)
+                "seed": np.arange(batch.seed_start, batch.seed_start + len(structure)),
+                "hv_visits": np.asarray(final.em_visits), "stop_epoch": np.asarray(final.stop_epoch)}
+        control = tables.control_table(batch) if batch.control is not None else None
+        summary = tables.summarise_run(seeds, cpts["hv"], cpts["cpt_BT"], structure, cpts["hv_visits"], control)
     else:
         from acslwl_jax.output import stream
 
@@ -332,7 +339,7 @@ def _run(cfg: Config, overrides: list[str], progress: Callable | None, stream_di
         report = _json_native(learned.report)
         info["phase1"] = report
         phase1 = Phase1Tables(learned.edges, report)
-    return RunResult(cfg, seeds, steps, _json_native(summary), cpts, phase1, _json_native(info))
+    return RunResult(cfg, seeds, steps, _json_native(summary), cpts, phase1, _json_native(info), control)
 
 
 def _json_native(obj):
@@ -378,6 +385,7 @@ def write_files(result: RunResult, directory: os.PathLike) -> None:
 
     Files: ``phase1_edges.parquet`` and ``phase1.json`` (learned initial DDN), ``seeds.parquet``,
     ``steps.parquet``, ``cpts.npz`` (unless streamed there already: ``result.seeds is None``),
+    ``control.parquet`` (the no-fence control, when the run has one),
     ``summary.json``, ``run.json``, ``figures/*.png`` (with ``output.figures``).
     """
     from acslwl_jax.output import store
@@ -392,6 +400,8 @@ def write_files(result: RunResult, directory: os.PathLike) -> None:
         store.write_parquet(seeds, out / "seeds.parquet", table="seeds")
         store.write_parquet(steps, out / "steps.parquet", table="steps")
         store.write_npz(out / "cpts.npz", **{k: result.cpts[k] for k in CPT_KEYS})
+        if result.control is not None:
+            store.write_parquet(result.control, out / "control.parquet", table="seeds")
     store.write_json(result.summary, out / "summary.json")
     store.write_json(result.info, out / "run.json")
     if result.config.output.figures:
@@ -484,7 +494,8 @@ def load_run(directory: os.PathLike) -> RunResult:
     if (d / "phase1.json").is_file():
         phase1 = Phase1Tables(pd.read_parquet(d / "phase1_edges.parquet"),
                               json.loads((d / "phase1.json").read_text()))
-    return RunResult(load_config(info["config"]), seeds, steps, summary, cpts, phase1, info)
+    control = pd.read_parquet(d / "control.parquet") if (d / "control.parquet").is_file() else None
+    return RunResult(load_config(info["config"]), seeds, steps, summary, cpts, phase1, info, control)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -226,7 +226,14 @@ def format_summary(summary: dict, run_info: dict, out_dir: pathlib.Path) -> str:
     per_epoch = summary.get("per_epoch") or {}
     if per_epoch:
         lines.append("  bumps per epoch: " + ", ".join(
-            f"{e}: {v['bumps']['mean']:.2f}" for e, v in sorted(per_epoch.items())))
+            f"{e}: {v['bumps']['mean']:.2f}" for e, v in sorted(per_epoch.items(), key=lambda kv: int(kv[0]))))
+    conv = summary.get("convergence")
+    if conv:
+        lines.append(f"  stopped (converged): {100 * conv['stopped_share']:.1f}% [{100 * conv['lo']:.1f}, "
+                     f"{100 * conv['hi']:.1f}], median epochs {conv['median_epochs']:g}")
+    for c in summary.get("claims") or []:
+        stat = "-" if c["statistic"] is None else f"{c['statistic']:.3g}"
+        lines.append(f"  claim {c['id']} {c['verdict']:>12}: {stat} (n={c['n']}) {c['name']}")
     return "\n".join(lines)
 
 

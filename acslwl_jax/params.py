@@ -94,7 +94,7 @@ def phase2_static(cfg: Config) -> experiment.Static:
         min_rejections=cfg.surprise.min_rejections, em_method=cfg.em.method, em_init=cfg.em.init,
         em_max_iters=cfg.em.max_iters, em_update_hv0=cfg.em.update_hv0, em_data=cfg.em.data,
         em_steps=cfg.em.gradient_steps, em_learning_rate=cfg.em.learning_rate,
-        env_kind=cfg.env.kind,
+        env_kind=cfg.env.kind, em_hv_estimator=cfg.em.hv_estimator, stop=cfg.experiment.stop,
     )
 
 
@@ -114,6 +114,21 @@ def phase2_params(cfg: Config) -> experiment.PhaseParams:
     return experiment.PhaseParams(
         rp, em.EMParams(jnp.asarray(cfg.em.kappa, float), jnp.asarray(cfg.em.tol, float)),
         jnp.asarray(cfg.experiment.epoch_tol, float), world_params(cfg, env=rp.env))
+
+
+def control_params(cfg: Config, phase_params: experiment.PhaseParams) -> experiment.PhaseParams | None:
+    """The no-fence control's parameters (``experiment.control``, claim 0 of SPEC §7), or None.
+
+    ``phase_params`` (calibration already applied) with the world's fence removed
+    (``env.barrier = false``); everything else, floors and thresholds included, is the run's.
+    ``experiment.control = null`` means ``no_fence`` for the detour world with the fence and
+    ``none`` otherwise (:func:`acslwl_jax.config.control_mode`).
+    """
+    from acslwl_jax.config import control_mode
+
+    if control_mode(cfg) != "no_fence":
+        return None
+    return phase_params._replace(rollout=phase_params.rollout._replace(env=env_params(cfg, barrier=False)))
 
 
 def batch(cfg: Config) -> BatchSpec:
@@ -137,7 +152,8 @@ def phase1_static(cfg: Config) -> discovery.Static:
     included, as configured)."""
     return discovery.Static(steps=int(cfg.phase1.steps), t_max=int(cfg.experiment.t_max),
                             estimator=str(cfg.phase1.estimator),
-                            env=tuple(env_kwargs(cfg, barrier=False).items()))
+                            env=tuple(env_kwargs(cfg, barrier=False).items()),
+                            parents=str(cfg.phase1.parents))
 
 
 def phase1_hyper(cfg: Config) -> discovery.Hyper:
@@ -152,6 +168,7 @@ def phase1_settings(cfg: Config) -> dict:
     """The settings a phase-1 report records (plain values; see :mod:`acslwl_jax.output.phase1`)."""
     p1 = cfg.phase1
     return {"steps": int(p1.steps), "t_max": int(cfg.experiment.t_max), "estimator": str(p1.estimator),
+            "parents": str(p1.parents),
             "prior_count": float(p1.prior_count), "alpha_dep": float(p1.alpha_dep),
             "alpha_c": float(p1.alpha_c), "min_gain": float(p1.min_gain)}
 

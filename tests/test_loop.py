@@ -10,6 +10,7 @@ import pytest
 from scipy import stats as st
 from test_em import BT_D, BT_ONLY, make_scripted, params, to_transitions
 
+from acslwl_jax import params as params_lib
 from acslwl_jax.config import ConfigError, load_config
 from acslwl_jax.engine import experiment
 from acslwl_jax.model import ddn, em
@@ -191,7 +192,9 @@ def small_runs():
     out = {}
     for floor in (1e-12, 1e-6):
         cfg = load_config(overrides={**SMALL, "surprise.p_floor": floor, "surprise.v_floor": floor})
-        out[floor] = experiment.run_phase2(cfg)
+        static, phase_params, spec = params_lib.phase2_inputs(cfg)
+        out[floor] = experiment.run_phase2(static, phase_params, spec, prior=params_lib.paper_prior(cfg),
+                                           control_params=params_lib.control_params(cfg, phase_params))
     return out
 
 
@@ -242,12 +245,14 @@ def test_new_config_keys_are_validated():
 def test_phase1_parents_union_gives_bt_the_action_parents():
     """phase1.parents=union: BT' has at least {SF, SA, BT} (discovery alone finds only BT without the
     fence), its learned CPT depends on the action where data exist; paper: exactly SF, SA, own."""
+    from acslwl_jax import api
     from acslwl_jax.model import discovery as disc
 
-    base = {"experiment.n_seeds": 4, "phase1.steps": 2000, "experiment.seed": 3}
+    base = ["experiment.n_seeds=4", "phase1.steps=2000", "experiment.seed=3"]
     found = {}
     for mode in ("discovered", "union", "paper"):
-        found[mode] = disc.run_phase1(load_config(overrides={**base, "phase1.parents": mode}))
+        found[mode] = api.run_phase1(overrides=[*base, f"phase1.parents={mode}"])
+    assert found["union"].report["parents"] == "union"
     names = disc.CANDIDATE_NAMES
     bt = disc.OBS_NAMES.index("BT")
     want = [names.index(c) for c in ("SF", "SA", "BT")]

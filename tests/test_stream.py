@@ -18,7 +18,9 @@ from acslwl_jax.output import stream, tables
 
 
 def _phase2(cfg, **kw):
-    return experiment.run_phase2(*params.phase2_inputs(cfg), prior=params.paper_prior(cfg), **kw)
+    static, phase_params, spec = params.phase2_inputs(cfg)
+    return experiment.run_phase2(static, phase_params, spec, prior=params.paper_prior(cfg),
+                                 control_params=params.control_params(cfg, phase_params), **kw)
 
 
 TINY = {"experiment.t_max": 15, "experiment.max_epochs": 2, "em.max_iters": 3}

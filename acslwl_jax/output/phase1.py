@@ -58,7 +58,7 @@ def report(raw: SeedDiscovery, settings: dict, reference: ddn_lib.DDN) -> dict:
     Args:
       raw: per-seed phase-1 arrays (leading seed axis).
       settings: the phase-1 settings to record (:func:`acslwl_jax.params.phase1_settings`: steps,
-        t_max, estimator, prior_count, alpha_dep, alpha_c, min_gain).
+        t_max, estimator, parents, prior_count, alpha_dep, alpha_c, min_gain).
       reference: the DDN the learned CPTs are compared with (the appendix prior with ``agent.p``).
     """
     n = raw.parents.shape[0]
@@ -119,6 +119,7 @@ def report(raw: SeedDiscovery, settings: dict, reference: ddn_lib.DDN) -> dict:
         "steps": int(settings["steps"]),
         "t_max": int(settings["t_max"]),
         "estimator": str(settings["estimator"]),
+        "parents": str(settings.get("parents", "discovered")),
         "prior_count": float(settings["prior_count"]),
         "alpha_dep": float(settings["alpha_dep"]),
         "alpha_c": float(settings["alpha_c"]),
