@@ -58,8 +58,9 @@ def test_api_and_cli_give_identical_tables(api_run, cli_dir):
 def test_save_then_load_round_trips(api_run, tmp_path):
     out = api_run.save(tmp_path / "run")
     assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == sorted(
-        ["seeds.parquet", "steps.parquet", "summary.json", "cpts.npz", "run.json", "DONE"])
+        ["seeds.parquet", "steps.parquet", "summary.json", "cpts.npz", "run.json", "DONE", "control.parquet"])
     back = ax.load_run(out)
+    pd.testing.assert_frame_equal(back.control, api_run.control, check_exact=True)  # the no-fence control
     pd.testing.assert_frame_equal(back.seeds, api_run.seeds, check_exact=True)
     pd.testing.assert_frame_equal(back.steps, api_run.steps, check_exact=True)
     assert back.summary == api_run.summary and back.info == api_run.info and back.config == api_run.config
