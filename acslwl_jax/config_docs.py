@@ -172,6 +172,7 @@ ALLOWED: dict[str, Allowed] = {
     "phase1.alpha_c": _interval("[0, 1]", [-0.1, 1.1], [0.0, 1.0]),
     "phase1.min_gain": _interval("[0, 1]", [-0.1, 1.1], [0.0, 1.0]),
     "phase1.estimator": choice("PHASE1_ESTIMATORS"),
+    "phase1.parents": choice("PHASE1_PARENTS"),
     "phase1.prior_count": _interval("[0, 1e9]; > 0 when `phase1.estimator=map`",
                                     [-1.0, 0.0, 2e9], [0.5, 1e9]),
     # output
