@@ -33,7 +33,10 @@ def _hydra_files(dcfg, hydra_cfg) -> dict[str, str]:
             "overrides.yaml": OmegaConf.to_yaml(OmegaConf.create(list(hydra_cfg.overrides.task)))}
 
 
-def _hydra_main(dcfg) -> None:
+def _hydra_main(dcfg) -> float | None:
+    """One Hydra job. Returns the run's search objective (``output/objective.py``: the number of
+    claims that hold plus a margin tie-break), which an Optuna sweep (``+sweep=detour_search``)
+    maximises; other sweepers ignore it."""
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
 
@@ -49,6 +52,7 @@ def _hydra_main(dcfg) -> None:
     out_dir = runtime_dir if hydra_cfg.mode == RunMode.MULTIRUN else (cfg.output.dir or runtime_dir)
     overrides = list(hydra_cfg.overrides.task)
     from acslwl_jax import api
+    from acslwl_jax.output import objective
 
     out_dir = pathlib.Path(out_dir)
     bar = _progress_bar(cfg)
@@ -64,8 +68,9 @@ def _hydra_main(dcfg) -> None:
         # print, not log: a skipped job must not even open its directory's log file
         print(f"acslwl-run: {out_dir} is finished with this configuration (DONE, same config "
               "hash); skipped (output.resume=true)", flush=True)
-        return
+        return objective.run_value(out_dir)
     _say(format_summary(*done, out_dir))
+    return objective.run_value(out_dir, done[0])
 
 
 def _one_line(err: BaseException) -> str:

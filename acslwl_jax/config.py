@@ -169,6 +169,13 @@ class Phase1Config:
 
 
 @dataclass
+class SearchConfig:
+    """An Optuna study's size (``+sweep=detour_search`` reads it as ``hydra.sweeper.n_trials``)."""
+
+    n_trials: int = 24  # trials per invocation of an Optuna study (a resumed study runs this many more)
+
+
+@dataclass
 class OutputConfig:
     """What a run writes."""
 
@@ -192,6 +199,7 @@ class Config:
     em: EMConfig = field(default_factory=EMConfig)
     experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
     phase1: Phase1Config = field(default_factory=Phase1Config)
+    search: SearchConfig = field(default_factory=SearchConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
 
@@ -200,14 +208,24 @@ def _first_set(*values: Any) -> Any:
     return next((v for v in values if v is not None), None)
 
 
+def _digest(text: Any) -> str:
+    """A short stable name for a long string (the trial directories of an Optuna study)."""
+    import hashlib
+
+    return hashlib.sha256(str(text).encode()).hexdigest()[:16]
+
+
 def register_configs() -> None:
-    """Register the schema in Hydra's ConfigStore as ``config_schema`` (used by conf/config.yaml)
-    and the ``acslwl_or`` resolver (``hydra.run.dir`` is ``output.dir`` when it is set)."""
+    """Register the schema in Hydra's ConfigStore as ``config_schema`` (used by conf/config.yaml),
+    the ``acslwl_or`` resolver (``hydra.run.dir`` is ``output.dir`` when it is set) and the
+    ``acslwl_digest`` resolver (``${acslwl_digest:${hydra.job.override_dirname}}``: the directory
+    name of a job whose overrides are too long for a file name)."""
     from hydra.core.config_store import ConfigStore
     from omegaconf import OmegaConf
 
     ConfigStore.instance().store(name="config_schema", node=Config)
     OmegaConf.register_new_resolver("acslwl_or", _first_set, replace=True)
+    OmegaConf.register_new_resolver("acslwl_digest", _digest, replace=True)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -375,6 +393,8 @@ def _validate(cfg: Config) -> None:
     _interval("phase1.prior_count", p1.prior_count, 0.0, 1e9)
     _check(p1.estimator == "mle" or p1.prior_count > 0, "phase1.prior_count", p1.prior_count,
            "must be > 0 when phase1.estimator=map")
+
+    _positive_int("search.n_trials", cfg.search.n_trials)
 
     out = cfg.output
     _positive_int("output.trace_seeds", out.trace_seeds, minimum=0)

@@ -57,4 +57,5 @@ hydra:
           - output.figures
           - experiment.chunk_size
           - hydra.launcher.n_jobs
+          - search.n_trials
           - sweep
