@@ -136,6 +136,8 @@ ALLOWED: dict[str, Allowed] = {
     "surprise.min_rejections": Allowed("an integer >= 1", bad=(0, 1.5, -2), good=(1, 3)),
     "surprise.calibration": choice("CALIBRATIONS"),
     "surprise.calibration_seeds": Allowed("an integer >= 32", bad=(0, 31, 2.5), good=(32, 4096)),
+    # search
+    "search.n_trials": Allowed("an integer >= 1", bad=(0, -3, 1.5), good=(1, 100)),
     # em
     "em.method": choice("EM_METHODS"),
     "em.init": choice("EM_INITS"),
@@ -288,6 +290,9 @@ def _studies() -> list[str]:
             n_jobs *= len(_split_sweep(str(spec)))
             grid.append(f"`{key}` = {_cell(str(spec))}")
         n_seeds = ((data.get("experiment") or {}).get("n_seeds"))
+        trials = (data.get("search") or {}).get("n_trials")
+        if "override /hydra/sweeper: optuna" in text and trials:  # a search: trials, not a grid
+            n_jobs = f"{trials} trials (Optuna)"
         lines.append(f"| `+sweep={path.stem}` | {_cell(about)} | {'; '.join(grid) or '-'} | "
                      f"{n_jobs if params else '-'} | {fmt(n_seeds) if n_seeds else '-'} |")
     return lines

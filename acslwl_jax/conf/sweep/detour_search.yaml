@@ -9,6 +9,8 @@
 #   acslwl-run -m +sweep=detour_search                    # 24 trials of 512 seeds, one after another
 #   acslwl-run -m "+sweep=[detour_search,tiny]"           # 3 tiny trials in seconds (tests)
 #   acslwl-run -m +sweep=detour_search search.n_trials=8  # resume: 8 more trials, same study
+# Before the first trial, scripts/seed_search.py may enqueue the paper's point (and the points it
+# lists) into the same storage, so that the first trials are the SPEC defaults and known variants.
 # The study lives in <sweep dir>/study.db (sqlite; optuna.load_study(study_name="detour_search",
 # storage="sqlite:///<sweep dir>/study.db")). The sweep directory has no timestamp, so running the
 # command again continues the same study (its trials inform the sampler) with n_trials more trials.
@@ -40,20 +42,21 @@ hydra:
     n_trials: ${search.n_trials}
     n_jobs: 1
     params:
-      # The appendix prior (SPEC §2; the paper: 0.2, 0.5, 0.6, 0.65, 0.99, 0.95, 0).
-      agent.p: interval(0.05, 0.95)
-      agent.l_left: interval(0.05, 0.95)
-      agent.l_straight: interval(0.05, 0.95)
-      agent.l_right: interval(0.05, 0.95)
-      agent.c_straight: interval(0.9, 0.999)
-      agent.c_aside: interval(0.8, 0.999)
-      agent.d_up: interval(0.0, 0.2)
+      # The appendix prior (SPEC §2; the paper: 0.2, 0.5, 0.6, 0.65, 0.99, 0.95, 0), each range
+      # around the paper's value.
+      agent.p: interval(0.1, 0.9)
+      agent.l_left: interval(0.3, 0.9)
+      agent.l_straight: interval(0.3, 0.9)
+      agent.l_right: interval(0.3, 0.9)
+      agent.c_straight: interval(0.95, 0.999)
+      agent.c_aside: interval(0.9, 0.999)
+      agent.d_up: interval(0.0, 0.1)
       # The utility (SPEC §2; the paper: -2, -1, 10, -10, 0.1).
-      utility.depth: interval(-4.0, -0.5)
-      utility.heading: interval(-3.0, -0.1)
-      utility.tvf: interval(2.0, 20.0)
-      utility.bump: interval(-20.0, -2.0)
-      utility.energy_scale: interval(0.0, 0.3)
+      utility.depth: interval(-3.0, -1.0)
+      utility.heading: interval(-2.0, -0.5)
+      utility.tvf: interval(5.0, 15.0)
+      utility.bump: interval(-15.0, -5.0)
+      utility.energy_scale: interval(0.0, 0.2)
       # Detection and learning switches (SPEC §3-§6).
       surprise.test: choice(per_step, pooled)
       surprise.alpha: choice(0.01, 0.05, 0.1)

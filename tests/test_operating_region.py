@@ -1,0 +1,56 @@
+"""docs/operating-region.md and its generator (scripts/operating_region.py, issue #15)."""
+
+import importlib.util
+import pathlib
+import re
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_pareto_front_keeps_only_maximal_claim_sets():
+    mod = _load("operating_region")
+    front = mod.pareto([(1, 2, 3), (1, 2), (0,), (0, 7), (3, 6), (1, 2, 3)])
+    assert sorted(front) == [(0, 7), (1, 2, 3), (3, 6)]
+
+
+def test_doc_states_the_confirmation_once():
+    text = (ROOT / "docs" / "operating-region.md").read_text()
+    lines = [ln for ln in text.splitlines() if ln.startswith("confirmed:")]
+    assert len(lines) == 1 and re.fullmatch(r"confirmed: [0-8] of 8 claims hold", lines[0]), lines
+    assert "+variant=detour" in text and "experiment.seed=1" in text
+
+
+def test_detour_variant_exists_and_comments_every_key():
+    path = ROOT / "acslwl_jax" / "conf" / "variant" / "detour.yaml"
+    text = path.read_text()
+    assert text.startswith("# @package _global_")
+    import yaml
+
+    data = yaml.safe_load(text)
+    keys = [f"{g}.{k}" for g, sub in data.items() for k in sub]
+    assert keys
+    for key in keys:  # every key that differs from SPEC carries a comment on its line
+        leaf = key.split(".")[1]
+        line = next(ln for ln in text.splitlines() if ln.strip().startswith(f"{leaf}:"))
+        assert "#" in line, f"{key} has no comment"
+
+
+def test_phase_diagram_rows_read_the_runs_own_summary(tmp_path):
+    mod = _load("phase_diagram")
+    run = mod.point_dir(tmp_path, 0.2, 0.65)
+    run.mkdir(parents=True)
+    (run / "summary.json").write_text(
+        '{"n_seeds": 8, "claims": [{"id": 1, "verdict": "holds"}, {"id": 2, "verdict": "fails"}],'
+        ' "structure_sets": {"D+BT": {"rate": 0.5, "lo": 0.2, "hi": 0.8}},'
+        ' "before": {"reached": {"rate": 0.0, "lo": 0.0, "hi": 0.3}}, "after": {}}')
+    row = mod.point_row(tmp_path, 0.2, 0.65)
+    assert row["claims_held"] == 1 and row["held_ids"] == "1" and row["d_bt_share"] == 0.5
+    assert row["reach_before"] == 0.0 and row["reach_after"] is None
+    assert mod.point_row(tmp_path, 0.4, 0.65) is None
