@@ -147,7 +147,7 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
     else:
         add("confirmed: not run (the `+variant=detour` confirmation run is missing)")
         add("")
-    add(f"`+variant=detour` (conf/variant/detour.yaml, the best configuration of the search) and the SPEC")
+    add("`+variant=detour` (conf/variant/detour.yaml, the best configuration of the search) and the SPEC")
     add(f"defaults, on {n_confirm:,} seeds with `experiment.seed={CONFIRM_SEED}` (the search used")
     add("`experiment.seed=0`: disjoint seeds). Verdict, statistic, its 95 % interval and the seeds behind it:")
     add("")
