@@ -78,6 +78,10 @@ def _fmt(v, digits=3):
     return f"{v:.{digits}g}" if abs(v) < 1000 else f"{v:.3g}"
 
 
+def _nf_rate(s: dict):
+    return ((s.get("control_no_fence") or {}).get("detection_rate") or {}).get("rate")
+
+
 def _claim_cell(c: dict) -> str:
     if c["verdict"] == "undetermined":
         return "undetermined"
@@ -175,7 +179,7 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
             sets = sorted((s.get("structure_sets") or {}).items(), key=lambda kv: -kv[1]["k"])[:3]
             add(f"- `{name}`: reach before {_fmt(b.get('rate'))}, after {_fmt(a.get('rate'))}; final structures "
                 + ", ".join(f"{k} {v['rate']:.3f}" for k, v in sets)
-                + f"; no-fence detection {_fmt(((s.get('control_no_fence') or {}).get('detection_rate') or {}).get('rate'))}.")
+                + f"; no-fence detection {_fmt(_nf_rate(s))}.")
         add("")
 
     # ---- search
@@ -296,7 +300,8 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
             add(f"Calibrated values (SPEC prior): a latent event is C_U <= -{cal['cu_critical']:.3f} (IP_HV >= "
                 f"{cal['detect_threshold']:.9f}; SPEC: 1 - alpha/2 = 0.975); per-step critical values of C_S "
                 f"(D, HA, BT, TVF) {', '.join(f'{v:.3f}' for v in cal['critical'])} (SPEC: 1.960); realised sizes on "
-                f"the calibration seeds: epoch {cal['epoch_size']:.4f} (uncalibrated {cal['epoch_size_uncalibrated']:.4f}),"
+                f"the calibration seeds: epoch {cal['epoch_size']:.4f} "
+                f"(uncalibrated {cal['epoch_size_uncalibrated']:.4f}),"
                 f" per step {', '.join(f'{v:.4f}' for v in cal['step_size'])}.")
     add("")
     add("```bash")
