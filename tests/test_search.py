@@ -12,6 +12,7 @@ import sys
 import pytest
 from hydra import compose, initialize_config_dir
 
+import acslwl_jax.cli  # noqa: F401  (registers the config schema and the acslwl_digest resolver)
 from acslwl_jax.config import load_config
 from acslwl_jax.output import objective
 
@@ -59,7 +60,10 @@ def test_study_composes_with_seeded_tpe_and_storage_in_the_sweep_dir():
         assert key in sweeper.params, key
     tiny = _compose(["+sweep=[detour_search,tiny]"])
     assert tiny.hydra.sweeper.n_trials == 3 and tiny.experiment.n_seeds < 16
-    data = {k: v for k, v in tiny.items() if k != "hydra"}
+    from omegaconf import OmegaConf
+
+    data = OmegaConf.to_container(tiny, resolve=False)
+    data.pop("hydra", None)
     load_config(data)  # the composed job config is valid
 
 
