@@ -34,7 +34,7 @@ STUDY = ROOT / "multirun" / "detour_search"
 RUNS = ROOT / "outputs" / "operating_region"
 CONFIRM_SEED = 1  # experiment.seed of the confirmation runs (the search: 0)
 CLAIM_SHORT = {0: "0 specificity (no fence)", 1: "1 detection", 2: "2 related = {BT, D}",
-               3: "3 P(HV | BT, D) shape", 4: "4 BT marginal", 5: "5 surprises drop",
+               3: "3 P(HV \\| BT, D) shape", 4: "4 BT marginal", 5: "5 surprises drop",
                6: "6 fewer bumps, sooner past", 7: "7 target reached"}
 
 
@@ -139,9 +139,38 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
     add("(claim 0, specificity without the fence, included), so **8 claims** in all.")
     add("")
 
-    # ---- confirmation
+    # ---- the short answer (learning to detour = claims 6 and 7 together)
     conf = {name: _summary(runs / name) for name in confirm_runs(n_confirm)}
     det = conf.get("detour")
+    trials_all = study_trials(study_dir)
+    phase_csv0 = FIG / "phase_diagram.csv"
+    phase0 = pd.read_csv(phase_csv0) if phase_csv0.exists() else None
+    add("## Where learning to detour emerges")
+    add("")
+    add("*Learning to detour* is read here as claims 6 and 7 together: fewer bumps and the fence passed")
+    add("sooner after learning, and the target reached before and after.")
+    add("")
+    both = [t for t in trials_all if 6 in t["held"] and 7 in t["held"]]
+    if trials_all:
+        ps = sorted(float(t["params"].get("agent.p", "nan")) for t in both)
+        add(f"- Search: {len(both)} of {len(trials_all)} trials hold both"
+            + (f", with agent.p from {ps[0]:.3g} to {ps[-1]:.3g}" if ps else "")
+            + f"; the trials with agent.p = 0.2 (the paper's) hold both: "
+            f"{sum(1 for t in both if abs(float(t['params'].get('agent.p', -1)) - 0.2) < 1e-9)}.")
+    if phase0 is not None:
+        pts = [f"(p={r.p:g}, L-right={r.l_right:g})" for r in phase0.itertuples()
+               if {"6", "7"} <= set(str(r.held_ids).split(","))]
+        add(f"- Phase diagram (SPEC defaults otherwise): both hold at {', '.join(pts) or 'no point'} of "
+            f"{len(phase0)} points.")
+    if det is not None:
+        held = [c["id"] for c in det["claims"] if c["verdict"] == "holds"]
+        spec = conf.get("spec_defaults")
+        spec_held = [c["id"] for c in spec["claims"] if c["verdict"] == "holds"] if spec else []
+        add(f"- Confirmation: `+variant=detour` holds {', '.join(map(str, held))} on fresh seeds; "
+            f"the SPEC defaults hold {', '.join(map(str, spec_held)) or '–'}.")
+    add("")
+
+    # ---- confirmation
     add("## Confirmation on fresh seeds")
     add("")
     if det is not None:
@@ -183,7 +212,7 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
         add("")
 
     # ---- search
-    trials = study_trials(study_dir)
+    trials = trials_all
     add("## The search")
     add("")
     add("`acslwl-run -m +sweep=detour_search` (conf/sweep/detour_search.yaml): a seeded TPE study")
@@ -192,7 +221,13 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
     add("(`experiment.seed=0`) with the SPEC defaults otherwise; objective: the number of claims that hold")
     add("plus a margin tie-break (acslwl_jax/output/objective.py).")
     add("")
-    add(f"Finished trials: **{len(trials)}**.")
+    add(f"Finished trials: **{len(trials)}**. The first were enqueued, in this order, by")
+    add("`python scripts/seed_search.py` (the points `paper`, `sidestep`, `cheap_aside`, `calibrated`) and,")
+    add("while the search ran, `python scripts/seed_search.py --add --points grouped_heading,grouped_heading_cheap`")
+    add("and `--points grouped_strict,grouped_calibrated,grouped_paper_strict` (the points are defined and")
+    add("motivated in that script); TPE chose the others. A pilot of 4 random trials over wider ranges")
+    add("(`multirun/detour_search_pilot`, not used here) preceded it; the search was stopped by hand after")
+    add("the trials listed (its last, unfinished trial stays RUNNING in the study).")
     add("")
     if trials:
         best = sorted(trials, key=lambda t: -t["value"])
@@ -221,6 +256,7 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
     sets += [tuple(c["id"] for c in s["claims"] if c["verdict"] == "holds") for s in conf.values() if s]
     add("## Which claims can hold together (Pareto front)")
     add("")
+    apart: list[tuple[int, int]] = []
     if sets:
         full = any(len(s) == 8 for s in sets)
         add("No measured configuration holds all 8 claims." if not full else
@@ -268,8 +304,19 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
     add("utility is below MEU, so its C_U is set by the probability floor and it is a latent event under")
     add("any threshold; calibration cannot remove it (the model world never produces an impossible")
     add("outcome). No key of the prior family changes that column (it is 1 for every p, L, C and d_up).")
-    add("Where a configuration of the search avoids these events, the table above says which claims it")
-    add("holds with them; the pairs line says which claims were never seen together.")
+    add("The trials that hold claim 0 together with claim 1 (the `grouped_*` points of the search) give")
+    add("the heading change the utility of an outcome the prior thinks possible (`utility.heading =")
+    add("utility.depth` and `agent.d_up > 0`: one heading bin costs what one depth bin costs, and a depth")
+    add("increase is possible), so its |C_U| is moderate, and a latent-event threshold above it")
+    add("(`surprise.detect_threshold = 0.999`) leaves the bumps and the touch as latent events. The same")
+    add("`d_up > 0` makes the depth increases possible that relate D in the SPEC run (they are the D")
+    add("rejections at latent events), so D is no longer related (claim 2) and the learned model does not")
+    add("reduce the bumps (claim 6).")
+    if (2, 7) in apart:
+        add("Claims 2 and 7 hold together in no measured configuration. Our reading of the steps (not")
+        add("a measured statistic): an agent that climbs back to the target (p high enough for a left step")
+        add("to pay) meets heading changes of prior probability 0 on the way, at latent events, so HA is")
+        add("related as well and the structure is not exactly {BT, D}.")
     add("")
 
     # ---- calibration
@@ -292,6 +339,16 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
             r = (s or {}).get("detection_rate_epoch0")
             cells.append("–" if r is None else f"{r['rate']:.3f} [{r['lo']:.3f}, {r['hi']:.3f}] ({r['k']}/{r['n']})")
         add(f"| {label} | " + " | ".join(cells) + " |")
+    def _r(name):
+        r = ((_summary(runs / name) or {}).get("detection_rate_epoch0") or {}).get("rate")
+        return _fmt(r)
+
+    add("")
+    add(f"Calibration moves the model-world size from {_r('size_none')} to {_r('size_model_world')} (the")
+    add("statistic is discrete: the threshold sits at the atom boundary nearest alpha), costs power")
+    add(f"({_r('power_none')} to {_r('power_model_world')}) and leaves the no-fence rate at "
+        f"{_r('no_fence_model_world')} (uncalibrated {_r('no_fence_none')}): the no-fence detections are")
+    add("outcomes of prior probability 0, which the model world never produces (see above).")
     info = runs / "size_model_world" / "run.json"
     if info.exists():
         cal = json.loads(info.read_text()).get("calibration") or {}

@@ -1,12 +1,36 @@
 # @package _global_
-# The best configuration of the design-space search (+sweep=detour_search, docs/operating-region.md):
-# the agent learns to detour (fewer bumps after learning, the target reached before and after).
-# Differs from SPEC §2 only in agent.p; confirmed on 4,096 fresh seeds (experiment.seed=1) by
-# scripts/operating_region.py, where the claims it holds and those it does not are listed.
+# The best configuration of the design-space search (+sweep=detour_search, trial fdee713b07213f5f,
+# docs/operating-region.md): detection, the learned BT marginal, the surprise drop, fewer bumps and
+# the target reached before and after hold on its 512 search seeds (claims 1, 4, 5, 6, 7); the
+# no-fence specificity (0) and the {BT, D} structure (2, hence 3) do not. Confirmed on 4,096 fresh
+# seeds (experiment.seed=1) by scripts/operating_region.py, which lists what holds there.
+# Values are the search's (rounded to 3 significant digits); every key differs from SPEC:
 #   acslwl-run +variant=detour
 agent:
-  # The appendix introduces p "to balance the importance of SA and SF" and fixes it at 0.2 "after
-  # testing"; with 0.2 the MEU action never steps left (+y) in any state (SPEC §8), so an agent past
-  # the fence's end cannot climb back to the target. 0.65 is the search's best value: a side step's
-  # predicted heading gain then exceeds its energy and touch costs. The price: HA, not D, is related.
-  p: 0.65  # SPEC 0.2: side steps toward the target pay (the search's best; see the header)
+  # HA balance of SA vs SF. SPEC 0.2 never makes a left step pay (SPEC §8), so an agent past the
+  # fence's end cannot climb back to the target; with 0.45 a side step toward the target pays.
+  p: 0.449  # SPEC 0.2
+  # L = P(BT'=0 | BT=1) per Step Aside direction. The appendix's 0.5 / 0.6 / 0.65 are chosen, not
+  # measured; here a left step from touching is thought to keep touching, a right one to leave it
+  # (the fence's open end is to the right, toward -y).
+  l_left: 0.307  # SPEC 0.5
+  l_straight: 0.430  # SPEC 0.6
+  l_right: 0.833  # SPEC 0.65
+  # C = P(BT'=0 | BT=0): a touch out of nowhere is rarer than the appendix's 1 - C.
+  c_straight: 0.999  # SPEC 0.99
+  c_aside: 0.972  # SPEC 0.95
+  # D may increase by a bin (the appendix gives it probability 0, so every increase is "impossible").
+  d_up: 0.0208  # SPEC 0
+utility:
+  # The utility's weights are the designer's, not measured; the search kept their signs and order.
+  depth: -2.68  # SPEC -2
+  heading: -1.32  # SPEC -1
+  tvf: 6.70  # SPEC 10
+  bump: -7.45  # SPEC -10
+  energy_scale: 0.169  # SPEC 0.1
+surprise:
+  alpha: 0.01  # SPEC 0.05: a stricter per-step test of the observation variables
+  detect_threshold: 0.99  # SPEC 1 - alpha/2 = 0.995 at this alpha: |C_U| >= 2.33 marks a latent event
+em:
+  data: posterior  # SPEC cumulative: the previous fit's counts join the next fit's prior (SPEC §6 variant)
+  kappa: 4.83  # SPEC 1: the prior weighs more against the (few) data of a cell
