@@ -138,6 +138,11 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
     add("to it. The paper's claims are those of SPEC §7, scored by `acslwl_jax/output/claims.py`")
     add("(claim 0, specificity without the fence, included), so **8 claims** in all.")
     add("")
+    add("Sizes, as run on a shared 2-core CPU (every run `nice -n 5`, one at a time): the search "
+        f"{len(study_trials(study_dir))} finished trials of 512 seeds (10 epochs each, plus the one-epoch no-fence")
+    add(f"control); the phase diagram 1,024 seeds a point; the confirmation {n_confirm:,} seeds a")
+    add(f"configuration; the calibration report {n_calib:,} seeds a run (one epoch).")
+    add("")
 
     # ---- the short answer (learning to detour = claims 6 and 7 together)
     conf = {name: _summary(runs / name) for name in confirm_runs(n_confirm)}
@@ -194,6 +199,9 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
                 c = next((c for c in conf[name]["claims"] if c["id"] == cid), None)
                 cells.append(_claim_cell(c) if c else "–")
             add(f"| {CLAIM_SHORT[cid]} | " + " | ".join(cells) + " |")
+        add("")
+        revs = sorted({json.loads((runs / n / "run.json").read_text()).get("git_revision") or "?" for n in cols})
+        add(f"Engine revision of these runs (run.json `git_revision`): {', '.join(r[:10] for r in revs)}.")
         add("")
         add("Commands:")
         add("")
@@ -376,7 +384,7 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
         add(f"`{meta['command'].strip()}` ({', '.join(map(str, meta['seeds']))} seeds a point, SPEC defaults")
         add("otherwise). The paper's point (p = 0.2, L-right = 0.65) is starred in the figures.")
         add("")
-        add("| p | L-right | reach before | reach after | {D, BT} share | claims that hold |")
+        add("| p | L-right | reach, epoch 0 | reach, last epoch with HV | {D, BT} share | claims that hold |")
         add("|---|---|---|---|---|---|")
         for _, r in phase.iterrows():
             add(f"| {r.p:g} | {r.l_right:g} | {_fmt(r.reach_before)} | {_fmt(r.reach_after)} | "

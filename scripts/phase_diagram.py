@@ -3,7 +3,7 @@
 For every point of the grid ``agent.p`` x ``agent.l_right`` (the HA balance of the appendix prior
 and ``L = P(BT'=0 | BT=1)`` of a right Step Aside) one run of the engine with the SPEC defaults
 otherwise (and its no-fence control), then per point: the reach rate before (epoch 0) and after
-learning (the first epoch with the hidden variable), the share of seeds whose final structure is
+learning (summary.json "after": the last epoch played with the hidden variable), the share of seeds whose final structure is
 exactly {D, BT}, and the claims that hold (``summary.json["claims"]``). Heatmaps with the paper's
 point (p = 0.2, L-right = 0.65) marked go to ``docs/operating-region/phase_*.png``, the numbers to
 ``docs/operating-region/phase_diagram.csv``.
@@ -96,7 +96,7 @@ def heatmaps(table, ps, lrs, out: pathlib.Path) -> list[pathlib.Path]:
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     measures = [("reach_before", "reach rate before learning (epoch 0)", (0, 1)),
-                ("reach_after", "reach rate after learning (first epoch with HV)", (0, 1)),
+                ("reach_after", "reach rate in the last epoch with the HV", (0, 1)),
                 ("d_bt_share", "share of seeds with structure exactly {D, BT}", (0, 1)),
                 ("claims_held", "claims that hold (of 8)", (0, 8))]
     for col, title, (lo, hi) in measures:
@@ -151,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     table.to_csv(args.out / "phase_diagram.csv", index=False)
     meta = {"seeds": sorted(set(int(v) for v in table.n_seeds)), "p": ps, "l_right": lrs, "extra": args.extra,
-            "command": "python scripts/phase_diagram.py " + " ".join(argv if argv is not None else sys.argv[1:])}
+            "command": "python scripts/phase_diagram.py "
+            + " ".join(a for a in (argv if argv is not None else sys.argv[1:]) if a != "--plot-only")}
     (args.out / "phase_diagram.json").write_text(json.dumps(meta, indent=1) + "\n")
     for path in heatmaps(table, ps, lrs, args.out):
         print(f"phase_diagram: {path.relative_to(ROOT) if path.is_relative_to(ROOT) else path}")
