@@ -5,8 +5,8 @@ and ``L = P(BT'=0 | BT=1)`` of a right Step Aside) one run of the engine with th
 otherwise (and its no-fence control), then per point: the reach rate before (epoch 0) and after
 learning (summary.json "after": the last epoch played with the hidden variable), the share of
 seeds whose final structure is exactly {D, BT}, and the claims that hold (``summary.json["claims"]``).
-Heatmaps with the paper's point (p = 0.2, L-right = 0.65) marked go to ``docs/operating-region/phase_*.png``, the numbers to
-``docs/operating-region/phase_diagram.csv``.
+Heatmaps with the paper's point (p = 0.2, L-right = 0.65) marked go to
+``docs/operating-region/phase_*.png``, the numbers to ``docs/operating-region/phase_diagram.csv``.
 
     python scripts/phase_diagram.py                                   # 4 x 4 grid, 1,024 seeds a point
     python scripts/phase_diagram.py --seeds 256 --p 0.2,0.65 --l-right 0.3,0.65   # smaller
