@@ -23,8 +23,7 @@ search:
   n_trials: 24
 experiment:
   name: detour_search
-  n_seeds: 512
-  control: no_fence
+  n_seeds: 512  # experiment.control's default adds the no-fence control run (claim 0) to every trial
 surprise:
   calibration_seeds: 2048
 hydra:
