@@ -58,9 +58,10 @@ STAGING_PREFIX = ".staging-"
 # interrupted commit's journal) are ever removed from an unfinished directory.
 RESULT_NAMES = ("seeds.parquet", "steps.parquet", "cpts.npz", "cpts", "summary.json", "run.json",
                 "phase1_edges.parquet", "phase1.json", "figures", ".hydra", FAILED, JOURNAL)
-# Keys left out of the configuration hash: where and how results are written, and the chunking and
-# sharding of the seed axis (per-seed numbers do not depend on them: docs/model-choices.md).
-HASH_EXCLUDED = ("output", "experiment.chunk_size", "experiment.shard")
+# Keys left out of the configuration hash: where and how results are written, the chunking and
+# sharding of the seed axis (per-seed numbers do not depend on them: docs/model-choices.md), and the
+# size of an Optuna study (search.n_trials: a resumed study re-asks finished points).
+HASH_EXCLUDED = ("output", "experiment.chunk_size", "experiment.shard", "search")
 DONE_FORMAT = 2
 
 

@@ -15,7 +15,8 @@
 # storage="sqlite:///<sweep dir>/study.db")). The sweep directory has no timestamp, so running the
 # command again continues the same study (its trials inform the sampler) with n_trials more trials.
 # Trial directories are named by a digest of their overrides: a trial whose parameters were already
-# run (DONE) is not re-run, its stored value is returned.
+# run (DONE) is not re-run, its stored value is returned. A resumed session's sampler starts from
+# the same seed, so its first random trials repeat finished points (then cheaply, from their files).
 defaults:
   - override /hydra/sweeper: optuna
 
