@@ -28,10 +28,10 @@ _pin_cpu_isa()
 _API = {"run": "acslwl_jax.api", "RunResult": "acslwl_jax.api", "load_run": "acslwl_jax.api",
         "load_sweep": "acslwl_jax.api", "aggregate_sweep": "acslwl_jax.api",
         "load_config": "acslwl_jax.config", "Config": "acslwl_jax.config", "ConfigError": "acslwl_jax.config"}
-# TODO(#11, after rebasing on the claims helper's merge): add "claims": "acslwl_jax.output.claims"
-# (a module) to the public names; acslwl_jax/output/claims.py does not exist on main yet.
+# Modules that are part of the public API: ``acslwl_jax.claims`` scores the paper's claims (SPEC §7).
+_MODULES = {"claims": "acslwl_jax.output.claims"}
 
-__all__ = sorted(_API)
+__all__ = sorted(_API) + sorted(_MODULES)
 
 
 def __getattr__(name: str):
@@ -41,8 +41,14 @@ def __getattr__(name: str):
         value = getattr(importlib.import_module(_API[name]), name)
         globals()[name] = value
         return value
+    if name in _MODULES:
+        import importlib
+
+        module = importlib.import_module(_MODULES[name])
+        globals()[name] = module
+        return module
     raise AttributeError(f"module 'acslwl_jax' has no attribute {name!r}")
 
 
 def __dir__():
-    return sorted(set(globals()) | set(_API))
+    return sorted(set(globals()) | set(_API) | set(_MODULES))

@@ -1100,6 +1100,7 @@ def hv_rows(results: dict) -> pd.DataFrame:
 
 
 def figures(runs: dict[str, Run], assets: pathlib.Path) -> list[pathlib.Path]:
+    from acslwl_jax import params
     from acslwl_jax.config import load_config
     from acslwl_jax.output import plots
 
@@ -1114,7 +1115,7 @@ def figures(runs: dict[str, Run], assets: pathlib.Path) -> list[pathlib.Path]:
         for label, epoch in (("before", 0), ("after", after)):
             if epoch is None:
                 continue
-            fig = plots.trajectory_figure(run.steps, cfg, epoch=epoch, seeds=show)
+            fig = plots.trajectory_figure(run.steps, params.arena(cfg), epoch=epoch, seeds=show)
             fig.axes[0].set_title(f"{name}: epoch {epoch} ({label} learning), seeds {show[0]}-{show[-1]}")
             written.append(plots.save_png(fig, assets / f"{name}_trajectories_{label}.png"))
         written.append(surprise_population_figure(run, assets / f"{name}_surprise_before_after.png"))

@@ -187,3 +187,16 @@ def test_load_sweep_has_every_job_with_its_resolved_config(tmp_path):
     assert df.attrs["unfinished"] == ["unfinished"]
     agg = ax.aggregate_sweep(root)
     assert len(agg) == 2 * 2 and set(agg.job) == set(df.job)
+
+
+def test_public_names_are_re_exported_by_name():
+    import acslwl_jax
+    from acslwl_jax import api, config
+    from acslwl_jax.output import claims
+
+    assert acslwl_jax.run is api.run and acslwl_jax.RunResult is api.RunResult
+    assert acslwl_jax.load_config is config.load_config and acslwl_jax.claims is claims
+    assert set(acslwl_jax.__all__) >= {"run", "RunResult", "load_run", "load_sweep", "aggregate_sweep",
+                                       "load_config", "Config", "claims"}
+    with pytest.raises(AttributeError):
+        acslwl_jax.no_such_name  # noqa: B018
