@@ -72,13 +72,14 @@ def test_no_import_cycle():
     graph = {k: {m for m in v if m != "acslwl_jax"} for k, v in GRAPH.items() if k != "acslwl_jax"}
     state: dict[str, int] = {}
     stack: list[str] = []
+    cycles: list[str] = []
 
     def visit(node):
         state[node] = 1
         stack.append(node)
         for nxt in sorted(graph.get(node, ())):
             if state.get(nxt) == 1:
-                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(nxt):] + [nxt]))
+                cycles.append(" -> ".join(stack[stack.index(nxt):] + [nxt]))
             if nxt not in state:
                 visit(nxt)
         stack.pop()
@@ -87,6 +88,7 @@ def test_no_import_cycle():
     for node in sorted(graph):
         if node not in state:
             visit(node)
+    assert not cycles, "import cycles: " + "; ".join(cycles)
 
 
 def test_layers_import_one_way():

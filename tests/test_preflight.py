@@ -14,7 +14,8 @@ GiB = 2**30
 
 def test_a_run_that_fits_passes():
     cfg = load_config(overrides={"experiment.n_seeds": 1024})
-    preflight.check_memory(cfg, available=8 * GiB)
+    assert 0 < preflight.estimate_peak_bytes(cfg) < 8 * GiB
+    preflight.check_memory(cfg, available=8 * GiB)  # raises ConfigError when it does not fit
 
 
 def test_too_big_a_chunk_proposes_one_that_fits():
@@ -38,13 +39,14 @@ def test_too_many_seeds_for_any_chunk_names_n_seeds():
 
 
 def test_the_estimate_grows_with_seeds_steps_and_precision():
-    base = load_config(overrides={"experiment.n_seeds": 1024})
-    more = [load_config(overrides={"experiment.n_seeds": 1024, **o}) for o in
+    # em.data=epoch in the base: the default (cumulative) keeps every epoch's transitions for EM.
+    base = load_config(overrides={"experiment.n_seeds": 1024, "em.data": "epoch"})
+    more = [load_config(overrides={"experiment.n_seeds": 1024, "em.data": "epoch", **o}) for o in
             ({"experiment.n_seeds": 4096}, {"experiment.t_max": 400}, {"experiment.precision": "float64"},
              {"em.data": "cumulative"})]
     for cfg in more:
         assert preflight.estimate_peak_bytes(cfg) > preflight.estimate_peak_bytes(base)
-    chunked = load_config(overrides={"experiment.n_seeds": 4096, "experiment.chunk_size": 256})
+    chunked = load_config(overrides={"experiment.n_seeds": 4096, "em.data": "epoch", "experiment.chunk_size": 256})
     assert preflight.estimate_peak_bytes(chunked) < preflight.estimate_peak_bytes(more[0])
 
 

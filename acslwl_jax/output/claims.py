@@ -160,8 +160,14 @@ def claim3(hv: np.ndarray, structure: np.ndarray, hv_visits: np.ndarray | None =
     return _claim(3, HOLDS if ok else FAILS, worst["rate"], worst["lo"], worst["hi"], worst["n"], measure)
 
 
+def marginal_bt_table(cpt_bt: np.ndarray) -> np.ndarray:
+    """Action-marginalised ``P(BT_{t+1} | HV, BT_t)`` from ``T_BT[bt', bt, sf, sa, h]`` (uniform over
+    the 55 joint actions, as SPEC §7). Returns float[2 (h), 2 (bt), 2 (bt')]."""
+    m = np.asarray(cpt_bt).mean(axis=(-3, -2))  # [..., bt', bt, h]
+    return np.moveaxis(m, (-1, -2, -3), (-3, -2, -1))
+
+
 def claim4(cpt_bt: np.ndarray, structure: np.ndarray) -> Claim:
-    from acslwl_jax.output.tables import marginal_bt_table
 
     with_bt = np.asarray(structure, bool)[:, 2]
     measure = ("share of seeds with BT in the structure whose uniform-marginal P(BT'=1|HV=1,BT=b) > "

@@ -28,6 +28,7 @@ import numpy as np
 import pandas as pd
 
 from acslwl_jax.output import claims as claims_lib
+from acslwl_jax.output.claims import marginal_bt_table  # noqa: F401  (public here too)
 from acslwl_jax.output.stats import rate
 from acslwl_jax.vocab import OBS_NAMES as OBS
 
@@ -156,13 +157,6 @@ def steps_table(result, seed_offset: int | None = None) -> pd.DataFrame:
             cols[prefix + v] = arr[:, i]
     cols.update(latent=r(tr.latent), reached=r(tr.reached))
     return pd.DataFrame(cols)[STEP_COLUMNS]
-
-
-def marginal_bt_table(cpt_bt: np.ndarray) -> np.ndarray:
-    """Action-marginalised ``P(BT_{t+1} | HV, BT_t)`` from ``T_BT[bt', bt, sf, sa, h]`` (uniform over
-    the 55 joint actions, as SPEC §7). Returns float[2 (h), 2 (bt), 2 (bt')]."""
-    m = np.asarray(cpt_bt).mean(axis=(-3, -2))  # [..., bt', bt, h]
-    return np.moveaxis(m, (-1, -2, -3), (-3, -2, -1))
 
 
 def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarray,
