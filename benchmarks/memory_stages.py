@@ -37,13 +37,12 @@ def main() -> None:
     static, params = acslwl_params.phase2_static(cfg), acslwl_params.phase2_params(cfg)
     prior = acslwl_params.paper_prior(cfg)
     print("start", rss())
-    batched = experiment.make_batched_epoch(static)
+    batched = experiment.make_batched_epoch(static, with_trace=False)  # a chunk without traced seeds
     keys = experiment.seed_keys(cfg.experiment.seed, 0, n)
-    carry = jax.vmap(lambda _: experiment.init_carry(prior, static))(jnp.arange(n))
-    carry = carry._replace(model=jax.tree.map(jnp.copy, carry.model))
+    carry = jax.jit(jax.vmap(lambda _: experiment.init_carry(prior, static)))(jnp.arange(n))
     jax.block_until_ready(carry)
     print("initial carry", rss())
-    lowered = batched.lower(carry, keys, jnp.int32(0), params)
+    lowered = batched.lower(carry, keys, jnp.int32(0), params, prior)
     print("lowered", rss())
     compiled = lowered.compile()
     print("compiled", rss())
@@ -52,7 +51,7 @@ def main() -> None:
         print("XLA MB: arguments", ma.argument_size_in_bytes >> 20, "outputs", ma.output_size_in_bytes >> 20,
               "temporaries", ma.temp_size_in_bytes >> 20, "aliased", ma.alias_size_in_bytes >> 20)
     for e in range(args.epochs):
-        carry, summary, trace = jax.block_until_ready(compiled(carry, keys, jnp.int32(e), params))
+        carry, summary, trace = jax.block_until_ready(compiled(carry, keys, jnp.int32(e), params, prior))
         del summary, trace
         print(f"epoch {e}", rss())
 

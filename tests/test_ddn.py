@@ -433,6 +433,31 @@ def test_select_action_meu_is_max_eu(rand_model, prior):
         np.testing.assert_array_equal(eus[np.arange(len(STATES)), flat], meu)
 
 
+def test_policy_table_is_select_action_of_every_state_bit_for_bit(rand_model, prior):
+    """The epoch's policy table (one broadcast over the 220 states) gives, for every x_t, the same
+    action and the same MEU bits as select_action of that x_t (ties included: the tie model)."""
+    d = np.zeros((5, 5, 5, 11, 2))
+    d[0] = 1.0
+    bt = np.zeros((2, 2, 5, 11, 2))
+    bt[1] = 1.0
+    for sa in (4, 6):
+        bt[0, :, 0, sa], bt[1, :, 0, sa] = 1.0, 0.0
+    ha, tvf = np.zeros((11, 11, 5, 11, 2)), np.zeros((2, 2, 5, 11, 2))
+    ha[5], tvf[1] = 1.0, 1.0
+    tie = DDN(tuple(jnp.asarray(t, jnp.float32) for t in (d, ha, bt, tvf)),
+              jnp.zeros((5, 11, 2, 2)), jnp.zeros(4, bool), jnp.zeros(4, bool))
+    for model in (prior, rand_model, tie):
+        policy = jax.jit(ddn.policy_of)(model)
+        assert policy.action.shape == (5, 11, 2, 2, 2) and policy.meu.shape == (5, 11, 2, 2)
+        actions, meu = select_states(model, STATES)
+        np.testing.assert_array_equal(np.asarray(policy.action).reshape(-1, 2), actions)
+        np.testing.assert_array_equal(np.asarray(policy.meu).reshape(-1), meu)
+        a, m = ddn.lookup(policy, jnp.asarray(STATES[7]))
+        np.testing.assert_array_equal(a, actions[7])
+        assert float(m) == float(meu[7])
+    assert np.all(np.asarray(ddn.policy_of(tie).action)[..., 1] == 4)  # the tie goes to (0, 4)
+
+
 # ------------------------------------------------------------------------------------------
 # jit / vmap
 # ------------------------------------------------------------------------------------------

@@ -102,3 +102,50 @@ def test_model_world_kind_runs_through_the_same_loop():
     assert np.isfinite(seeds.select_dtypes("number").to_numpy(float)).all()
     assert np.allclose(np.asarray(batch.traces.pos), 0.0)
     assert seeds.detected.any()
+
+
+@pytest.mark.parametrize("per_seed", [False, True])
+def test_batched_epoch_runs_em_only_where_needed_and_equals_the_per_seed_epoch(per_seed):
+    """make_batched_epoch (EM for the fitting seeds only, gathered into blocks: experiment.compacted)
+    gives every seed the bits of the per-seed definition epoch_step (EM computed for all, selected by
+    run_em), over epochs where some seeds fit and others have stopped; the prior shared or per seed."""
+    import jax
+    import jax.numpy as jnp
+
+    cfg = load_config(overrides={"experiment.n_seeds": 96, "experiment.t_max": 30, "experiment.max_epochs": 4,
+                                 "em.max_iters": 10, "experiment.epoch_tol": 0.3})
+    static, phase, _ = params.phase2_inputs(cfg)
+    prior = params.paper_prior(cfg)
+    n = 96
+    keys = experiment.seed_keys(cfg.experiment.seed, 0, n)
+    if per_seed:  # a different prior per seed: the paper prior with each seed's own p
+        from acslwl_jax.model import ddn
+
+        priors = [ddn.paper_prior(float(p)) for p in np.linspace(0.1, 0.3, n)]
+        prior_arg = jax.tree.map(lambda *a: jnp.stack(a), *priors)
+        init = jax.jit(jax.vmap(lambda q: experiment.init_carry(q, static)))
+        carry_a, carry_b = init(prior_arg), init(prior_arg)
+    else:
+        prior_arg = prior
+        init = jax.jit(jax.vmap(lambda _: experiment.init_carry(prior, static)))
+        carry_a, carry_b = init(jnp.arange(n)), init(jnp.arange(n))
+    batched = experiment.make_batched_epoch(static, prior_per_seed=per_seed)
+    step = experiment.blocked(lambda c, k, q, e, p: experiment.epoch_step(c, k, e, p, static, q))
+    if per_seed:
+        reference = jax.jit(lambda c, k, e, p, q: step((c, k, q), e, p))
+    else:
+        one = experiment.blocked(lambda c, k, e, p, q: experiment.epoch_step(c, k, e, p, static, q))
+        reference = jax.jit(lambda c, k, e, p, q: one((c, k), e, p, q))
+    fitting = []
+    for e in range(static.max_epochs):
+        epoch = jnp.asarray(e, jnp.int32)
+        carry_a, sum_a, trace_a = batched(carry_a, keys, epoch, phase, prior_arg)
+        carry_b, sum_b, trace_b = reference(carry_b, keys, epoch, phase, prior_arg)
+        for name, a, b in zip(sum_a._fields, sum_a, sum_b):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f"epoch {e} {name}")
+        for a, b in zip(jax.tree.leaves(carry_a), jax.tree.leaves(carry_b)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f"epoch {e} carry")
+        np.testing.assert_array_equal(np.asarray(trace_a.c_u), np.asarray(trace_b.c_u))
+        fitting.append(float(np.mean(sum_a.em_ran)))
+    # the comparison covered epochs where only part of the seeds fit
+    assert any(0 < f < 1 for f in fitting), fitting

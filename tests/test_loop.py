@@ -156,16 +156,18 @@ def test_policy_change_counts_visited_states_only():
     prior = ddn.paper_prior()
     visited = np.zeros((5, 11, 2, 2), bool)
     visited[2, 5, 1, 0] = visited[3, 5, 0, 0] = True
-    assert float(experiment.policy_change(prior, prior, jnp.asarray(visited))) == 0.0
+    p_prior = ddn.policy_of(prior)
+    assert float(experiment.policy_change(p_prior, p_prior, jnp.asarray(visited))) == 0.0
     # make bumping certain for every action at BT=1 except (sf=0, sa=10): the MEU action there changes
     bt = np.asarray(prior.cpts[2]).copy()
     bt[:, 1] = np.array([0.0, 1.0])[:, None, None, None]
     bt[:, 1, 0, 10] = np.array([1.0, 0.0])[:, None]
     other = prior._replace(cpts=(prior.cpts[0], prior.cpts[1], jnp.asarray(bt), prior.cpts[3]))
-    a_old = experiment.policy_actions(prior)
-    a_new = experiment.policy_actions(other)
+    p_other = ddn.policy_of(other)
+    a_old = experiment.policy_actions(p_prior)
+    a_new = experiment.policy_actions(p_other)
     assert int(a_new[2, 5, 1, 0]) == 10 and int(a_old[2, 5, 1, 0]) != 10
-    np.testing.assert_allclose(float(experiment.policy_change(other, prior, jnp.asarray(visited))), 0.5)
+    np.testing.assert_allclose(float(experiment.policy_change(p_other, p_prior, jnp.asarray(visited))), 0.5)
 
 
 @pytest.mark.parametrize("k", [0, 1, 2, 7, 10, 23, 40])

@@ -63,16 +63,16 @@ info = {"n_devices": n_dev, "n_pad": n_pad, "xla_flags": __import__("os").enviro
 def run(fn):
     """run_phase2's epoch loop for one chunk of n_pad seeds, inputs sharded over the mesh."""
     keys = jax.device_put(experiment.seed_keys(cfg.experiment.seed, 0, n_pad), seeds)
-    carry = jax.vmap(lambda _: experiment.init_carry(prior, static))(jnp.arange(n_pad))
+    carry = jax.jit(jax.vmap(lambda _: experiment.init_carry(prior, static)))(jnp.arange(n_pad))
     carry = jax.device_put(carry, seeds)
     params = jax.device_put(acslwl_params.phase2_params(cfg), replicated)
     summaries, traces = [], []
     for e in range(static.max_epochs):
-        carry, summary, trace = fn(carry, keys, jnp.asarray(e, jnp.int32), params)
+        carry, summary, trace = fn(carry, keys, jnp.asarray(e, jnp.int32), params, prior)
         summaries.append(jax.device_get(jax.tree.map(lambda a: a[:n], summary)))
         traces.append(jax.device_get(jax.tree.map(lambda a: a[:n_traced], trace)))
     stack = lambda xs: jax.tree.map(lambda *a: np.stack(a, axis=1), *xs)  # noqa: E731
-    final = jax.device_get(jax.tree.map(lambda a: a[:n], carry._replace(data=None)))
+    final = jax.device_get(jax.tree.map(lambda a: a[:n], carry._replace(data=None, policy=None)))
     batch = experiment.BatchResult(stack(summaries), final, stack(traces), {})
     return tables.seeds_table(batch), summary.steps.sharding
 
@@ -86,7 +86,7 @@ for mode in modes:
         batched = experiment.make_batched_epoch(static)
         if mode == "shard_map":
             batched = jax.jit(jax.shard_map(batched, mesh=mesh, check_vma=False,
-                                            in_specs=(P("seeds"), P("seeds"), P(), P()),
+                                            in_specs=(P("seeds"), P("seeds"), P(), P(), P()),
                                             out_specs=P("seeds")), donate_argnums=(0,))
         table, sharding = run(batched)
     table.to_pickle(out / f"{mode}.pkl")

@@ -41,9 +41,9 @@ import numpy as np
 from acslwl_jax.engine import rollout, world
 from acslwl_jax.engine.batch import BatchSpec
 from acslwl_jax.model import ddn as ddn_lib
-from acslwl_jax.model import detection, em, surprise
+from acslwl_jax.model import detection, em, surprise, utility
 from acslwl_jax.types import Array
-from acslwl_jax.vocab import OBS_CARDS, SA_STRAIGHT
+from acslwl_jax.vocab import N_SA, OBS_CARDS, SA_STRAIGHT
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,10 +81,14 @@ class PhaseParams(NamedTuple):
 
 
 class SeedCarry(NamedTuple):
-    """What one seed carries from epoch to epoch."""
+    """What one seed carries from epoch to epoch.
+
+    EM's prior (the initial DDN) is not part of it: it never changes, so it is an argument of the
+    epoch, shared by all seeds (one copy) or given per seed (``priors_per_seed``).
+    """
 
     model: ddn_lib.DDN  # the current DDN
-    prior: ddn_lib.DDN  # the initial DDN (EM's prior and fallback)
+    policy: ddn_lib.Policy  # the MEU decision of every state under ``model`` (the next epoch's policy)
     hv_on: Array  # bool: the hidden variable has been added
     detect_epoch: Array  # int32: epoch whose detection added the HV (-1: none yet)
     related: Array  # bool[4]: the HV's parents = children (XM)
@@ -150,12 +154,15 @@ def trace_transitions(trace: rollout.Trace) -> em.Transitions:
                           trace.active, first)
 
 
-def init_carry(prior: ddn_lib.DDN, static: Static) -> SeedCarry:
-    """The carry of one seed before its first epoch."""
+def init_carry(prior: ddn_lib.DDN, static: Static, w: utility.Utility = utility.PAPER_UTILITY,
+               policy: ddn_lib.Policy | None = None) -> SeedCarry:
+    """The carry of one seed before its first epoch: the model is ``prior``, its policy under the
+    utility weights ``w`` (or ``policy``, when the caller computed it once for all seeds)."""
     dtype = prior.hv.dtype
     visits = em.visit_counts(empty_transitions(1), dtype)
     counts = em.zero_counts(dtype) if static.em_data == "posterior" else None
-    return SeedCarry(prior, prior, jnp.array(False), jnp.array(-1, jnp.int32), jnp.zeros(4, bool),
+    policy = ddn_lib.policy_of(prior, w) if policy is None else policy
+    return SeedCarry(prior, policy, jnp.array(False), jnp.array(-1, jnp.int32), jnp.zeros(4, bool),
                      jnp.array(False), empty_transitions(static.n_data), jnp.array(-1, jnp.int32),
                      visits, counts, jnp.zeros(OBS_CARDS, dtype))
 
@@ -210,17 +217,14 @@ def floor_invariant(trace: rollout.Trace, alpha) -> dict:
     )
 
 
-def policy_actions(model: ddn_lib.DDN) -> Array:
-    """MEU action (flat index sf * 11 + sa) of every state x_t. int32[5, 11, 2, 2]."""
-    tables = ddn_lib.step_tables(model)
-    grid = jnp.stack(jnp.meshgrid(*(jnp.arange(k) for k in (5, 11, 2, 2)), indexing="ij"), -1)
-    flat = grid.reshape(-1, 4)
-    action, _ = jax.vmap(lambda x: ddn_lib.argmax_action(ddn_lib.expected_utility_from_tables(tables, x)))(flat)
-    return (action[:, 0] * 11 + action[:, 1]).reshape(5, 11, 2, 2)
+def policy_actions(policy: ddn_lib.Policy) -> Array:
+    """MEU action (flat index sf * 11 + sa) of every state x_t of a :class:`~acslwl_jax.model.ddn.Policy`.
+    int32[5, 11, 2, 2]."""
+    return policy.action[..., 0] * N_SA + policy.action[..., 1]
 
 
-def policy_change(new: ddn_lib.DDN, old: ddn_lib.DDN, visited: Array) -> Array:
-    """Share of the ``visited`` states (bool[5, 11, 2, 2]) whose MEU action differs between two DDNs."""
+def policy_change(new: ddn_lib.Policy, old: ddn_lib.Policy, visited: Array) -> Array:
+    """Share of the ``visited`` states (bool[5, 11, 2, 2]) whose MEU action differs between two policies."""
     changed = (policy_actions(new) != policy_actions(old)) & visited
     return jnp.sum(changed) / jnp.maximum(jnp.sum(visited), 1)
 
@@ -252,24 +256,49 @@ def summarise(trace: rollout.Trace, related: Array, alpha=0.05, fence_x=4.5) -> 
     )
 
 
-def epoch_step(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, static: Static):
-    """One epoch of one seed: rollout, detection, structure, EM.
+class Pending(NamedTuple):
+    """One seed's epoch after the rollout and before EM (:func:`observe_epoch`)."""
 
-    Args:
-      carry: the seed's :class:`SeedCarry`.
-      key: the seed's PRNG key; this epoch uses ``fold_in(key, epoch)``.
-      epoch: int32 scalar epoch index.
-      params: numeric parameters; static: the static configuration.
+    key_em: Array  # PRNG key of this epoch's fit
+    learning: Array  # bool: the seed had not stopped at the start of the epoch
+    add: Array  # bool: this epoch adds the HV
+    hv_on: Array  # bool: the HV is on after this epoch's structure step
+    mask: Array  # bool[4]: the HV's parents = children (XM)
+    run_em: Array  # bool: EM runs at the end of this epoch (learning and HV on)
+    new: em.Transitions  # this epoch's transitions (t_max)
+    visits: em.Visits  # visit counts of this epoch's transitions
+
+
+class FitOutcome(NamedTuple):
+    """What EM at the end of an epoch gives one seed (:func:`fit_epoch`; :func:`no_fit` without EM)."""
+
+    model: ddn_lib.DDN  # the fitted DDN (the current one without EM)
+    policy: ddn_lib.Policy  # its MEU decisions
+    iterations: Array  # int32: EM iterations (0 without EM)
+    loglik: Array  # float: final weighted complete-data log-likelihood (0 without EM)
+    marginal_loglik: Array  # float: weighted marginal log-likelihood (0 without EM)
+    change: Array  # float: largest CPT change (0 without EM)
+    visited_tv: Array  # float: em.visited_tv against the current model (-1 without EM)
+    policy_change: Array  # float: share of visited states whose MEU action changed (-1 without EM)
+    counts: em.Counts | None  # em.data=posterior: the counts with this fit's joined
+    em_visits: Array  # float[5, 11, 2, 2]: transitions per state x_t in the data of the last fit
+
+
+def observe_epoch(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, static: Static):
+    """Steps 1-3 of one seed's epoch: rollout with the carried policy, detection, structure, EM data.
 
     Returns:
-      ``(carry, summary, trace)``: the next carry, an :class:`EpochSummary` and the epoch's trace.
+      ``(trace, stats, pending)``: the epoch's trace, its summary columns (a dict of scalars and
+      short vectors) and the :class:`Pending` state that :func:`fit_epoch` and
+      :func:`finish_epoch` take.
     """
     key_epoch = jax.random.fold_in(key, epoch)
     key_roll, key_em = jax.random.split(key_epoch)
     if static.env_kind == "model_world":
-        trace = world.world_rollout(key_roll, carry.model, params.world, params.rollout, static.t_max)
+        trace = world.world_rollout(key_roll, carry.model, params.world, params.rollout, static.t_max,
+                                    policy=carry.policy)
     else:
-        trace = rollout.rollout(key_roll, carry.model, params.rollout, static.t_max)
+        trace = rollout.rollout(key_roll, carry.model, params.rollout, static.t_max, carry.policy)
     related = detection.related_variables(trace.reject, trace.s, trace.latent, params.rollout.alpha,
                                           test=static.test, min_rejections=static.min_rejections,
                                           pooled_critical=params.rollout.pooled_critical)
@@ -282,64 +311,122 @@ def epoch_step(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, 
     hv_on = carry.hv_on | add
     mask = jnp.where(add, related, carry.related)
 
-    # EM data: this epoch, or every epoch so far.
     new = trace_transitions(trace)
-    if static.em_data == "cumulative":
-        start = epoch * static.t_max
-        data = jax.tree.map(lambda buf, d: jax.lax.dynamic_update_slice_in_dim(buf, d, start, 0),
-                            carry.data, new)
-    else:
-        data = new
+    visits = em.visit_counts(new, carry.model.hv.dtype)
+    pending = Pending(key_em, learning, add, hv_on, mask, learning & hv_on, new, visits)
+    return trace, stats, pending
 
-    fitted, result = em.fit(key_em, carry.prior, data, mask, mask, params.em, method=static.em_method,
+
+def epoch_data(buffer: em.Transitions, new: em.Transitions, epoch: Array, static: Static) -> em.Transitions:
+    """EM's data after an epoch (``em.data``): this epoch's ``new`` transitions (``epoch``,
+    ``posterior``), or the ``cumulative`` buffer of every epoch so far (``new`` written at
+    ``epoch * t_max``). Leaves [n_data, ...]."""
+    if static.em_data != "cumulative":
+        return new
+    start = epoch * static.t_max
+    return jax.tree.map(lambda buf, d: jax.lax.dynamic_update_slice_in_dim(buf, d, start, 0), buffer, new)
+
+
+def fit_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, prior: ddn_lib.DDN,
+              params: PhaseParams, static: Static) -> FitOutcome:
+    """Step 4 of one seed's epoch, as if EM runs: EM from ``prior`` on ``data`` (:func:`epoch_data`),
+    the new policy, and the convergence metrics against the current model (SPEC §5-§6)."""
+    mask = pending.mask
+    fitted, result = em.fit(pending.key_em, prior, data, mask, mask, params.em, method=static.em_method,
                             init=static.em_init, max_iters=static.em_max_iters,
                             update_hv0=static.em_update_hv0, steps=static.em_steps,
                             learning_rate=static.em_learning_rate, track_objective=False,
                             extra=carry.counts, hv_estimator=static.em_hv_estimator)
-    run_em = learning & hv_on
-    model = jax.tree.map(lambda a, b: jnp.where(run_em, a, b), fitted, carry.model)
+    dtype = fitted.hv.dtype
     counts = carry.counts
+    fit_visits = em.visit_counts(data, dtype).hv  # the states the fit saw (claim 3)
     if static.em_data == "posterior":
         # This fit's counts under its final imputation join the prior of the next fit.
-        weights = em.transition_weights(data.utility, data.valid, data.first).astype(model.hv.dtype)
-        fit_counts = em.sufficient_counts(data, weights, result.hv_assign, model.hv.dtype)
-        counts = jax.tree.map(lambda c, f: jnp.where(run_em, c + f, c), carry.counts, fit_counts)
-
-    # Convergence between epochs (SPEC §6): every metric is reported, experiment.stop picks one.
-    visits = em.visit_counts(new, model.hv.dtype)
-    fit_visits = em.visit_counts(data, model.hv.dtype).hv  # the states the fit saw (claim 3)
-    if static.em_data == "posterior":
+        weights = em.transition_weights(data.utility, data.valid, data.first).astype(dtype)
+        fit_counts = em.sufficient_counts(data, weights, result.hv_assign, dtype)
+        counts = jax.tree.map(lambda c, f: c + f, carry.counts, fit_counts)
         fit_visits = fit_visits + carry.counts.hv_total
-    change = jnp.where(run_em, em.max_parameter_change(model, carry.model), 0.0)
-    tv = jnp.where(run_em, em.visited_tv(model, carry.model, carry.visits, visits), -1.0)
-    visited_states = (carry.visits.hv > 0) | (visits.hv > 0)
-    pol = jnp.where(run_em, policy_change(model, carry.model, visited_states), -1.0)
+    policy = ddn_lib.policy_of(fitted, params.rollout.utility)
+    visited_states = (carry.visits.hv > 0) | (pending.visits.hv > 0)
+    return FitOutcome(
+        model=fitted, policy=policy, iterations=result.iterations.astype(jnp.int32),
+        loglik=result.final_loglik, marginal_loglik=result.marginal_loglik,
+        change=em.max_parameter_change(fitted, carry.model),
+        visited_tv=em.visited_tv(fitted, carry.model, carry.visits, pending.visits),
+        policy_change=policy_change(policy, carry.policy, visited_states).astype(dtype),
+        counts=counts, em_visits=fit_visits,
+    )
+
+
+def no_fit(carry: SeedCarry) -> FitOutcome:
+    """The :class:`FitOutcome` of a seed without EM this epoch: nothing changes."""
+    dtype = carry.model.hv.dtype
+    zero = jnp.zeros((), dtype)
+    return FitOutcome(carry.model, carry.policy, jnp.zeros((), jnp.int32), zero, zero, zero,
+                      jnp.full((), -1.0, dtype), jnp.full((), -1.0, dtype), carry.counts, carry.em_visits)
+
+
+def finish_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, fit: FitOutcome, stats: dict,
+                 epoch: Array, params: PhaseParams, static: Static):
+    """Step 5 of one seed's epoch: the stopping rule (SPEC §6), the next carry and the summary row.
+
+    Elementwise selections only (no arithmetic that could round differently under another
+    batching), so the batched epoch applies it with a plain ``vmap``.
+
+    Returns:
+      ``(carry, summary)``: the next :class:`SeedCarry` and the :class:`EpochSummary`.
+    """
+    run_em = pending.run_em
     if static.stop == "visited_tv":
-        metric, converged = tv, tv < params.epoch_tol
+        metric, converged = fit.visited_tv, fit.visited_tv < params.epoch_tol
     elif static.stop == "max_change":
-        metric, converged = change, change < params.epoch_tol
+        metric, converged = fit.change, fit.change < params.epoch_tol
     elif static.stop == "policy":
-        metric, converged = pol, pol <= 0.0
+        metric, converged = fit.policy_change, fit.policy_change <= 0.0
     else:
         raise ValueError(f"experiment.stop must be visited_tv, max_change or policy, got {static.stop!r}")
     metric = jnp.where(run_em, metric, -1.0)
     # A seed stops after a fit made with the HV already on (the first fit compares with no HV).
-    stop_now = learning & carry.hv_on & run_em & converged
+    stop_now = pending.learning & carry.hv_on & run_em & converged
     stopped = carry.stopped | stop_now
 
     summary = EpochSummary(
-        epoch_active=learning, hv_active=carry.hv_on, hv_added=add, em_ran=run_em,
-        em_iterations=jnp.where(run_em, result.iterations, 0).astype(jnp.int32),
-        em_loglik=jnp.where(run_em, result.final_loglik, 0.0),
-        em_marginal_loglik=jnp.where(run_em, result.marginal_loglik, 0.0),
-        cpt_change=change, stopped=stopped, visited_tv=tv, policy_change=pol, stop_metric=metric,
-        **stats,
+        epoch_active=pending.learning, hv_active=carry.hv_on, hv_added=pending.add, em_ran=run_em,
+        em_iterations=fit.iterations, em_loglik=fit.loglik, em_marginal_loglik=fit.marginal_loglik,
+        cpt_change=fit.change, stopped=stopped, visited_tv=fit.visited_tv, policy_change=fit.policy_change,
+        stop_metric=metric, **stats,
     )
-    new_carry = SeedCarry(model, carry.prior, hv_on,
-                          jnp.where(add, epoch, carry.detect_epoch).astype(jnp.int32), mask, stopped,
-                          data if static.em_data == "cumulative" else carry.data,
-                          jnp.where(stop_now, epoch, carry.stop_epoch).astype(jnp.int32), visits, counts,
-                          jnp.where(run_em, fit_visits, carry.em_visits))
+    new_carry = SeedCarry(fit.model, fit.policy, pending.hv_on,
+                          jnp.where(pending.add, epoch, carry.detect_epoch).astype(jnp.int32), pending.mask,
+                          stopped, data if static.em_data == "cumulative" else carry.data,
+                          jnp.where(stop_now, epoch, carry.stop_epoch).astype(jnp.int32), pending.visits,
+                          fit.counts, fit.em_visits)
+    return new_carry, summary
+
+
+def epoch_step(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, static: Static,
+               prior: ddn_lib.DDN):
+    """One epoch of one seed: rollout, detection, structure, EM, stopping (steps 1-5 above).
+
+    The per-seed definition: EM is computed and selected by ``run_em``. The batched epoch
+    (:func:`make_batched_epoch`) gives every seed the same numbers but runs EM only for the seeds
+    that need it (:func:`compacted`).
+
+    Args:
+      carry: the seed's :class:`SeedCarry`.
+      key: the seed's PRNG key; this epoch uses ``fold_in(key, epoch)``.
+      epoch: int32 scalar epoch index.
+      params: numeric parameters; static: the static configuration.
+      prior: EM's prior, the seed's initial DDN.
+
+    Returns:
+      ``(carry, summary, trace)``: the next carry, an :class:`EpochSummary` and the epoch's trace.
+    """
+    trace, stats, pending = observe_epoch(carry, key, epoch, params, static)
+    data = epoch_data(carry.data, pending.new, epoch, static)
+    fit = jax.tree.map(lambda a, b: jnp.where(pending.run_em, a, b),
+                       fit_epoch(carry, pending, data, prior, params, static), no_fit(carry))
+    new_carry, summary = finish_epoch(carry, pending, data, fit, stats, epoch, params, static)
     return new_carry, summary, trace
 
 
@@ -377,26 +464,84 @@ def blocked(fn: Callable) -> Callable:
     return run
 
 
-def make_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None = None) -> Callable:
-    """Jitted epoch over seeds: (carry[n], key[n], epoch, params) -> (carry, summary, trace).
+def compacted(fn: Callable, flags: Array, mapped, *shared, default):
+    """``fn`` for the flagged seeds only, in blocks of :data:`LANES`: the rows of ``default`` elsewhere.
+
+    The flagged seeds (bool[n]) are gathered, in seed order, into ``ceil(sum(flags) / LANES)``
+    vmapped blocks (a ``lax.fori_loop`` with that many trips), and each block's rows are written
+    back into ``default`` (a pytree of arrays with leading axis n). A seed's numbers do not depend
+    on which seeds share its block (every lane of a block takes XLA's same vectorised path, and
+    under the AVX pin elementwise rounding does not depend on the lane), so the result equals
+    ``where(flags, vmap(fn)(mapped), default)`` bit for bit, at the cost of the flagged seeds only
+    (e.g. EM after most seeds stopped). ``mapped`` leaves have leading axis n; ``shared`` are
+    broadcast.
+
+    Returns:
+      a pytree like ``default``.
+    """
+    n = flags.shape[0]
+    order = jnp.argsort(~flags, stable=True)  # flagged seeds first, in seed order
+    n_blocks = (jnp.sum(flags).astype(jnp.int32) + LANES - 1) // LANES
+    order = jnp.concatenate([order, order[:LANES]])  # room for a whole last block (never written)
+    valid_sorted = jnp.arange(n + LANES) < jnp.sum(flags)  # the flagged positions of ``order``
+
+    def body(b, out):
+        ids = jax.lax.dynamic_slice_in_dim(order, b * LANES, LANES)
+        valid = jax.lax.dynamic_slice_in_dim(valid_sorted, b * LANES, LANES)
+        args = jax.tree.map(lambda a: a[ids], mapped)
+        res = jax.vmap(lambda m: fn(*m, *shared))(args)
+
+        def put(o, r):
+            v = valid.reshape((LANES,) + (1,) * (r.ndim - 1))
+            return o.at[ids].set(jnp.where(v, r, o[ids]))
+
+        return jax.tree.map(put, out, res)
+
+    return jax.lax.fori_loop(0, n_blocks, body, default)
+
+
+def make_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None = None, *,
+                       prior_per_seed: bool = False, with_trace: bool = True) -> Callable:
+    """Jitted epoch over seeds: ``(carry[n], key[n], epoch, params, prior) -> (carry, summary, trace)``.
+
+    Per seed it computes :func:`epoch_step`: the rollout, detection and summaries run for every
+    seed (:func:`blocked`), EM and the new policy only for the seeds that fit this epoch
+    (:func:`compacted`), so stopped seeds cost a rollout. ``prior`` is one DDN shared by all seeds,
+    or (``prior_per_seed``) a stack with leading axis n. ``with_trace=False`` returns ``None`` for
+    the trace (the chunks without traced seeds: no per-step arrays leave the epoch).
 
     ``n`` must be a multiple of :data:`LANES` (see :func:`blocked`). With a 1-D ``mesh`` (axis
     ``"seeds"``) the seed axis is split over its devices with ``jax.shard_map``: each device runs
     its own blocks, so ``n`` must be a multiple of ``LANES * mesh.size`` and every seed gives the
     same bits as on one device.
     """
-    step = blocked(lambda carry, key, epoch, params: epoch_step(carry, key, epoch, params, static))
+    observe = blocked(lambda carry, key, epoch, params: observe_epoch(carry, key, epoch, params, static))
 
-    def fn(carry, keys, epoch, params):
-        return step((carry, keys), epoch, params)
+    def fit_one(carry, pending, data, prior, params):
+        return fit_epoch(carry, pending, data, prior, params, static)
+
+    def fn(carry, keys, epoch, params, prior):
+        trace, stats, pending = observe((carry, keys), epoch, params)
+        # The EM buffer is updated in place (the carry is donated), not copied through the blocks.
+        data = jax.vmap(lambda buf, new: epoch_data(buf, new, epoch, static))(carry.data, pending.new)
+        default = jax.vmap(no_fit)(carry)
+        if prior_per_seed:
+            fit = compacted(fit_one, pending.run_em, (carry, pending, data, prior), params, default=default)
+        else:
+            fit = compacted(lambda c, p, d, q, prm: fit_one(c, p, d, q, prm), pending.run_em,
+                            (carry, pending, data), prior, params, default=default)
+        new_carry, summary = jax.vmap(lambda c, p, d, f, st: finish_epoch(c, p, d, f, st, epoch, params, static))(
+            carry, pending, data, fit, stats)
+        return new_carry, summary, (trace if with_trace else None)
 
     if mesh is not None:
         from jax.sharding import PartitionSpec as P
 
-        fn = jax.shard_map(fn, mesh=mesh, in_specs=(P("seeds"), P("seeds"), P(), P()),
+        fn = jax.shard_map(fn, mesh=mesh,
+                           in_specs=(P("seeds"), P("seeds"), P(), P(), P("seeds") if prior_per_seed else P()),
                            out_specs=P("seeds"), check_vma=False)
-    # The carry (two DDNs per seed, 140 KB) is donated: the next carry reuses its buffers, so a chunk
-    # holds one carry, not two (the caller never reads a carry it passed in).
+    # The carry (a DDN, its policy and the EM data per seed) is donated: the next carry reuses its
+    # buffers, so a chunk holds one carry, not two (the caller never reads a carry it passed in).
     return jax.jit(fn, donate_argnums=0)
 
 
@@ -424,7 +569,7 @@ class BatchResult(NamedTuple):
     """Host-side (numpy) results of a batch; leading axes (n_seeds, max_epochs)."""
 
     summary: EpochSummary  # each field [n_seeds, max_epochs, ...]
-    final: SeedCarry  # the final carry per seed, [n_seeds, ...] (data and prior are None)
+    final: SeedCarry  # the final carry per seed, [n_seeds, ...] (data, policy and counts are None)
     traces: rollout.Trace  # [n_traced, max_epochs, t_max, ...] of the first trace_seeds seeds
     timings: Phase2Timings | None  # None in the per-chunk results given to a sink
     seed_start: int = 0  # global index of row 0 (``experiment.seed_start``)
@@ -468,7 +613,11 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
     chunk = padded_size(batch.chunk_size or (n_seeds + batch.seed_start % LANES),
                         LANES * n_dev)
     n_traced = min(batch.trace_seeds, n_seeds)
-    batched = make_batched_epoch(static, mesh)
+    shared_prior = priors_per_seed is None
+    # Chunks holding traced seeds return the epoch's trace; the others do not (no per-step arrays).
+    batched = make_batched_epoch(static, mesh, prior_per_seed=not shared_prior, with_trace=False)
+    batched_traced = (make_batched_epoch(static, mesh, prior_per_seed=not shared_prior, with_trace=True)
+                      if n_traced else batched)
     if mesh is not None:
         from jax.sharding import NamedSharding
         from jax.sharding import PartitionSpec as P
@@ -477,8 +626,19 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
         if with_control:
             control_params = jax.device_put(control_params, NamedSharding(mesh, P()))
         put = lambda tree: jax.device_put(tree, NamedSharding(mesh, P("seeds")))  # noqa: E731
+        put_shared = lambda tree: jax.device_put(tree, NamedSharding(mesh, P()))  # noqa: E731
     else:
-        put = lambda tree: tree  # noqa: E731
+        put = put_shared = lambda tree: tree  # noqa: E731
+    w = params.rollout.utility
+    if shared_prior:
+        # One prior for all seeds (EM's prior is an argument of the epoch, not per-seed state) and
+        # its policy, computed once.
+        prior_policy = jax.jit(ddn_lib.policy_of, static_argnums=1)(prior, w)
+        prior_arg = put_shared(prior)
+        # Built inside jit: every leaf its own buffer (the carry is donated to the epoch).
+        init_chunk = jax.jit(jax.vmap(lambda _: init_carry(prior, static, w, prior_policy)))
+    else:
+        init_chunk = jax.jit(jax.vmap(lambda q: init_carry(q, static, w)))
 
     # Global seed indices: the run holds [start, start + n_seeds). Blocks of LANES seeds must start
     # at multiples of LANES (a seed's lane is its global index % LANES, see ``blocked``), so the
@@ -499,33 +659,32 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
         lo, hi = c * chunk, min((c + 1) * chunk, total)
         a, b = max(pre - lo, 0), hi - lo
         keys = seed_keys(batch.seed, base + lo, base + lo + chunk)
-        if priors_per_seed is not None:
+        if not shared_prior:
             idx = np.clip(np.arange(lo, lo + chunk) - pre, 0, n_seeds - 1)
-            chunk_prior = jax.tree.map(lambda a, idx=idx: a[idx], priors_per_seed)
-            carry = jax.vmap(init_carry, in_axes=(0, None))(chunk_prior, static)
+            chunk_prior = put(jax.tree.map(lambda a, idx=idx: a[idx], priors_per_seed))
+            carry = init_chunk(chunk_prior)
+            prior_arg = chunk_prior
         else:
-            carry = jax.vmap(lambda _: init_carry(prior, static))(jnp.arange(chunk))
-        # The carry is donated to the jitted epoch, so no two of its leaves may share a buffer; the
-        # initial model is the prior itself: give it its own buffers.
-        carry = carry._replace(model=jax.tree.map(lambda m, q: jnp.copy(m) if m is q else m,
-                                                  carry.model, carry.prior))
+            carry = init_chunk(jnp.arange(chunk))
         keys, carry = put(keys), put(carry)
+        # Traced seeds: the run's first n_traced, local [pre, pre + n_traced).
+        ta, tb = a, min(pre + n_traced, hi) - lo
+        epoch_fn = batched_traced if tb > ta else batched
         chunk_control = None
         if with_control:
             # Epoch 0 of the same seeds (same keys, same initial carry) without the fence, on a copy
             # of the initial carry (the jitted epoch consumes its carry: donate_argnums).
             t_call = time.perf_counter()
-            _, ctrl, _ = batched(jax.tree.map(jnp.copy, carry), keys, jnp.asarray(0, jnp.int32), control_params)
+            _, ctrl, _ = epoch_fn(jax.tree.map(jnp.copy, carry), keys, jnp.asarray(0, jnp.int32), control_params,
+                                  prior_arg)
             chunk_control = jax.device_get(jax.tree.map(lambda x, a=a, b=b: x[a:b, None], ctrl))
             del ctrl
             if compile_s is None:
                 compile_s = time.perf_counter() - t_call
         per_epoch, trace_epochs = [], []
-        # Traced seeds: the run's first n_traced, local [pre, pre + n_traced).
-        ta, tb = a, min(pre + n_traced, hi) - lo
         for e in range(static.max_epochs):
             t_call = time.perf_counter()
-            carry, summary, trace = batched(carry, keys, jnp.asarray(e, jnp.int32), params)
+            carry, summary, trace = epoch_fn(carry, keys, jnp.asarray(e, jnp.int32), params, prior_arg)
             summary = jax.device_get(jax.tree.map(lambda x, a=a, b=b: x[a:b], summary))
             if compile_s is None:
                 compile_s = time.perf_counter() - t_call
@@ -536,12 +695,13 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
                 progress(c * static.max_epochs + e + 1, total_units,
                          f"seeds {base + lo + a}-{base + hi - 1} epoch {e + 1}/{static.max_epochs}")
         chunk_summary = jax.tree.map(lambda *x: np.stack(x, axis=1), *per_epoch)
-        # The final carry without the data buffer, the prior (the initial model, 70 KB a seed) and
-        # the posterior counts.
+        # The final carry without the data buffer, the policy and the posterior counts.
         chunk_final = jax.device_get(jax.tree.map(lambda x, a=a, b=b: x[a:b],
-                                                  carry._replace(data=None, prior=None, counts=None)))
+                                                  carry._replace(data=None, policy=None, counts=None)))
         chunk_trace = jax.tree.map(lambda *x: np.stack(x, axis=1), *trace_epochs) if trace_epochs else None
         del carry, per_epoch, trace_epochs, trace, summary
+        if not shared_prior:
+            del chunk_prior, prior_arg
         if sink is not None:
             sink(BatchResult(chunk_summary, chunk_final, chunk_trace, None, base + lo + a, chunk_control))
             # On CPU the host arrays are views of the device buffers: drop them before the next

@@ -159,14 +159,20 @@ def step_surprises_from_tables(tables: ddn_lib.StepTables, x, action, x_next, me
     )
 
 
-def rollout(key: Array, model: ddn_lib.DDN, params: RolloutParams, t_max: int) -> Trace:
+def rollout(key: Array, model: ddn_lib.DDN, params: RolloutParams, t_max: int,
+            policy: ddn_lib.Policy | None = None) -> Trace:
     """Run one epoch of one agent from the start state.
+
+    The model is fixed during the epoch, so the MEU decision of each of the 220 states x_t is
+    computed once (:func:`~acslwl_jax.model.ddn.policy_table`) and each step looks its row up.
 
     Args:
       key: PRNG key of this (seed, epoch); step t uses ``fold_in(key, t)``.
       model: the agent's DDN (fixed during the epoch).
       params: rollout parameters.
       t_max: static number of steps.
+      policy: the model's :class:`~acslwl_jax.model.ddn.Policy` under ``params.utility`` when the
+        caller has it already (the phase-2 loop carries it); None computes it.
 
     Returns:
       the epoch's :class:`Trace`, each field with leading axis ``t_max``.
@@ -174,12 +180,14 @@ def rollout(key: Array, model: ddn_lib.DDN, params: RolloutParams, t_max: int) -
     env_params = params.env
     state0 = env_lib.reset(key, env_params)
     tables = ddn_lib.step_tables(model, params.utility)  # the model is fixed during the epoch
+    if policy is None:
+        policy = ddn_lib.policy_table(tables, params.utility)
 
     def body(state, t):
         key_act, key_env = jax.random.split(jax.random.fold_in(key, t))
         active = jnp.logical_not(state.done)
         x = spaces.discretize_observation(env_lib.observe(state, env_params), env_params)
-        action, meu = ddn_lib.argmax_action(ddn_lib.expected_utility_from_tables(tables, x, params.utility))
+        action, meu = ddn_lib.lookup(policy, x)
         value = spaces.action_to_continuous(key_act, action)
         new_state, info = env_lib.step(key_env, state, value, env_params)
         x_next = spaces.discretize_observation(env_lib.observe(new_state, env_params), env_params)

@@ -267,7 +267,7 @@ def sample_transition(key: Array, truth: ddn_lib.DDN, x: Array, action: Array):
 
 def world_rollout_with_latent(key: Array, model: ddn_lib.DDN, world: WorldParams,
                               params: rollout_lib.RolloutParams, t_max: int, *,
-                              episodic: bool = True):
+                              episodic: bool = True, policy: ddn_lib.Policy | None = None):
     """:func:`world_rollout` that also returns the true latent of every step.
 
     Returns:
@@ -278,23 +278,26 @@ def world_rollout_with_latent(key: Array, model: ddn_lib.DDN, world: WorldParams
     x0 = jnp.asarray(world.start_x, jnp.int32)
     done0 = jnp.zeros((), bool)
     dtype = jnp.result_type(float)
+    tables = ddn_lib.step_tables(model, params.utility)  # the model is fixed during the epoch
+    if policy is None:
+        policy = ddn_lib.policy_table(tables, params.utility)
 
     def body(carry, t):
         x, done = carry
         key_act, key_world = jax.random.split(jax.random.fold_in(key, t))
         active = jnp.logical_not(done)
-        action, meu = ddn_lib.select_action(model, x, params.utility)
+        action, meu = ddn_lib.lookup(policy, x)
         value = spaces.action_to_continuous(key_act, action)
         sampled, latent = sample_transition(key_world, truth, x, action)
         x_next = jnp.where(active, sampled, x)
         reached = active & (x_next[0] == 0) & (x_next[3] == 1) & episodic
         new_done = done | reached
-        stats = rollout_lib.step_surprises(model, x, action, x_next, meu, params)
+        stats = rollout_lib.step_surprises_from_tables(tables, x, action, x_next, meu, params)
         zeros2 = jnp.zeros((2,), dtype)
         out = rollout_lib.Trace(
             pos=zeros2, pos_next=zeros2, x=x, x_next=x_next, action=action,
             action_value=value, bumped=jnp.zeros((), bool), utility=stats.utility, meu=meu,
-            c_u=stats.c_u, ip_hv=stats.ip_hv, hv_prob=ddn_lib.hv_probability(model, x),
+            c_u=stats.c_u, ip_hv=stats.ip_hv, hv_prob=tables.hv[x[0], x[1], x[2], x[3]],
             c_s=stats.c_s, s=stats.s, p_value=stats.p_value,
             reject=stats.reject & active, latent=stats.latent & active, active=active,
             reached=new_done, p_obs=stats.p_obs, p_u_obs=stats.p_u_obs,
@@ -307,12 +310,12 @@ def world_rollout_with_latent(key: Array, model: ddn_lib.DDN, world: WorldParams
 
 def world_rollout(key: Array, model: ddn_lib.DDN, world: WorldParams,
                   params: rollout_lib.RolloutParams, t_max: int, *,
-                  episodic: bool = True) -> rollout_lib.Trace:
+                  episodic: bool = True, policy: ddn_lib.Policy | None = None) -> rollout_lib.Trace:
     """One epoch of one agent in the model world (drop-in for :func:`acslwl_jax.engine.rollout.rollout`).
 
     Each step t (key ``fold_in(key, t)``, split into ``key_act, key_world``): x_t from the
     carried observation (``world.start_x`` at t = 0); the MEU action of the agent's ``model``
-    (``ddn.select_action``); its continuous value (``spaces.action_to_continuous``, for the
+    (its :class:`~acslwl_jax.model.ddn.Policy`, ``policy`` when given); its continuous value (``spaces.action_to_continuous``, for the
     record only); L_t and x_{t+1} sampled from ``world.truth`` (:func:`sample_transition`); the
     surprise statistics of the outcome under ``model`` (``rollout.step_surprises``). The episode
     ends when ``D' = 0`` and ``TVF' = 1``; later steps are masked and keep x.
@@ -329,7 +332,7 @@ def world_rollout(key: Array, model: ddn_lib.DDN, world: WorldParams,
       the epoch's :class:`~acslwl_jax.engine.rollout.Trace` (leading axis t_max); ``pos``,
       ``pos_next`` are zeros and ``bumped`` is False.
     """
-    return world_rollout_with_latent(key, model, world, params, t_max, episodic=episodic)[0]
+    return world_rollout_with_latent(key, model, world, params, t_max, episodic=episodic, policy=policy)[0]
 
 
 # --------------------------------------------------------------------------------------------

@@ -558,6 +558,45 @@ def argmax_action(eu) -> tuple:
     return action, meu
 
 
+class Policy(NamedTuple):
+    """The MEU decision of every state x_t under one model (eq:MEU): a lookup table for an epoch.
+
+    The model is fixed during an epoch and the decision depends on x_t only, so the 220 decisions
+    are computed once (:func:`policy_table`) and the step loop gathers its row. Leading axes
+    (5, 11, 2, 2) are x_t = (D, HA, BT, TVF); a seed axis comes first when vmapped.
+    """
+
+    action: Array  # int32[5, 11, 2, 2, 2]: a*(x_t) = (sf, sa), ties to the lowest flat index
+    meu: Array  # float[5, 11, 2, 2]: MEU(x_t) = EU(a*(x_t))
+
+
+def policy_table(tables: StepTables, w: _u.Utility = _u.PAPER_UTILITY) -> Policy:
+    """:class:`Policy` of the model behind ``tables`` (``step_tables(model, w)``): for every x_t,
+    ``a*(x_t) = argmax_a EU(a | x_t)`` and ``MEU(x_t)`` (eq:MEU), each entry the same EU row as
+    :func:`expected_utility_from_tables` gives for that x_t."""
+    # The EU rows of all 220 states at once, by broadcasting over x_t = (d, ha, bt, tvf) the same
+    # elementwise operations, in the same order, as expected_utility_from_tables (same bits).
+    good = (tables.depth[:, None, None, None] + tables.heading[None, :, None, None]
+            + (w.tvf * tables.tvf1)[None, None, None, :])  # [5, 11, 1, 2, 5, 11, 2]
+    p_bt0 = tables.bt0[None, None, :, None]  # [1, 1, 2, 1, 5, 11, 2]
+    eu_h = p_bt0 * good + (1.0 - p_bt0) * w.bump  # [5, 11, 2, 2, 5, 11, 2]
+    ph = tables.hv[..., None, None]
+    eu = eu_h[..., 0] * (1.0 - ph) + eu_h[..., 1] * ph
+    eu = eu - jnp.asarray(w.tables().energy, dtype=eu.dtype)
+    action, meu = argmax_action(eu)
+    return Policy(action, meu)
+
+
+def policy_of(model: DDN, w: _u.Utility = _u.PAPER_UTILITY) -> Policy:
+    """:class:`Policy` of a model (:func:`policy_table` of its :func:`step_tables`)."""
+    return policy_table(step_tables(model, w), w)
+
+
+def lookup(policy: Policy, x) -> tuple:
+    """``(a*(x_t), MEU(x_t))`` of one observation from a :class:`Policy`: int32[2], float scalar."""
+    return policy.action[x[0], x[1], x[2], x[3]], policy.meu[x[0], x[1], x[2], x[3]]
+
+
 def select_action(model: DDN, x, w: _u.Utility = _u.PAPER_UTILITY) -> tuple:
     """MEU action (paper §5.1.1 eq:MEU): ``a* = argmax_a EU(a)``, ``MEU(t) = EU(a*)``.
 
