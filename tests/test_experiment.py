@@ -141,9 +141,9 @@ def test_batched_epoch_runs_em_only_where_needed_and_equals_the_per_seed_epoch(p
         epoch = jnp.asarray(e, jnp.int32)
         carry_a, sum_a, trace_a = batched(carry_a, keys, epoch, phase, prior_arg)
         carry_b, sum_b, trace_b = reference(carry_b, keys, epoch, phase, prior_arg)
-        for name, a, b in zip(sum_a._fields, sum_a, sum_b):
+        for name, a, b in zip(sum_a._fields, sum_a, sum_b, strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f"epoch {e} {name}")
-        for a, b in zip(jax.tree.leaves(carry_a), jax.tree.leaves(carry_b)):
+        for a, b in zip(jax.tree.leaves(carry_a), jax.tree.leaves(carry_b), strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f"epoch {e} carry")
         np.testing.assert_array_equal(np.asarray(trace_a.c_u), np.asarray(trace_b.c_u))
         fitting.append(float(np.mean(sum_a.em_ran)))
