@@ -316,8 +316,9 @@ def world_rollout(key: Array, model: ddn_lib.DDN, world: WorldParams,
     Each step t (key ``fold_in(key, t)``, split into ``key_act, key_world``): x_t from the
     carried observation (``world.start_x`` at t = 0); the MEU action of the agent's ``model``
     (its :class:`~acslwl_jax.model.ddn.Policy`, ``policy`` when given); its continuous value
-    (``spaces.action_to_continuous``, for the record only); L_t and x_{t+1} sampled from ``world.truth`` (:func:`sample_transition`); the
-    surprise statistics of the outcome under ``model`` (``rollout.step_surprises``). The episode
+    (``spaces.action_to_continuous``, for the record only); L_t and x_{t+1} sampled from
+    ``world.truth`` (:func:`sample_transition`); the surprise statistics of the outcome under
+    ``model`` (``rollout.step_surprises_from_tables``). The episode
     ends when ``D' = 0`` and ``TVF' = 1``; later steps are masked and keep x.
 
     Args:
