@@ -138,11 +138,16 @@ class EpochSummary(NamedTuple):
     cs_trimmed: Array  # float[5]: 10 % trimmed mean of the same
 
 
+#: Integer type of the categories (at most 11) held in the cumulative EM buffer: 18 B instead of 40 B
+#: of a transition's x, x' and action (widened back to int32 before EM reads them).
+BUFFER_INT = jnp.int8
+
+
 def empty_transitions(n: int) -> em.Transitions:
-    """An all-invalid EM data buffer of n transitions."""
+    """An all-invalid EM data buffer of n transitions (categories as :data:`BUFFER_INT`)."""
     return em.Transitions(
-        x=jnp.zeros((n, 4), jnp.int32), x_next=jnp.zeros((n, 4), jnp.int32),
-        action=jnp.zeros((n, 2), jnp.int32), ip_hv=jnp.zeros((n,), float),
+        x=jnp.zeros((n, 4), BUFFER_INT), x_next=jnp.zeros((n, 4), BUFFER_INT),
+        action=jnp.zeros((n, 2), BUFFER_INT), ip_hv=jnp.zeros((n,), float),
         utility=jnp.zeros((n,), float), valid=jnp.zeros((n,), bool), first=jnp.zeros((n,), bool),
     )
 
@@ -324,7 +329,14 @@ def epoch_data(buffer: em.Transitions, new: em.Transitions, epoch: Array, static
     if static.em_data != "cumulative":
         return new
     start = epoch * static.t_max
-    return jax.tree.map(lambda buf, d: jax.lax.dynamic_update_slice_in_dim(buf, d, start, 0), buffer, new)
+    return jax.tree.map(lambda buf, d: jax.lax.dynamic_update_slice_in_dim(buf, d.astype(buf.dtype), start, 0),
+                        buffer, new)
+
+
+def widen(data: em.Transitions) -> em.Transitions:
+    """EM data with int32 categories (the buffer stores them as :data:`BUFFER_INT`)."""
+    return data._replace(x=data.x.astype(jnp.int32), x_next=data.x_next.astype(jnp.int32),
+                         action=data.action.astype(jnp.int32))
 
 
 def fit_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, prior: ddn_lib.DDN,
@@ -332,6 +344,7 @@ def fit_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, prior: d
     """Step 4 of one seed's epoch, as if EM runs: EM from ``prior`` on ``data`` (:func:`epoch_data`),
     the new policy, and the convergence metrics against the current model (SPEC §5-§6)."""
     mask = pending.mask
+    data = widen(data)
     fitted, result = em.fit(pending.key_em, prior, data, mask, mask, params.em, method=static.em_method,
                             init=static.em_init, max_iters=static.em_max_iters,
                             update_hv0=static.em_update_hv0, steps=static.em_steps,
@@ -469,12 +482,15 @@ def compacted(fn: Callable, flags: Array, mapped, *shared, default):
 
     The flagged seeds (bool[n]) are gathered, in seed order, into ``ceil(sum(flags) / LANES)``
     vmapped blocks (a ``lax.fori_loop`` with that many trips), and each block's rows are written
-    back into ``default`` (a pytree of arrays with leading axis n). A seed's numbers do not depend
-    on which seeds share its block (every lane of a block takes XLA's same vectorised path, and
-    under the AVX pin elementwise rounding does not depend on the lane), so the result equals
-    ``where(flags, vmap(fn)(mapped), default)`` bit for bit, at the cost of the flagged seeds only
-    (e.g. EM after most seeds stopped). ``mapped`` leaves have leading axis n; ``shared`` are
-    broadcast.
+    back into ``default`` (a pytree of arrays with leading axis n), which is also the loop's state:
+    ``fn(current, *mapped, *shared)`` receives a seed's row of it as ``current`` (not yet written,
+    so still the default), so the caller can read e.g. the current model from there and the loop
+    updates one buffer in place instead of holding a copy. A seed's numbers do not depend on which
+    seeds share its block (every lane of a block takes XLA's same vectorised path, and under the
+    AVX pin elementwise rounding does not depend on the lane), so the result equals
+    ``where(flags, vmap(fn)(default, mapped), default)`` bit for bit, at the cost of the flagged
+    seeds only (e.g. EM after most seeds stopped). ``mapped`` leaves have leading axis n;
+    ``shared`` are broadcast.
 
     Returns:
       a pytree like ``default``.
@@ -489,13 +505,14 @@ def compacted(fn: Callable, flags: Array, mapped, *shared, default):
         ids = jax.lax.dynamic_slice_in_dim(order, b * LANES, LANES)
         valid = jax.lax.dynamic_slice_in_dim(valid_sorted, b * LANES, LANES)
         args = jax.tree.map(lambda a: a[ids], mapped)
-        res = jax.vmap(lambda m: fn(*m, *shared))(args)
+        current = jax.tree.map(lambda o: o[ids], out)
+        res = jax.vmap(lambda c, m: fn(c, *m, *shared))(current, args)
 
-        def put(o, r):
+        def put(o, c, r):
             v = valid.reshape((LANES,) + (1,) * (r.ndim - 1))
-            return o.at[ids].set(jnp.where(v, r, o[ids]))
+            return o.at[ids].set(jnp.where(v, r, c))
 
-        return jax.tree.map(put, out, res)
+        return jax.tree.map(put, out, current, res)
 
     return jax.lax.fori_loop(0, n_blocks, body, default)
 
@@ -517,7 +534,10 @@ def make_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None = None, *,
     """
     observe = blocked(lambda carry, key, epoch, params: observe_epoch(carry, key, epoch, params, static))
 
-    def fit_one(carry, pending, data, prior, params):
+    def fit_one(current, carry, pending, data, prior, params):
+        # The seed's current model, policy and counts come from the loop state (see compacted).
+        carry = carry._replace(model=current.model, policy=current.policy, counts=current.counts,
+                               em_visits=current.em_visits)
         return fit_epoch(carry, pending, data, prior, params, static)
 
     def fn(carry, keys, epoch, params, prior):
@@ -525,11 +545,12 @@ def make_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None = None, *,
         # The EM buffer is updated in place (the carry is donated), not copied through the blocks.
         data = jax.vmap(lambda buf, new: epoch_data(buf, new, epoch, static))(carry.data, pending.new)
         default = jax.vmap(no_fit)(carry)
+        rest = carry._replace(model=None, policy=None, counts=None, em_visits=None, data=None)
         if prior_per_seed:
-            fit = compacted(fit_one, pending.run_em, (carry, pending, data, prior), params, default=default)
+            fit = compacted(fit_one, pending.run_em, (rest, pending, data, prior), params, default=default)
         else:
-            fit = compacted(lambda c, p, d, q, prm: fit_one(c, p, d, q, prm), pending.run_em,
-                            (carry, pending, data), prior, params, default=default)
+            fit = compacted(lambda cur, c, p, d, q, prm: fit_one(cur, c, p, d, q, prm), pending.run_em,
+                            (rest, pending, data), prior, params, default=default)
         new_carry, summary = jax.vmap(lambda c, p, d, f, st: finish_epoch(c, p, d, f, st, epoch, params, static))(
             carry, pending, data, fit, stats)
         return new_carry, summary, (trace if with_trace else None)
