@@ -701,7 +701,7 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
             idx = np.clip(np.arange(lo, lo + chunk) - pre, 0, n_seeds - 1)
             chunk_prior = put(jax.tree.map(lambda a, idx=idx: a[idx], priors_per_seed))
             prior_arg = chunk_prior
-            new_carry = lambda: put(init_chunk(chunk_prior))  # noqa: E731
+            new_carry = lambda q=chunk_prior: put(init_chunk(q))  # noqa: E731
         else:
             new_carry = lambda: put(init_chunk(jnp.arange(chunk)))  # noqa: E731
         keys = put(keys)
