@@ -6,7 +6,7 @@ One process, one run, four measurements (the JSON fields are documented in bench
    ``--t-max`` steps: MEU, act, observe, surprises) with the hidden variable active (P(HV=1|x) > 0,
    every variable a parent and a child, one model per seed as in phase 2), for each ``--sizes``;
    AOT compile time, median (and min) of ``--reps`` timed calls after a warm-up call
-   (``block_until_ready``), peak RSS. The NumPy reference (``reference_numpy.py``: a Python loop
+   (``block_until_ready``), peak RSS. The NumPy reference (``acslwl_jax/reference/numpy_reference.py``: a Python loop
    over seeds, steps and the 55 actions) runs ``--ref-seeds`` x ``--t-max`` steps of the same model.
 2. **EM**: ``jit(vmap(em.fit_hard))`` on ``--em-seeds`` x ``--t-max`` transitions of paper-prior
    rollouts (full mask, tol 1e-6, max 100 iterations) against the NumPy Algorithm 1 loop on
@@ -694,7 +694,7 @@ def bench_reference_em(data: em.Transitions, n_ref: int, n_literal: int) -> dict
                                   FULL_MASK, FULL_MASK, 1.0, 1e-6, max_iters=100)
         lit = time.perf_counter() - t0
         out["literal"] = {"n_seeds": n_literal, "wall_s": lit, "per_seed_s": lit / n_literal}
-        print(f"  literal EM (tests/em_reference.py): {lit / n_literal * 1e3:.1f} ms/seed",
+        print(f"  literal EM (acslwl_jax.reference.numpy_reference.fit_hard): {lit / n_literal * 1e3:.1f} ms/seed",
               flush=True)
     return out
 
@@ -812,7 +812,7 @@ def print_tables(result: dict) -> None:
             lit = e["literal"]
             print(f"{'literal Algorithm 1':22s} {'loop':8s} {'-':>10s} "
                   f"{lit['per_seed_s'] * em0['n_seeds']:10.2f} {lit['per_seed_s'] * 1e6:10.1f} "
-                  f"{e['per_seed_s'] / lit['per_seed_s']:9.2f} {1.0:10.1f}  (tests/em_reference.py, "
+                  f"{e['per_seed_s'] / lit['per_seed_s']:9.2f} {1.0:10.1f}  (numpy_reference.fit_hard, "
                   f"on {lit['n_seeds']} seed(s), extrapolated)")
         print()
     if any(r["pipeline"] for r in result["runs"]):
@@ -864,7 +864,7 @@ def parse_args(argv=None):
     p.add_argument("--em-ref-seeds", type=int, default=None,
                    help="seeds of the NumPy EM (default 128)")
     p.add_argument("--em-literal-seeds", type=int, default=None,
-                   help="seeds of the literal pure-Python EM of tests/em_reference.py (default 1)")
+                   help="seeds of the literal pure-Python EM (acslwl_jax.reference.numpy_reference.fit_hard; default 1)")
     p.add_argument("--pgmpy-decisions", type=int, default=None,
                    help="decisions timed with pgmpy (benchmarks/pgmpy_decision.py, the [bench] "
                         "extra; default 20, smoke 1; 0 = skip)")
