@@ -1,0 +1,61 @@
+"""Wall time of phase 2 of the default experiment (every epoch: rollout, detection, EM, stopping).
+
+Times ``experiment.run_phase2`` on ``--seeds`` seeds with the default configuration (10 epochs of
+100 steps, em.data=cumulative, stop=visited_tv, the no-fence control), in memory, after a
+warm-up call that compiles; prints one JSON line: seeds, epochs, wall (median of ``--reps``),
+the first call (compile included), seed-epochs/s and seed-steps/s (``seeds * epochs * t_max``
+per second of the whole loop: EM, summaries and the control epoch included), and the per-epoch
+share of seeds that ran EM. Run it on two checkouts in the same session to compare engines::
+
+    python benchmarks/phase2.py --seeds 2048 --reps 3
+    (cd ../old-checkout && PYTHONPATH=$PWD python benchmarks/phase2.py --seeds 2048 --reps 3)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+
+import acslwl_jax  # noqa: F401  (the AVX pin before JAX starts)
+from acslwl_jax import params
+from acslwl_jax.config import load_config
+from acslwl_jax.engine import experiment
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seeds", type=int, default=2048)
+    p.add_argument("--reps", type=int, default=3)
+    p.add_argument("--out", default=None, help="also write the JSON here")
+    args = p.parse_args()
+    cfg = load_config(overrides={"experiment.n_seeds": args.seeds, "output.trace_seeds": 0})
+    static, phase, spec = params.phase2_inputs(cfg)
+    prior = params.paper_prior(cfg)
+    control = params.control_params(cfg, phase)
+
+    def once():
+        t0 = time.perf_counter()
+        batch = experiment.run_phase2(static, phase, spec, prior=prior, control_params=control)
+        return time.perf_counter() - t0, batch
+
+    first, batch = once()
+    walls = [once()[0] for _ in range(args.reps)]
+    wall = statistics.median(walls)
+    seed_epochs = args.seeds * static.max_epochs
+    out = {"n_seeds": args.seeds, "max_epochs": static.max_epochs, "t_max": static.t_max,
+           "first_call_s": first, "walls_s": walls, "wall_s": wall,
+           "seed_epochs_per_s": seed_epochs / wall, "seed_steps_per_s": seed_epochs * static.t_max / wall,
+           "em_share_per_epoch": np.asarray(batch.summary.em_ran).mean(axis=0).round(3).tolist()}
+    line = json.dumps(out)
+    print(line)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(line + "\n")
+
+
+if __name__ == "__main__":
+    main()
