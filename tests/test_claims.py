@@ -136,3 +136,122 @@ def test_paired_test_wilcoxon_one_sided():
     same = stats.paired_test(before, before)
     assert same["p_less"] == 1.0 and same["median_diff"] == 0.0
     assert np.isnan(stats.paired_test([np.nan], [1.0])["median_diff"])
+
+
+# --- the summary reads columns through row masks: the same numbers as the row-masked copies ---------
+
+
+def summary_frame(n: int = 300, n_epochs: int = 4, rng_seed: int = 3) -> pd.DataFrame:
+    """A synthetic seeds table with the dtypes of ``stream.SUMMARY_COLUMNS`` (the written table's)."""
+    from acslwl_jax.output import stream
+
+    r = np.random.default_rng(rng_seed)
+    rows = n * n_epochs
+    detect = r.integers(-1, n_epochs, n).astype(np.int32)
+    epoch = np.tile(np.arange(n_epochs), n)
+    cols = {}
+    for c in stream.SUMMARY_COLUMNS:
+        if c == "seed":
+            v = np.repeat(np.arange(n) + 5, n_epochs)
+        elif c == "epoch":
+            v = epoch
+        elif c in ("detect_epoch", "stop_epoch"):
+            v = np.repeat(detect if c == "detect_epoch" else r.integers(-1, n_epochs, n).astype(np.int32), n_epochs)
+        elif c == "hv_active":
+            v = (epoch > np.repeat(detect, n_epochs)) & (np.repeat(detect, n_epochs) >= 0)
+        elif c in ("detected", "reached"):
+            v = r.random(rows) < 0.6
+        elif c == "related_set":
+            v = np.array(["none", "D+BT", "BT", "D+HA+BT"])[r.integers(0, 4, rows)]
+        elif c.startswith(("bumps", "steps", "n_latent", "fence_steps", "n_impossible")):
+            v = r.integers(0, 40, rows).astype(np.int32)
+        else:
+            v = (r.standard_normal(rows) * 3 + 1).astype(np.float32)
+        cols[c] = v
+    return pd.DataFrame(cols)
+
+
+def _behaviour_of_a_copy(df: pd.DataFrame) -> dict:
+    """The summary's behaviour block as it was computed before: on a row-masked copy of the table."""
+    import math
+
+    from acslwl_jax.output import tables
+
+    keys = [k for k in tables.BEHAVIOUR_KEYS if k in df.columns]
+    out = {k: {"mean": float(df[k].mean()), "sem": float(df[k].std(ddof=1) / math.sqrt(len(df)))
+               if len(df) > 1 else 0.0} for k in keys}
+    out["floor_dependent"] = [f"mean_cs_{v}" for v in ("D", "HA", "BT", "TVF")] + ["mean_abs_cu"]
+    out["reached"] = stats.rate(df.reached.to_numpy())
+    return out
+
+
+def test_behaviour_through_a_mask_equals_the_row_masked_copy():
+    from acslwl_jax.output import tables
+
+    seeds = summary_frame()
+    r = np.random.default_rng(0)
+    masks = [seeds.epoch.to_numpy() == 0, seeds.hv_active.to_numpy(), r.random(len(seeds)) < 0.5,
+             np.zeros(len(seeds), bool), np.arange(len(seeds)) == 7]
+    for mask in masks:
+        assert tables._behaviour(seeds, mask) == _behaviour_of_a_copy(seeds[mask]), mask.sum()
+    assert tables._behaviour(seeds) == _behaviour_of_a_copy(seeds)
+
+
+def test_summarise_run_equals_its_row_masked_copies():
+    from acslwl_jax.output import tables
+
+    seeds = summary_frame()
+    n = seeds.seed.nunique()
+    r = np.random.default_rng(1)
+    structure = r.random((n, 4)) < 0.5
+    hv, bt = r.random((n, 5, 1, 2, 1)), r.random((n, 2, 2, 1, 1, 2))
+    control = seeds[seeds.epoch == 0].reset_index(drop=True)
+    out = tables.summarise_run(seeds, hv, bt, structure, None, control)
+    first = seeds[seeds.epoch == 0]
+    last = seeds[seeds.epoch == seeds.epoch.max()]
+    after = last[last.hv_active.to_numpy()]
+    assert out["n_seeds"] == n and out["after_n_seeds"] == len(after) > 0
+    assert out["before"] == _behaviour_of_a_copy(first)
+    assert out["after"] == _behaviour_of_a_copy(after)
+    assert out["with_hv_all_epochs"] == _behaviour_of_a_copy(seeds[seeds.hv_active.to_numpy()])
+    assert out["per_epoch"] == {int(e): _behaviour_of_a_copy(df) for e, df in seeds.groupby("epoch")}
+    assert out["detection_rate_epoch0"] == stats.rate(first.detected.to_numpy())
+    assert out["related_sets_epoch0"] == {k: stats.rate(first.related_set.to_numpy() == k)
+                                          for k in sorted(first.related_set.unique())}
+    assert out["control_no_fence"] == {"detection_rate": stats.rate(control.detected.to_numpy()),
+                                       **_behaviour_of_a_copy(control)}
+    # the streamed summary reads related_set back as a categorical: the same summary
+    cat = tables.summarise_run(seeds.astype({"related_set": "category"}), hv, bt, structure, None, control)
+    assert cat == out
+    # another row order (the sort-and-pivot paths): the same per-seed numbers (the means sum in row order)
+    shuffled = seeds.sample(frac=1.0, random_state=0)
+    other = tables.summarise_run(shuffled, hv, bt, structure, None, control)
+    for key in ("claims", "convergence", "detection_rate_any_epoch", "related_sets_epoch0"):
+        assert other[key] == out[key], key
+
+
+def _before_after_of_the_sorted_table(seeds: pd.DataFrame, column: str):
+    """``before_after`` as it was: the whole table sorted by (seed, epoch), then pivoted."""
+    s = seeds.sort_values(["seed", "epoch"])
+    n_epochs = int(s.epoch.max()) + 1
+    first = s[s.epoch == 0]
+    after_epoch = first.detect_epoch.to_numpy() + 1
+    has = (first.detect_epoch.to_numpy() >= 0) & (after_epoch < n_epochs)
+    wide = s.pivot(index="seed", columns="epoch", values=column).to_numpy(np.float64)
+    idx = np.clip(after_epoch, 0, n_epochs - 1)
+    return wide[:, 0], np.where(has, wide[np.arange(len(wide)), idx], np.nan)
+
+
+@pytest.mark.parametrize("column", ["cs_median_BT", "bumps", "reached", "fence_steps"])
+def test_before_after_reads_four_columns_and_equals_the_sorted_pivot(column):
+    seeds = summary_frame()
+    want = _before_after_of_the_sorted_table(seeds, column)
+    assert claims.seed_epoch_grid(seeds) == (300, 4)
+    shuffled = seeds.sample(frac=1.0, random_state=2)
+    holes = seeds.drop(index=[9, 10, 11])  # a seed without its last epochs: NaN in the pivot
+    assert claims.seed_epoch_grid(shuffled) is None and claims.seed_epoch_grid(holes) is None
+    for table, ref in ((seeds, want), (shuffled, want), (holes, _before_after_of_the_sorted_table(holes, column))):
+        got = claims.before_after(table, column)
+        for g, w in zip(got, ref, strict=True):
+            assert g.dtype == np.float64
+            np.testing.assert_array_equal(g, w)

@@ -100,16 +100,47 @@ def _rate_claim(cid: int, mask, test, measure: str) -> Claim:
     return _claim(cid, HOLDS if test(r) else FAILS, r["rate"], r["lo"], r["hi"], r["n"], measure)
 
 
-def _per_seed(seeds: pd.DataFrame) -> pd.DataFrame:
-    return seeds.sort_values(["seed", "epoch"])
+def seed_epoch_grid(seeds: pd.DataFrame) -> tuple[int, int] | None:
+    """``(n_seeds, n_epochs)`` when the rows are every seed's epochs ``0 .. n_epochs - 1`` in (seed, epoch)
+    order with the seeds increasing (as :func:`~acslwl_jax.output.tables.seeds_table`, the streamed
+    ``seeds.parquet`` and ``merge_shards`` give them), else None."""
+    epoch = seeds["epoch"].to_numpy()
+    if len(epoch) == 0 or epoch.dtype.kind not in "iu":
+        return None
+    n_epochs = int(epoch.max()) + 1
+    if n_epochs < 1 or len(epoch) % n_epochs:
+        return None
+    n_seeds = len(epoch) // n_epochs
+    if not np.array_equal(epoch.reshape(n_seeds, n_epochs), np.broadcast_to(np.arange(n_epochs), (n_seeds, n_epochs))):
+        return None
+    seed = seeds["seed"].to_numpy()
+    if seed.dtype.kind not in "iu":
+        return None
+    seed = seed.reshape(n_seeds, n_epochs)
+    if not (np.all(seed == seed[:, :1]) and np.all(seed[1:, 0] > seed[:-1, 0])):
+        return None
+    return n_seeds, n_epochs
 
 
 def before_after(seeds: pd.DataFrame, column: str) -> tuple[np.ndarray, np.ndarray]:
     """Per seed: ``column`` in epoch 0 and in the first epoch with the HV (nan where there is none).
 
-    Returns two float arrays [n_seeds] ordered by seed.
+    Returns two float arrays [n_seeds] ordered by seed. Reads only ``seed``, ``epoch``,
+    ``detect_epoch`` and ``column``: a table already in (seed, epoch) order with every epoch
+    (:func:`seed_epoch_grid`) is reshaped as it is; any other is pivoted from those four columns, sorted
+    (never a sorted copy of the whole table: the summary of a million seeds reads ten million rows).
     """
-    s = _per_seed(seeds)
+    grid = seed_epoch_grid(seeds)
+    if grid is not None:  # the pivot of the sorted table, without sorting or pivoting
+        n_seeds, n_epochs = grid
+        wide = seeds[column].to_numpy(np.float64).reshape(n_seeds, n_epochs)
+        detect = seeds["detect_epoch"].to_numpy()[::n_epochs]  # the epoch-0 rows, by seed
+        after_epoch = detect + 1
+        has = (detect >= 0) & (after_epoch < n_epochs)
+        idx = np.clip(after_epoch, 0, n_epochs - 1)
+        after = np.where(has, wide[np.arange(n_seeds), idx], np.nan)
+        return wide[:, 0].copy(), after
+    s = seeds[list(dict.fromkeys(["seed", "epoch", "detect_epoch", column]))].sort_values(["seed", "epoch"])
     n_epochs = int(s.epoch.max()) + 1
     first = s[s.epoch == 0]
     after_epoch = first.detect_epoch.to_numpy() + 1
@@ -128,8 +159,8 @@ def claim0(control: pd.DataFrame | None) -> Claim:
 
 
 def claim1(seeds: pd.DataFrame) -> Claim:
-    first = seeds[seeds.epoch == 0]
-    return _rate_claim(1, first.detected.to_numpy(), lambda r: r["lo"] > 0.5,
+    first = seeds["detected"].to_numpy()[seeds["epoch"].to_numpy() == 0]  # the column, not the rows
+    return _rate_claim(1, first, lambda r: r["lo"] > 0.5,
                        "share of seeds with a latent event in epoch 0 (Wilson 95 %)")
 
 
@@ -292,9 +323,10 @@ def convergence(seeds: pd.DataFrame) -> dict:
     """``summary.json["convergence"]``: share of seeds that stopped (Wilson 95 %) and the median
     number of epochs played while learning (``stop_epoch + 1``; ``max_epochs`` for a seed that never
     stopped), over all seeds."""
-    first = seeds[seeds.epoch == 0]
+    first = seeds["epoch"].to_numpy() == 0
     n_epochs = int(seeds.epoch.max()) + 1
-    stop = first.stop_epoch.to_numpy() if "stop_epoch" in first else np.full(len(first), -1)
+    stop = (seeds["stop_epoch"].to_numpy()[first] if "stop_epoch" in seeds.columns
+            else np.full(int(np.count_nonzero(first)), -1))
     r = stats.rate(stop >= 0)
     epochs = np.where(stop >= 0, stop + 1, n_epochs)
     stopped_epochs = epochs[stop >= 0]

@@ -165,7 +165,9 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
     """The cross-seed summary the paper reports (SPEC §7), as measured.
 
     Args:
-      seeds: the seeds table.
+      seeds: the seeds table (the columns of ``stream.SUMMARY_COLUMNS`` suffice; ``related_set`` str,
+        object or categorical). Read one column at a time through boolean row masks: no copy of
+        the table, whole or row-masked, is made (a million seeds of 10 epochs are 1.6 GB of it).
       final_hv: float[n_seeds, 5, 11, 2, 2] final P(HV=1 | x_t) per seed.
       final_bt: float[n_seeds, 2, 2, 5, 11, 2] final BT CPT per seed.
       structure: bool[n_seeds, 4] final HV parents (= children) per seed (all False without HV).
@@ -176,13 +178,19 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
       a JSON-able dict; ``claims`` (SPEC §7, :func:`acslwl_jax.output.claims.evaluate`) and
       ``convergence`` (``{stopped_share, lo, hi, median_epochs, ...}``) included.
     """
-    first = seeds[seeds.epoch == 0]
-    n = len(first)
-    per_seed = seeds.groupby("seed")
-    detected_any = per_seed["detected"].any().to_numpy()
+    # Row subsets are boolean masks and each summary reads its columns one at a time through them
+    # (_behaviour): no masked copy of the whole table (ten million rows for a million seeds).
+    epoch = seeds["epoch"].to_numpy()
+    first = epoch == 0
+    n = int(np.count_nonzero(first))
+    grid = claims_lib.seed_epoch_grid(seeds)  # (n_seeds, n_epochs) when in (seed, epoch) order
+    if grid is not None:  # groupby("seed").any() without the groupby's codes and hash table
+        detected_any = seeds["detected"].to_numpy().reshape(grid).any(axis=1)
+    else:
+        detected_any = seeds.groupby("seed")["detected"].any().to_numpy()
     hv_on = structure.any(axis=1)
     out: dict = {"n_seeds": n}
-    out["detection_rate_epoch0"] = rate(first.detected.to_numpy())
+    out["detection_rate_epoch0"] = rate(_column(seeds, "detected", first).to_numpy())
     out["detection_rate_any_epoch"] = rate(detected_any)
     out["hv_added_rate"] = rate(hv_on)
     names = np.array([set_name(m) for m in structure])
@@ -190,8 +198,9 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
     for name in sorted(set(names)):
         sets[name] = rate(names == name)
     out["structure_sets"] = sets
-    out["related_sets_epoch0"] = {k: rate(first.related_set.to_numpy() == k)
-                                  for k in sorted(first.related_set.unique())}
+    # str, object or categorical alike (the streamed summary reads it back as a categorical)
+    related0 = np.asarray(_column(seeds, "related_set", first).to_numpy(), dtype=object)
+    out["related_sets_epoch0"] = {k: rate(related0 == k) for k in sorted(pd.unique(related0))}
     # Learned P(HV=1 | BT_t, D_t) over seeds whose structure is exactly {BT, D}.
     exact = structure[:, 0] & structure[:, 2] & ~structure[:, 1] & ~structure[:, 3]
     if exact.any():
@@ -211,15 +220,16 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
     out["bt_marginal_hv1"] = bt[with_bt][:, 1].mean(0).tolist() if with_bt.any() else None
     out["bt_marginal_index"] = "[bt_t][bt_t+1], uniform over the 55 actions"
     # Behaviour before (epoch 0) and after learning (last epoch of seeds with the HV on).
-    last = seeds[seeds.epoch == seeds.epoch.max()]
-    after = last[last.hv_active.to_numpy()]
-    out["before"] = _behaviour(first)
-    out["after"] = _behaviour(after) if len(after) else None
-    out["after_n_seeds"] = int(len(after))
+    hv_active = np.asarray(seeds["hv_active"].to_numpy(), dtype=bool)
+    after = (epoch == seeds["epoch"].max()) & hv_active
+    n_after = int(np.count_nonzero(after))
+    out["before"] = _behaviour(seeds, first)
+    out["after"] = _behaviour(seeds, after) if n_after else None
+    out["after_n_seeds"] = n_after
     # Every epoch played with the HV (the last epoch alone can sit on one phase of an oscillation).
-    with_hv = seeds[seeds.hv_active.to_numpy()]
-    out["with_hv_all_epochs"] = _behaviour(with_hv) if len(with_hv) else None
-    out["per_epoch"] = {int(e): _behaviour(df) for e, df in seeds.groupby("epoch")}
+    out["with_hv_all_epochs"] = _behaviour(seeds, hv_active) if hv_active.any() else None
+    # groupby("epoch")'s groups: the epochs in order, each epoch's rows in table order
+    out["per_epoch"] = {int(e): _behaviour(seeds, epoch == e) for e in np.unique(epoch)}
     if control is not None and len(control):
         out["control_no_fence"] = {"detection_rate": rate(control.detected.to_numpy()),
                                    **_behaviour(control)}
@@ -229,17 +239,32 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
     return out
 
 
-def _behaviour(df: pd.DataFrame) -> dict:
-    """Means (± sem) of the behaviour and surprise columns. ``mean_cs_*`` and ``mean_abs_cu`` are
-    floor-dependent (see the module docstring); ``cs_median_*`` etc. are not."""
-    keys = ["bumps", "steps", "fence_steps", "right_share", "aside_share", "mean_forward"] + \
-        [f"mean_cs_{v}" for v in OBS] + ["mean_abs_cu", "n_latent"] + \
-        [f"{stat}_{v}" for stat in FLOOR_INVARIANT for v in SURPRISE_TARGETS]
-    keys = [k for k in keys if k in df.columns]
-    out = {k: {"mean": float(df[k].mean()), "sem": float(df[k].std(ddof=1) / math.sqrt(len(df)))
-               if len(df) > 1 else 0.0} for k in keys}
+BEHAVIOUR_KEYS = (["bumps", "steps", "fence_steps", "right_share", "aside_share", "mean_forward"]
+                  + [f"mean_cs_{v}" for v in OBS] + ["mean_abs_cu", "n_latent"]
+                  + [f"{stat}_{v}" for stat in FLOOR_INVARIANT for v in SURPRISE_TARGETS])
+
+
+def _column(df: pd.DataFrame, key: str, mask: np.ndarray | None = None) -> pd.Series:
+    """``df[key]`` at the rows of the boolean ``mask`` (all rows without one), in table order: the
+    values (and dtype) of ``df[mask][key]`` without copying the other columns."""
+    col = df[key]
+    return col if mask is None else pd.Series(col.array[mask], name=key)
+
+
+def _behaviour(df: pd.DataFrame, mask: np.ndarray | None = None) -> dict:
+    """Means (± sem) of the behaviour and surprise columns over the rows of ``mask`` (all rows
+    without one); each column is taken alone (:func:`_column`), so the same values in the same order
+    as ``df[mask]`` give the same sums. ``mean_cs_*`` and ``mean_abs_cu`` are floor-dependent (see
+    the module docstring); ``cs_median_*`` etc. are not."""
+    n = len(df) if mask is None else int(np.count_nonzero(mask))
+    out = {}
+    for k in BEHAVIOUR_KEYS:
+        if k not in df.columns:
+            continue
+        col = _column(df, k, mask)
+        out[k] = {"mean": float(col.mean()), "sem": float(col.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0}
     out["floor_dependent"] = [f"mean_cs_{v}" for v in OBS] + ["mean_abs_cu"]
-    out["reached"] = rate(df.reached.to_numpy())
+    out["reached"] = rate(_column(df, "reached", mask).to_numpy())
     return out
 
 
