@@ -28,18 +28,48 @@ TINY = {"experiment.t_max": 15, "experiment.max_epochs": 2, "em.max_iters": 3}
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """The same 80 seeds (from seed 8) in memory and streamed in chunks of 32."""
+    """The same 80 seeds (from seed 8) in memory and streamed in chunks of 32 (with the no-fence control),
+    and what the writer held after each chunk."""
     over = {**TINY, "experiment.n_seeds": 80, "experiment.seed_start": 8, "output.trace_seeds": 40}
     one = _phase2(load_config(overrides=over))
     out = tmp_path_factory.mktemp("stream")
     writer = stream.StreamWriter(out)
-    timing = _phase2(load_config(overrides={**over, "experiment.chunk_size": 32}), sink=writer.add)
+    kept = []  # (seeds added so far, what the writer holds after each chunk)
+
+    def sink(chunk):
+        writer.add(chunk)
+        kept.append((writer.n_seeds, _held(writer)))
+
+    timing = _phase2(load_config(overrides={**over, "experiment.chunk_size": 32}), sink=sink)
     summary = writer.close()
-    return one, out, summary, timing
+    return one, out, summary, timing, kept
+
+
+def _held(obj) -> dict:
+    """What an object's attributes hold: ``{"frames": rows in DataFrames, "bytes": array bytes}``."""
+    held = {"frames": 0, "bytes": 0}
+
+    def walk(v):
+        if isinstance(v, pd.DataFrame | pd.Series):
+            held["frames"] += len(v)
+            held["bytes"] += int(v.memory_usage(deep=True).sum() if isinstance(v, pd.DataFrame)
+                                 else v.memory_usage(deep=True))
+        elif isinstance(v, np.ndarray):
+            held["bytes"] += v.nbytes
+        elif isinstance(v, list | tuple):
+            for x in v:
+                walk(x)
+        elif isinstance(v, dict):
+            for x in v.values():
+                walk(x)
+
+    for v in vars(obj).values():
+        walk(v)
+    return held
 
 
 def test_streamed_tables_equal_the_in_memory_tables(runs):
-    one, out, _, timing = runs
+    one, out, _, timing, _ = runs
     assert timing.summary is None and timing.timings.n_chunks == 3
     pd.testing.assert_frame_equal(pd.read_parquet(out / "seeds.parquet"), tables.seeds_table(one),
                                   check_exact=True)
@@ -52,7 +82,7 @@ def test_streamed_tables_equal_the_in_memory_tables(runs):
 
 
 def test_streamed_cpts_and_summary_equal_the_in_memory_ones(runs):
-    one, out, summary, _ = runs
+    one, out, summary, _, _ = runs
     shards = sorted((out / stream.CPT_DIR).glob("part-*.npz"))
     assert len(shards) == 3
     got = stream.read_cpts(out)
@@ -71,6 +101,29 @@ def test_streamed_cpts_and_summary_equal_the_in_memory_ones(runs):
     pd.testing.assert_frame_equal(pd.read_parquet(out / "control.parquet"), tables.control_table(one),
                                   check_exact=True)
     assert json.dumps(summary, sort_keys=True) == json.dumps(full, sort_keys=True)
+    assert json.loads(json.dumps(summary)) == json.loads(json.dumps(full))
+
+
+def test_the_writer_keeps_no_rows_and_a_few_bytes_per_seed(runs):
+    # The summary's table columns are read back from the files at close, not kept per chunk: what
+    # the writer holds is the per-seed CPT slices (summary_arrays, visits_input), ~116 B a seed.
+    kept = runs[4]
+    assert len(kept) == 3 and kept[-1][0] == 80  # three chunks
+    for n, held in kept:
+        assert held["frames"] == 0, (n, held)
+        assert held["bytes"] <= 200 * n, (n, held)
+
+
+def test_summary_columns_read_back_equal_the_table(runs):
+    one, out, _, _, _ = runs
+    want = tables.seeds_table(one)[list(stream.SUMMARY_COLUMNS)]
+    control = tables.control_table(one)[list(stream.SUMMARY_COLUMNS)]
+    for rows in (1, 64, 10**9):  # one row group, two, all three at a time
+        got = stream.read_summary_columns(out / "seeds.parquet", batch_rows=rows)
+        assert isinstance(got.related_set.dtype, pd.CategoricalDtype)
+        pd.testing.assert_frame_equal(got.astype({"related_set": str}), want, check_exact=True)
+    got = stream.read_summary_columns(out / "control.parquet")
+    pd.testing.assert_frame_equal(got.astype({"related_set": str}), control, check_exact=True)
 
 
 _RSS_SCRIPT = r"""
@@ -119,7 +172,7 @@ def test_peak_memory_of_8_chunks_is_not_8_times_one_chunk():
 
 
 def test_acslwl_run_streams_when_chunked(runs, tmp_path):
-    one, _, summary, _ = runs
+    one, _, summary, _, _ = runs
     out = tmp_path / "run"
     env = dict(os.environ, PYTHONPATH=str(pathlib.Path(__file__).resolve().parents[1]))
     over = [f"{k}={v}" for k, v in TINY.items()] + [

@@ -10,12 +10,19 @@ With ``experiment.chunk_size`` the engine hands every chunk of seeds to a sink
 * the chunk's final models as one CPT shard ``cpts/part-NNNNNN.npz`` (the arrays of ``cpts.npz``,
   :data:`CPT_KEYS`, for the chunk's seeds, ``seed`` holding their global indices);
 
-and keeps only what the run summary needs (:func:`acslwl_jax.output.tables.summarise_run`): the
-seeds-table columns it reads (:data:`SUMMARY_COLUMNS`, a few bytes per seed and epoch), the
-``P(HV=1 | BT_t, D_t)`` slice of the HV CPT (10 numbers per seed) and the action-averaged BT CPT
-(8 numbers per seed) instead of the full CPTs (70 KB per seed). So the peak memory of a run grows with
-``chunk_size`` and only by ~0.2 KB per seed with ``n_seeds``, and the files and the summary are those
-of the in-memory path (``tests/test_stream.py``): the same rows, the same CPTs, the same summary.
+and keeps in memory only the CPT slices the run summary needs
+(:func:`acslwl_jax.output.tables.summarise_run`, :func:`summary_arrays`): the
+``P(HV=1 | BT_t, D_t)`` slice of the HV CPT (10 numbers per seed), the action-averaged BT CPT
+(8 numbers), the structure (4) and the visit counts summed over HA_t and TVF_t (10), ~116 bytes per
+seed instead of the full CPTs (70 KB per seed). No table rows are kept: at :meth:`StreamWriter.close`,
+after the chunk loop and once the files are closed, the seeds-table columns the summary reads
+(:data:`SUMMARY_COLUMNS`, ~156 bytes per seed and epoch: 1.6 GB for a million seeds of 10 epochs)
+are read back from ``seeds.parquet``, and those of ``control.parquet``, once
+(:func:`read_summary_columns`). So during the chunk loop the memory of a run grows with
+``chunk_size`` and by ~116 bytes per seed with ``n_seeds``; the summary then needs about one copy of
+those columns (``summarise_run`` takes no row-masked copies of the table). The files and the summary
+are those of the in-memory path (``tests/test_stream.py``): the same rows, the same CPTs, the same
+summary.
 
 Read the CPTs of either layout (one ``cpts.npz`` or the shards) with :func:`read_cpts`.
 """
@@ -58,19 +65,77 @@ def cpt_arrays(batch) -> dict[str, np.ndarray]:
             "stop_epoch": np.asarray(final.stop_epoch)}
 
 
-def summary_inputs(seeds: pd.DataFrame, cpts: dict) -> tuple[pd.DataFrame, np.ndarray, np.ndarray, np.ndarray]:
-    """What :func:`tables.summarise_run` reads, reduced to a few hundred bytes per seed.
+def summary_arrays(cpts: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The CPT arrays :func:`tables.summarise_run` reads, reduced to ~76 bytes per seed.
 
-    Returns ``(seeds columns, hv, bt, structure)`` where ``hv`` keeps only ``[:, :, 0:1, :, 0:1]``
-    (the summary's ``P(HV=1 | BT_t, D_t)`` at HA_t = 0, TVF_t = 0) and ``bt`` is the BT CPT averaged
-    over the 55 actions with the axes kept (``mean(axis=(-3, -2), keepdims=True)``); passed to
-    ``summarise_run`` they give exactly the summary of the full arrays (the same per-seed means).
+    Returns ``(hv, bt, structure)`` where ``hv`` keeps only ``[:, :, 0:1, :, 0:1]`` (the summary's
+    ``P(HV=1 | BT_t, D_t)`` at HA_t = 0, TVF_t = 0) and ``bt`` is the BT CPT averaged over the 55
+    actions with the axes kept (``mean(axis=(-3, -2), keepdims=True)``); passed to ``summarise_run``
+    they give exactly the summary of the full arrays (the same per-seed means).
     """
     hv = np.ascontiguousarray(cpts["hv"][:, :, 0:1, :, 0:1])
     bt = np.asarray(cpts["cpt_BT"]).mean(axis=(-3, -2), keepdims=True)
-    # One shared string per set name instead of one per row (~60 B a row at a million seeds).
-    kept = seeds[list(SUMMARY_COLUMNS)].astype({"related_set": "category"})
-    return kept, hv, bt, np.asarray(cpts["structure"], bool)
+    return hv, bt, np.asarray(cpts["structure"], bool)
+
+
+def read_summary_columns(path: os.PathLike, columns: Sequence[str] = SUMMARY_COLUMNS,
+                         batch_rows: int = 1 << 16) -> pd.DataFrame:
+    """The :data:`SUMMARY_COLUMNS` of a seeds-schema parquet file (``seeds.parquet``, ``control.parquet``).
+
+    The rows and dtypes of ``pd.read_parquet(path)[list(columns)]``, except ``related_set``: a
+    categorical (one byte per row, not one string per row; ``summarise_run`` reads it as strings).
+    Read ``batch_rows`` rows (whole row groups) at a time into arrays allocated once for the whole
+    file, so reading peaks at about one copy of the columns (``pq.read_table`` then ``to_pandas``
+    peaks near three: the decoded table, the parquet reader's buffers and the frame). ``columns``:
+    numeric and bool columns, and ``related_set``.
+    """
+    import pyarrow.parquet as pq
+
+    columns = list(columns)
+    pf = pq.ParquetFile(path, read_dictionary=["related_set"])
+    n = pf.metadata.num_rows
+    dtypes = pf.schema_arrow.empty_table().select(columns).to_pandas().dtypes
+    out: dict[str, np.ndarray] = {}
+    for c in columns:
+        out[c] = np.empty(n, np.int32 if isinstance(dtypes[c], pd.CategoricalDtype) else dtypes[c])
+    categories: dict[str, int] = {}  # set name -> code, in order of first appearance
+    pos = 0
+    for run in _row_group_runs(pf.metadata, batch_rows):  # iter_batches' read-ahead keeps more memory
+        part = pf.read_row_groups(run, columns=columns)
+        for c in columns:
+            at = pos
+            for chunk in part.column(c).chunks:
+                m = len(chunk)
+                if chunk.null_count:
+                    raise ValueError(f"{path}: column {c} has missing values")
+                if isinstance(dtypes[c], pd.CategoricalDtype):  # this chunk's dictionary -> the codes
+                    remap = np.array([categories.setdefault(v, len(categories))
+                                      for v in chunk.dictionary.to_pylist()], np.int32)
+                    out[c][at:at + m] = remap[chunk.indices.to_numpy(zero_copy_only=False)]
+                else:
+                    out[c][at:at + m] = chunk.to_numpy(zero_copy_only=False)
+                at += m
+        pos += part.num_rows
+        del part
+    assert pos == n, (path, pos, n)
+    for c in columns:
+        if isinstance(dtypes[c], pd.CategoricalDtype):
+            out[c] = pd.Categorical.from_codes(out[c].astype(np.int8 if len(categories) < 128 else np.int32),
+                                               categories=list(categories))
+    return pd.DataFrame(out, copy=False)
+
+
+def _row_group_runs(meta, rows: int) -> list[list[int]]:
+    """The file's row groups in order, in runs of about ``rows`` rows (at least one group each)."""
+    runs: list[list[int]] = [[]]
+    n = 0
+    for i in range(meta.num_row_groups):
+        if runs[-1] and n + meta.row_group(i).num_rows > rows:
+            runs.append([])
+            n = 0
+        runs[-1].append(i)
+        n += meta.row_group(i).num_rows
+    return [r for r in runs if r]
 
 
 def visits_input(cpts: dict) -> np.ndarray:
@@ -96,12 +161,11 @@ class StreamWriter:
         self.dir.mkdir(parents=True, exist_ok=True)
         self._writers: dict = {}
         self._part = 0
-        self._seeds: list[pd.DataFrame] = []
+        # Per seed, for the summary (summary_arrays, visits_input): ~116 bytes. No table rows.
         self._hv: list[np.ndarray] = []
         self._bt: list[np.ndarray] = []
         self._structure: list[np.ndarray] = []
         self._visits: list[np.ndarray] = []
-        self._control: list[pd.DataFrame] = []
         self.n_seeds = 0
         self.closed = False
 
@@ -128,29 +192,31 @@ class StreamWriter:
         store.write_npz(shard, **cpts)
         self._part += 1
         if getattr(chunk, "control", None) is not None:  # the no-fence control: seeds-table columns
-            control = tables.control_table(chunk)
-            self._append("control", control, "seeds")
-            self._control.append(control)
+            self._append("control", tables.control_table(chunk), "seeds")
         self._visits.append(visits_input(cpts))
-        s, hv, bt, structure = summary_inputs(seeds, cpts)
-        self._seeds.append(s)
+        hv, bt, structure = summary_arrays(cpts)
         self._hv.append(hv)
         self._bt.append(bt)
         self._structure.append(structure)
         self.n_seeds += len(structure)
 
     def close(self) -> dict:
-        """Finish the files and return the run summary over every seed written."""
+        """Finish the files and return the run summary over every seed written.
+
+        The summary's table columns are read back from the closed ``seeds.parquet`` (and
+        ``control.parquet``): :func:`read_summary_columns`.
+        """
         if "steps" not in self._writers:  # no traced seeds: an empty table with the schema
             self._append("steps", tables.steps_table(_NoTraces()))
         for w in self._writers.values():
             w.close()
         self.closed = True
-        seeds = pd.concat(self._seeds, ignore_index=True)
-        seeds["related_set"] = seeds["related_set"].astype(str)  # the categories of all chunks
-        control = pd.concat(self._control, ignore_index=True) if self._control else None
-        return tables.summarise_run(seeds, np.concatenate(self._hv), np.concatenate(self._bt),
-                                    np.concatenate(self._structure), np.concatenate(self._visits), control)
+        hv, bt = np.concatenate(self._hv), np.concatenate(self._bt)
+        structure, visits = np.concatenate(self._structure), np.concatenate(self._visits)
+        self._hv, self._bt, self._structure, self._visits = [hv], [bt], [structure], [visits]
+        seeds = read_summary_columns(self.dir / "seeds.parquet")
+        control = read_summary_columns(self.dir / "control.parquet") if "control" in self._writers else None
+        return tables.summarise_run(seeds, hv, bt, structure, visits, control)
 
     def abort(self) -> None:
         """Close the open files after a failure (the caller discards the directory)."""
