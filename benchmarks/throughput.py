@@ -457,13 +457,14 @@ def _stand_ins():
                               columns=tuple(t.reshape(t.shape[1:] + t.shape[:1]) for t in c),
                               hv=m.hv)
 
-    def eu(t, x):
-        return jnp.zeros((5, 11), t.hv.dtype) + t.hv[x[0], x[1], x[2], x[3]]
+    def policy(t, w=None):
+        return ddn.Policy(jnp.zeros((5, 11, 2, 2, 2), jnp.int32) + (t.hv > 0.5)[..., None].astype(jnp.int32),
+                          t.hv)
 
     def surprises(t, x, action, x_next, meu, p):
         z = (x_next.astype(meu.dtype) + meu)[:4]
-        return {"utility": meu, "c_u": meu, "ip_hv": meu, "c_s": z, "s": z, "p_value": z,
-                "reject": z > 0, "latent": meu > 0}
+        return rollout.StepSurprises(utility=meu, c_u=meu, ip_hv=meu, c_s=z, s=z, p_value=z, reject=z > 0,
+                                     latent=meu > 0, p_obs=z, p_u_obs=meu)
 
     def p_u(p_d, p_ha, p_bt, p_tvf):
         return jnp.concatenate([p_d, p_ha, p_bt, p_tvf, p_ha[..., :4]], -1)
@@ -475,7 +476,7 @@ def _stand_ins():
         return new, env.StepInfo(f, f, f, f, f, f, jnp.zeros(2, state.pos.dtype))
 
     return {"step_tables": [(ddn, "step_tables", tables)],
-            "EU per step": [(ddn, "expected_utility_from_tables", eu)],
+            "policy table": [(ddn, "policy_table", policy)],
             "surprises": [(rollout, "step_surprises_from_tables", surprises)],
             "P_U": [(utility, "utility_distribution_factorised", p_u)],
             "env.step": [(env, "step", step)]}
@@ -521,7 +522,7 @@ def bench_ablation(n: int, t_max: int, rounds: int, data: em.Transitions, layout
                 # BarrierImpact against the 28 spike boxes instead of their union (before 49ad3c2).
                 "previous: K spike boxes": [(env, "fence_boxes", env.spike_boxes)]}
     variants.update({f"stand-in: {k}": v for k, v in stand.items()})
-    variants["all stand-ins"] = [r for k in ("step_tables", "EU per step", "surprises", "env.step")
+    variants["all stand-ins"] = [r for k in ("step_tables", "policy table", "surprises", "env.step")
                                  for r in stand[k]]
     compiled, outs = {}, {}
     for name, repl in variants.items():
