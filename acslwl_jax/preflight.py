@@ -7,13 +7,16 @@ Memory (calibrated on this engine: ``acslwl-run experiment.n_seeds=256`` and ``=
 ``experiment.max_epochs=2``, peak RSS 0.93 and 1.45 GB; the model below gives 1.0 and 1.6 GB):
 
 * ``BASE_BYTES``: the interpreter, JAX/XLA and the compiled programs;
-* per seed of a chunk (on the device): ``DEVICE_DDNS`` copies of a DDN (the carry's model and prior,
-  EM's working tables) and ``STEP_BYTES`` per step of the epoch trace and of the EM data buffer
-  (``max_epochs`` times that with ``em.data=cumulative``);
+* per seed of a chunk (on the device): ``DEVICE_DDNS`` copies of a DDN (the carry's model, EM's
+  working tables) and ``STEP_BYTES`` per step of the epoch trace and of the EM data buffer
+  (``max_epochs`` times that with ``em.data=cumulative``). Since the prior is shared and EM updates
+  the model in place (docs/performance.md, third round) this over-estimates: a chunk of 8,192 seeds
+  of the default experiment measured 1.77 GB, the model gives 4.6 GB;
 * per seed of the whole run (on the host until the files are written): the final model
   (``HOST_DDNS`` DDN) and one seeds-table row per epoch (``ROW_BYTES``); when the run streams
   (``experiment.chunk_size > 0``) only the summary's inputs (``STREAM_SEED_BYTES`` +
-  ``STREAM_ROW_BYTES`` per epoch).
+  ``STREAM_ROW_BYTES`` per epoch: the summary reads its columns back from ``seeds.parquet`` after the
+  last chunk, ~164 B per seed and epoch).
 
 The peak is ``BASE + chunk * device + n_seeds * host``; it must stay below the memory available
 now (``MemAvailable``, or the cgroup limit when lower). When it does not, the error proposes the

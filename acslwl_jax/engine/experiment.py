@@ -22,6 +22,12 @@ Per seed and epoch e:
    previous epoch is the same under both fits. Its later epochs are still simulated in lock-step
    but marked inactive and change nothing.
 
+Batched (:func:`make_batched_epoch`), steps 1-3 run for every seed in blocks of :data:`LANES`
+(:func:`blocked`); step 4 runs only for the seeds that fit this epoch, gathered into blocks
+(:func:`compacted`), and writes their new model and policy (``ddn.Policy``, the MEU decision of
+every state, looked up by the next rollout) back in place; step 5 is elementwise. Every seed gets
+the bits of the per-seed definition :func:`epoch_step` (tested).
+
 The no-fence control (``experiment.control = no_fence``, claim 0 of SPEC §7) plays epoch 0 of the
 same seeds (same keys) with ``env.barrier = false``: the same compiled epoch with other numeric
 parameters, so it costs one epoch and no compilation.
