@@ -154,15 +154,24 @@ def per_seed(tree, n: int):
 # ------------------------------------------------------------------------------------------
 
 
-def rollout_fn(layout: str, params, t_max: int):
+def carries_policy() -> bool:
+    """The engine carries each seed's MEU table between fits (``ddn.Policy``, third round)."""
+    return hasattr(ddn, "policy_of")
+
+
+def rollout_fn(layout: str, params, t_max: int, carried: bool = False):
     """The batched step loop: ``vmap`` = jit(vmap(rollout)); ``blocked`` = the engine's layout
-    (``experiment.blocked``: lax.map over blocks of LANES vmapped seeds, as in run_phase2)."""
-    def one(k, m):
-        return rollout.rollout(k, m, params, t_max)
+    (``experiment.blocked``: lax.map over blocks of LANES vmapped seeds, as in run_phase2).
+    ``carried``: the function takes a third argument, each seed's ``ddn.Policy``, computed once
+    outside as ``run_phase2`` carries it from the last fit (otherwise the rollout builds it)."""
+    def one(k, m, pol=None):
+        return rollout.rollout(k, m, params, t_max, pol) if carried else rollout.rollout(k, m, params, t_max)
 
     if layout == "vmap":
         return jax.jit(jax.vmap(one))
     run = experiment.blocked(one)
+    if carried:
+        return jax.jit(lambda k, m, pol: run((k, m, pol)))
     return jax.jit(lambda k, m: run((k, m)))
 
 
@@ -177,23 +186,27 @@ def bench_step(sizes, t_max: int, reps: int, layout_names=None) -> list[dict]:
     model = benchmark_model()
     rows = []
     lanes = getattr(experiment, "LANES", 1)
+    carried = carries_policy()
     for n in sizes:
         keys = experiment.seed_keys(0, 0, n)
         models = per_seed(model, n)
+        # The engine's step reads the MEU table carried from the last fit: built outside the timing.
+        args = (keys, models) + ((jax.jit(jax.vmap(ddn.policy_of))(models),) if carried else ())
         for layout in layout_names or layouts():
             if layout == "blocked" and n % lanes:
                 continue
-            fn = rollout_fn(layout, params, t_max)
+            fn = rollout_fn(layout, params, t_max, carried)
             t0 = time.perf_counter()
-            lowered = fn.lower(keys, models)
+            lowered = fn.lower(*args)
             t1 = time.perf_counter()
             compiled = lowered.compile()
             t2 = time.perf_counter()
-            warm, out = timed(compiled, keys, models, reps=1)
-            times, out = timed(compiled, keys, models, reps=reps)
+            warm, out = timed(compiled, *args, reps=1)
+            times, out = timed(compiled, *args, reps=reps)
             med = float(np.median(times))
             rows.append({
-                "n_seeds": n, "layout": layout, "t_max": t_max, "lower_s": t1 - t0,
+                "n_seeds": n, "layout": layout, "t_max": t_max, "policy": "carried" if carried else "per_step",
+                "lower_s": t1 - t0,
                 "compile_s": t2 - t1, "warmup_s": warm[0], "times_s": times, "median_s": med,
                 "min_s": min(times), "seed_steps_per_s": n * t_max / med,
                 "best_seed_steps_per_s": n * t_max / min(times),
@@ -205,7 +218,7 @@ def bench_step(sizes, t_max: int, reps: int, layout_names=None) -> list[dict]:
             print(f"  step n={n:6d} {layout:8s}: compile {t2 - t0:6.2f} s, median {med:8.4f} s, "
                   f"{n * t_max / med:12.0f} seed-steps/s", flush=True)
             del out, compiled, lowered
-        del models
+        del models, args
     return rows
 
 
@@ -865,7 +878,8 @@ def parse_args(argv=None):
     p.add_argument("--em-ref-seeds", type=int, default=None,
                    help="seeds of the NumPy EM (default 128)")
     p.add_argument("--em-literal-seeds", type=int, default=None,
-                   help="seeds of the literal pure-Python EM (acslwl_jax.reference.numpy_reference.fit_hard; default 1)")
+                   help="seeds of the literal pure-Python EM "
+                        "(acslwl_jax.reference.numpy_reference.fit_hard; default 1)")
     p.add_argument("--pgmpy-decisions", type=int, default=None,
                    help="decisions timed with pgmpy (benchmarks/pgmpy_decision.py, the [bench] "
                         "extra; default 20, smoke 1; 0 = skip)")

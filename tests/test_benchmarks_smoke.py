@@ -23,7 +23,7 @@ SETTINGS = {"sizes", "reps", "t_max", "ref_seeds", "em_seeds", "em_ref_seeds", "
             "profile_seeds", "layouts", "skip", "ablation", "compilation_cache", "model", "dtype"}
 RUN = {"isa", "xla_flags", "deterministic", "backend", "device_kind", "step", "em", "pipeline",
        "profile", "ablation", "peak_rss_mb"}
-STEP = {"n_seeds", "layout", "t_max", "lower_s", "compile_s", "warmup_s", "times_s", "median_s",
+STEP = {"n_seeds", "layout", "t_max", "policy", "lower_s", "compile_s", "warmup_s", "times_s", "median_s",
         "min_s", "seed_steps_per_s", "best_seed_steps_per_s", "active_fraction", "bump_rate",
         "peak_rss_mb", "device_peak_bytes", "compiled_bytes", "ratio_vs_numpy"}
 EM = {"n_seeds", "layout", "n_transitions", "track_objective", "compile_s", "times_s", "median_s",
