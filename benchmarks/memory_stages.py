@@ -37,7 +37,8 @@ def main() -> None:
     static, params = acslwl_params.phase2_static(cfg), acslwl_params.phase2_params(cfg)
     prior = acslwl_params.paper_prior(cfg)
     print("start", rss())
-    batched = experiment.make_batched_epoch(static, with_trace=False)  # a chunk without traced seeds
+    # A chunk without traced seeds; a fresh jitted epoch (make_batched_epoch is memoised).
+    batched = experiment.make_batched_epoch(static, with_trace=False, fresh=True)
     keys = experiment.seed_keys(cfg.experiment.seed, 0, n)
     carry = jax.jit(jax.vmap(lambda _: experiment.init_carry(prior, static)))(jnp.arange(n))
     jax.block_until_ready(carry)

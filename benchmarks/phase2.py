@@ -5,7 +5,11 @@ Times ``experiment.run_phase2`` on ``--seeds`` seeds with the default configurat
 warm-up call that compiles; prints one JSON line: seeds, epochs, wall (median of ``--reps``),
 the first call (compile included), seed-epochs/s and seed-steps/s (``seeds * epochs * t_max``
 per second of the whole loop: EM, summaries and the control epoch included), and the per-epoch
-share of seeds that ran EM. Run it on two checkouts in the same session to compare engines::
+share of seeds that ran EM. ``epoch_fn_memoised`` says whether the engine reuses its jitted
+epoch across calls (``experiment.make_batched_epoch`` memoised, from commit "memoise the jitted
+epoch"); engines before that trace and compile the epoch in every ``run_phase2`` call (~15 s on
+2 cores), so their ``walls_s`` include a compile. Run it on two checkouts in the same session to
+compare engines::
 
     python benchmarks/phase2.py --seeds 2048 --reps 3
     (cd ../old-checkout && PYTHONPATH=$PWD python benchmarks/phase2.py --seeds 2048 --reps 3)
@@ -48,6 +52,7 @@ def main() -> None:
     seed_epochs = args.seeds * static.max_epochs
     out = {"n_seeds": args.seeds, "max_epochs": static.max_epochs, "t_max": static.t_max,
            "first_call_s": first, "walls_s": walls, "wall_s": wall,
+           "epoch_fn_memoised": hasattr(experiment, "cached_batched_epoch"),
            "seed_epochs_per_s": seed_epochs / wall, "seed_steps_per_s": seed_epochs * static.t_max / wall,
            "em_share_per_epoch": np.asarray(batch.summary.em_ran).mean(axis=0).round(3).tolist()}
     line = json.dumps(out)

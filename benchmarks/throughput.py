@@ -283,7 +283,8 @@ def bench_pipeline(n_seeds: int, smoke: bool) -> dict:
     prior = ddn.paper_prior(cfg.agent.p)
     carry = jax.jit(jax.vmap(lambda _: experiment.init_carry(prior, static)))(jnp.arange(n_seeds))
     keys = experiment.seed_keys(cfg.experiment.seed, 0, n_seeds)
-    batched = experiment.make_batched_epoch(static)
+    # A fresh jitted epoch (make_batched_epoch is memoised): this row measures the compile.
+    batched = experiment.make_batched_epoch(static, fresh=True)
     e0, e1 = jnp.asarray(0, jnp.int32), jnp.asarray(1, jnp.int32)
     t0 = time.perf_counter()
     lowered = batched.lower(carry, keys, e0, params, prior)

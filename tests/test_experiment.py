@@ -91,6 +91,24 @@ def test_chunk_size_does_not_change_results():
     pd.testing.assert_frame_equal(full, chunked)
 
 
+def test_repeated_runs_reuse_the_jitted_epoch():
+    """A second run_phase2 of the same static configuration takes the memoised jitted epoch (no
+    new trace or compile); another static configuration gets its own."""
+    cfg = load_config(overrides={"experiment.n_seeds": 32, "experiment.t_max": 10, "experiment.max_epochs": 2,
+                                 "output.trace_seeds": 0})
+    static = params.phase2_static(cfg)
+    fn = experiment.make_batched_epoch(static, with_trace=False)
+    hits = experiment.cached_batched_epoch.cache_info().hits
+    assert experiment.make_batched_epoch(static, with_trace=False) is fn
+    assert experiment.cached_batched_epoch.cache_info().hits == hits + 1
+    assert experiment.make_batched_epoch(dataclasses.replace(static, t_max=11), with_trace=False) is not fn
+    first = run_phase2(cfg)
+    traces = fn._cache_size()
+    second = run_phase2(cfg)
+    assert fn._cache_size() == traces == 1, "the second run compiled its epoch again"
+    np.testing.assert_array_equal(first.summary.em_loglik, second.summary.em_loglik)
+
+
 def test_model_world_kind_runs_through_the_same_loop():
     """env.kind=model_world swaps the rollout for the known-DDN world; the rest is the same loop."""
     cfg = load_config(overrides={"experiment.n_seeds": 8, "experiment.t_max": 30, "experiment.max_epochs": 2,

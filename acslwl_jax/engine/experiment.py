@@ -36,6 +36,7 @@ parameters, so it costs one epoch and no compilation.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -524,8 +525,13 @@ def compacted(fn: Callable, flags: Array, mapped, *shared, default):
 
 
 def make_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None = None, *,
-                       prior_per_seed: bool = False, with_trace: bool = True) -> Callable:
+                       prior_per_seed: bool = False, with_trace: bool = True, fresh: bool = False) -> Callable:
     """Jitted epoch over seeds: ``(carry[n], key[n], epoch, params, prior) -> (carry, summary, trace)``.
+
+    Memoised on its (hashable) arguments (:func:`cached_batched_epoch`), so repeated
+    :func:`run_phase2` calls in one process (the Python API in a notebook, a benchmark's
+    repetitions) reuse one jitted function and its compiled executables instead of tracing and
+    compiling the epoch again (~15 s on 2 cores); ``fresh=True`` builds a new one (to time a compile).
 
     Per seed it computes :func:`epoch_step`: the rollout, detection and summaries run for every
     seed (:func:`blocked`), EM and the new policy only for the seeds that fit this epoch
@@ -538,6 +544,14 @@ def make_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None = None, *,
     its own blocks, so ``n`` must be a multiple of ``LANES * mesh.size`` and every seed gives the
     same bits as on one device.
     """
+    if fresh:
+        return _build_batched_epoch(static, mesh, prior_per_seed, with_trace)
+    return cached_batched_epoch(static, mesh, prior_per_seed, with_trace)
+
+
+def _build_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None, prior_per_seed: bool,
+                         with_trace: bool) -> Callable:
+    """A new jitted epoch (:func:`make_batched_epoch`)."""
     observe = blocked(lambda carry, key, epoch, params: observe_epoch(carry, key, epoch, params, static))
 
     def fit_one(current, carry, pending, data, prior, params):
@@ -570,6 +584,10 @@ def make_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None = None, *,
     # The carry (a DDN, its policy and the EM data per seed) is donated: the next carry reuses its
     # buffers, so a chunk holds one carry, not two (the caller never reads a carry it passed in).
     return jax.jit(fn, donate_argnums=0)
+
+
+cached_batched_epoch = functools.lru_cache(maxsize=16)(_build_batched_epoch)
+"""The memoised :func:`_build_batched_epoch`: one jitted epoch per (static, mesh, prior_per_seed, with_trace)."""
 
 
 def seed_mesh() -> jax.sharding.Mesh:
