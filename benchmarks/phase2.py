@@ -8,7 +8,9 @@ per second of the whole loop: EM, summaries and the control epoch included), and
 share of seeds that ran EM. ``epoch_fn_memoised`` says whether the engine reuses its jitted
 epoch across calls (``experiment.make_batched_epoch`` memoised, from commit "memoise the jitted
 epoch"); engines before that trace and compile the epoch in every ``run_phase2`` call (~15 s on
-2 cores), so their ``walls_s`` include a compile. Run it on two checkouts in the same session to
+2 cores), so their ``walls_s`` include a compile. ``epoch_s`` times the last repetition epoch
+by epoch (its first entry: the control epoch, epoch 0 and any compile); ``epochs_1_on_s``, the
+sum of the others, compares engines without the compile. Run it on two checkouts in the same session to
 compare engines::
 
     python benchmarks/phase2.py --seeds 2048 --reps 3
@@ -41,18 +43,27 @@ def main() -> None:
     prior = params.paper_prior(cfg)
     control = params.control_params(cfg, phase)
 
+    marks: list[float] = []
+
     def once():
+        marks.clear()
         t0 = time.perf_counter()
-        batch = experiment.run_phase2(static, phase, spec, prior=prior, control_params=control)
+        marks.append(t0)
+        batch = experiment.run_phase2(static, phase, spec, prior=prior, control_params=control,
+                                      progress=lambda *_: marks.append(time.perf_counter()))
         return time.perf_counter() - t0, batch
 
     first, batch = once()
     walls = [once()[0] for _ in range(args.reps)]
+    # The last repetition, epoch by epoch (the host waits for each epoch's summary): the first
+    # entry holds the control epoch and epoch 0 (and an engine's compile, if it does not memoise).
+    epoch_s = np.diff(marks).round(3).tolist()
     wall = statistics.median(walls)
     seed_epochs = args.seeds * static.max_epochs
     out = {"n_seeds": args.seeds, "max_epochs": static.max_epochs, "t_max": static.t_max,
            "first_call_s": first, "walls_s": walls, "wall_s": wall,
            "epoch_fn_memoised": hasattr(experiment, "cached_batched_epoch"),
+           "epoch_s": epoch_s, "epochs_1_on_s": float(sum(epoch_s[1:])),
            "seed_epochs_per_s": seed_epochs / wall, "seed_steps_per_s": seed_epochs * static.t_max / wall,
            "em_share_per_epoch": np.asarray(batch.summary.em_ran).mean(axis=0).round(3).tolist()}
     line = json.dumps(out)
