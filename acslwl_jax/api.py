@@ -292,6 +292,8 @@ def _run(cfg: Config, overrides: list[str], progress: Callable | None, stream_di
     from acslwl_jax.output import tables
 
     t_start = time.perf_counter()
+    # The checkout that runs: read before the (possibly hours-long) run, not after it.
+    revision = _git_revision()
     prior, priors, learned = initial_ddn(cfg)  # a bad agent.cpt_file fails here, before compiling
     phase1_s = time.perf_counter() - t_start if learned is not None else 0.0
     static, phase_params, spec = params.phase2_inputs(cfg)
@@ -325,7 +327,7 @@ def _run(cfg: Config, overrides: list[str], progress: Callable | None, stream_di
     timings = batch.timings
     info = {
         "config": config_to_dict(cfg), "overrides": list(overrides), "versions": _versions(),
-        "git_revision": _git_revision(), "devices": [str(d) for d in jax.devices()],
+        "git_revision": revision, "devices": [str(d) for d in jax.devices()],
         "argv": list(sys.argv), "wall_time_s": wall, "phase2_wall_s": timings.wall_s,
         "first_call_s": timings.first_call_s, "phase1_wall_s": phase1_s,
         "n_chunks": timings.n_chunks, "chunk_size": timings.chunk_size,

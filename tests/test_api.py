@@ -74,6 +74,17 @@ def test_save_then_load_round_trips(api_run, tmp_path):
     assert ax.load_run(out).seeds.equals(api_run.seeds)
 
 
+def test_git_revision_is_read_before_the_run(monkeypatch):
+    """run.json's git_revision names the checkout that started the run: a checkout changed while a
+    long run goes on (its modules already imported) must not be recorded instead."""
+    ran = []
+    real = experiment.run_phase2
+    monkeypatch.setattr(experiment, "run_phase2", lambda *a, **k: (ran.append(1), real(*a, **k))[1])
+    monkeypatch.setattr(api, "_git_revision", lambda: "after" if ran else "before")
+    result = ax.run(overrides=OVERRIDES)
+    assert ran and result.info["git_revision"] == "before"
+
+
 def test_a_hand_built_invalid_config_gets_the_cli_error():
     cfg = ax.load_config()
     bad = dataclasses.replace(cfg, experiment=dataclasses.replace(cfg.experiment, n_seeds=-5))
