@@ -27,7 +27,8 @@ _pin_cpu_isa()
 # import, which runs this file first) stays cheap: no pandas, SciPy or JAX until a name is used.
 _API = {"run": "acslwl_jax.api", "RunResult": "acslwl_jax.api", "load_run": "acslwl_jax.api",
         "load_sweep": "acslwl_jax.api", "aggregate_sweep": "acslwl_jax.api",
-        "load_config": "acslwl_jax.config", "Config": "acslwl_jax.config", "ConfigError": "acslwl_jax.config"}
+        "load_config": "acslwl_jax.config", "Config": "acslwl_jax.config", "ConfigError": "acslwl_jax.config",
+        "load_study": "acslwl_jax.study"}
 # Modules that are part of the public API: ``acslwl_jax.claims`` scores the paper's claims (SPEC §7).
 _MODULES = {"claims": "acslwl_jax.output.claims"}
 

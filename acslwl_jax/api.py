@@ -76,9 +76,12 @@ def compose(overrides: Sequence[str] = ()):
     from hydra.initialize import get_gh_backup, restore_gh_from_backup
     from omegaconf.errors import OmegaConfBaseException
 
-    from acslwl_jax.config import register_configs
+    from acslwl_jax.config import moved_sweep, register_configs
 
     overrides = [str(o) for o in overrides]
+    moved = moved_sweep(overrides)
+    if moved:
+        raise ConfigError("overrides", overrides, moved)
     register_configs()
     backup = get_gh_backup()
     GlobalHydra.instance().clear()

@@ -137,8 +137,7 @@ class SweepCallback(Callback):
                   "'hydra.sweep.subdir=${hydra.job.override_dirname}_seed${experiment.seed}'",
                   file=sys.stderr, flush=True)
             raise SystemExit(2)
-        # An Optuna sweeper opens its study storage (sqlite in the sweep directory) before the
-        # launcher creates that directory.
+        # The sweep directory exists before any job (a sweeper may write there before the launcher).
         pathlib.Path(str(config.hydra.sweep.dir)).mkdir(parents=True, exist_ok=True)
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
         launcher = config.hydra.launcher

@@ -12,7 +12,7 @@ import os
 import pathlib
 import sys
 
-from acslwl_jax.config import ConfigError, load_config, register_configs
+from acslwl_jax.config import ConfigError, load_config, moved_sweep, register_configs
 
 register_configs()
 log = logging.getLogger("acslwl_jax.run")
@@ -33,10 +33,8 @@ def _hydra_files(dcfg, hydra_cfg) -> dict[str, str]:
             "overrides.yaml": OmegaConf.to_yaml(OmegaConf.create(list(hydra_cfg.overrides.task)))}
 
 
-def _hydra_main(dcfg) -> float | None:
-    """One Hydra job. Returns the run's search objective (``output/objective.py``: the number of
-    claims that hold plus a margin tie-break), which an Optuna sweep (``+sweep=detour_search``)
-    maximises; other sweepers ignore it."""
+def _hydra_main(dcfg) -> None:
+    """One Hydra job."""
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
 
@@ -52,7 +50,6 @@ def _hydra_main(dcfg) -> float | None:
     out_dir = runtime_dir if hydra_cfg.mode == RunMode.MULTIRUN else (cfg.output.dir or runtime_dir)
     overrides = list(hydra_cfg.overrides.task)
     from acslwl_jax import api
-    from acslwl_jax.output import objective
 
     out_dir = pathlib.Path(out_dir)
     bar = _progress_bar(cfg)
@@ -68,9 +65,8 @@ def _hydra_main(dcfg) -> float | None:
         # print, not log: a skipped job must not even open its directory's log file
         print(f"acslwl-run: {out_dir} is finished with this configuration (DONE, same config "
               "hash); skipped (output.resume=true)", flush=True)
-        return objective.run_value(out_dir)
+        return
     _say(format_summary(*done, out_dir))
-    return objective.run_value(out_dir, done[0])
 
 
 def _one_line(err: BaseException) -> str:
@@ -138,6 +134,9 @@ def run() -> None:
     import hydra
 
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    moved = moved_sweep(sys.argv[1:])
+    if moved:
+        _fail(moved)
     _install_error_reporting()
     main = hydra.main(version_base="1.3", config_path="conf", config_name="config")(_hydra_main)
     main()

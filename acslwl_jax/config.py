@@ -169,13 +169,6 @@ class Phase1Config:
 
 
 @dataclass
-class SearchConfig:
-    """An Optuna study's size (``+sweep=detour_search`` reads it as ``hydra.sweeper.n_trials``)."""
-
-    n_trials: int = 24  # trials per invocation of an Optuna study (a resumed study runs this many more)
-
-
-@dataclass
 class OutputConfig:
     """What a run writes."""
 
@@ -199,7 +192,6 @@ class Config:
     em: EMConfig = field(default_factory=EMConfig)
     experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
     phase1: Phase1Config = field(default_factory=Phase1Config)
-    search: SearchConfig = field(default_factory=SearchConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
 
@@ -208,24 +200,36 @@ def _first_set(*values: Any) -> Any:
     return next((v for v in values if v is not None), None)
 
 
-def _digest(text: Any) -> str:
-    """A short stable name for a long string (the trial directories of an Optuna study)."""
-    import hashlib
+#: Studies that left ``acslwl-run``'s sweeps: ``+sweep=NAME`` fails with this line instead.
+MOVED_SWEEPS = {
+    "detour_search": "the design-space search is no longer a sweep of acslwl-run: run acslwl-search "
+                     "(conf/search/detour.yaml; the first search's settings: acslwl-search search=detour_tpe; "
+                     "docs/sweeps.md, 'The design-space search')",
+}
 
-    return hashlib.sha256(str(text).encode()).hexdigest()[:16]
+
+def moved_sweep(overrides) -> str | None:
+    """The message for a ``sweep=`` / ``+sweep=`` selection (``[a,b]`` lists too) of a study in
+    :data:`MOVED_SWEEPS`, else None."""
+    for ov in overrides:
+        key, _, value = str(ov).partition("=")
+        if key.lstrip("+~") != "sweep":
+            continue
+        names = [v.strip() for v in value.strip().strip("[]").split(",")]
+        for name in names:
+            if name in MOVED_SWEEPS:
+                return f"+sweep={name}: {MOVED_SWEEPS[name]}"
+    return None
 
 
 def register_configs() -> None:
-    """Register the schema in Hydra's ConfigStore as ``config_schema`` (used by conf/config.yaml),
-    the ``acslwl_or`` resolver (``hydra.run.dir`` is ``output.dir`` when it is set) and the
-    ``acslwl_digest`` resolver (``${acslwl_digest:${hydra.job.override_dirname}}``: the directory
-    name of a job whose overrides are too long for a file name)."""
+    """Register the schema in Hydra's ConfigStore as ``config_schema`` (used by conf/config.yaml)
+    and the ``acslwl_or`` resolver (``hydra.run.dir`` is ``output.dir`` when it is set)."""
     from hydra.core.config_store import ConfigStore
     from omegaconf import OmegaConf
 
     ConfigStore.instance().store(name="config_schema", node=Config)
     OmegaConf.register_new_resolver("acslwl_or", _first_set, replace=True)
-    OmegaConf.register_new_resolver("acslwl_digest", _digest, replace=True)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -394,8 +398,6 @@ def _validate(cfg: Config) -> None:
     _check(p1.estimator == "mle" or p1.prior_count > 0, "phase1.prior_count", p1.prior_count,
            "must be > 0 when phase1.estimator=map")
 
-    _positive_int("search.n_trials", cfg.search.n_trials)
-
     out = cfg.output
     _positive_int("output.trace_seeds", out.trace_seeds, minimum=0)
 
@@ -445,6 +447,9 @@ def load_config(cfg: Any = None, overrides: Mapping[str, Any] | None = None) -> 
             pass
         data = dict(cfg)
     data = {k: v for k, v in data.items() if k != "hydra" and k != "sweep"}
+    if isinstance(data.get("search"), Mapping) and set(data["search"]) <= {"n_trials"}:
+        # The retired search.n_trials of the hydra-optuna-sweeper (run.json of older runs holds it).
+        data.pop("search")
     for dotted, value in (overrides or {}).items():
         node = data
         *path, leaf = dotted.split(".")

@@ -20,7 +20,7 @@ ALLOWED = {
     "errors": set(),
 }
 #: Modules that may print (the Hydra edge).
-EDGE = {"acslwl_jax.cli", "acslwl_jax.callbacks"}
+EDGE = {"acslwl_jax.cli", "acslwl_jax.callbacks", "acslwl_jax.search"}
 
 
 def _modules() -> dict[str, pathlib.Path]:
@@ -104,11 +104,12 @@ def test_layers_import_one_way():
 
 
 def test_config_is_read_only_at_the_edge():
-    """config is imported by the edge only (params, api, preflight, config_docs, cli, callbacks);
-    params by api and the edge."""
+    """config is imported by the edge only (params, api, preflight, config_docs, study, cli, callbacks,
+    search); params by api and the edge."""
     readers = {n for n, deps in GRAPH.items() if "acslwl_jax.config" in deps}
     assert readers <= {"acslwl_jax", "acslwl_jax.params", "acslwl_jax.api", "acslwl_jax.cli",
-                       "acslwl_jax.callbacks", "acslwl_jax.preflight", "acslwl_jax.config_docs"}, readers
+                       "acslwl_jax.callbacks", "acslwl_jax.preflight", "acslwl_jax.config_docs",
+                       "acslwl_jax.study", "acslwl_jax.search"}, readers
     params_users = {n for n, deps in GRAPH.items() if "acslwl_jax.params" in deps}
     assert params_users <= {"acslwl_jax.api", "acslwl_jax.cli"}, params_users
 

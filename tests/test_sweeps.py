@@ -25,10 +25,9 @@ import acslwl_jax.cli  # noqa: F401  (registers the config schema)
 from acslwl_jax.config import ConfigError, load_config
 
 CONF = pathlib.Path(acslwl_jax.__file__).parent / "conf"
-# Grid studies (the basic sweeper); Optuna studies (override /hydra/sweeper: optuna) are tested in
+# Grid studies (the basic sweeper); the design-space search (acslwl-search, conf/search/) is tested in
 # tests/test_search.py.
-STUDIES = sorted(p.stem for p in (CONF / "sweep").glob("*.yaml")
-                 if p.stem != "tiny" and "override /hydra/sweeper: optuna" not in p.read_text())
+STUDIES = sorted(p.stem for p in (CONF / "sweep").glob("*.yaml") if p.stem != "tiny")
 SWEEP = ["+sweep=[alpha,tiny]", "surprise.alpha=0.01,0.2", "surprise.test=per_step,pooled",
          "surprise.detect_threshold=null"]
 JOBLIB = ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"]

@@ -57,5 +57,4 @@ hydra:
           - output.figures
           - experiment.chunk_size
           - hydra.launcher.n_jobs
-          - search.n_trials
           - sweep

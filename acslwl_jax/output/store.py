@@ -60,7 +60,7 @@ RESULT_NAMES = ("seeds.parquet", "steps.parquet", "cpts.npz", "cpts", "summary.j
                 "phase1_edges.parquet", "phase1.json", "figures", ".hydra", FAILED, JOURNAL)
 # Keys left out of the configuration hash: where and how results are written, the chunking and
 # sharding of the seed axis (per-seed numbers do not depend on them: docs/model-choices.md), and the
-# size of an Optuna study (search.n_trials: a resumed study re-asks finished points).
+# retired search.n_trials that the run.json of older runs holds (so their hashes stay the same).
 HASH_EXCLUDED = ("output", "experiment.chunk_size", "experiment.shard", "search")
 DONE_FORMAT = 2
 

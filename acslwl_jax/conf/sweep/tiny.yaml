@@ -12,7 +12,5 @@ em:
 output:
   trace_seeds: 1
   progress: false
-search:
-  n_trials: 3  # an Optuna study (+sweep=[detour_search,tiny]) runs 3 trials
 surprise:
   calibration_seeds: 32

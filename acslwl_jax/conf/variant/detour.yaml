@@ -1,5 +1,6 @@
 # @package _global_
-# The best configuration of the design-space search (+sweep=detour_search, trial fdee713b07213f5f,
+# The best configuration of the first design-space search (+sweep=detour_search then, now
+# acslwl-search search=detour_tpe; trial fdee713b07213f5f,
 # docs/operating-region.md): detection, the learned BT marginal, the surprise drop, fewer bumps and
 # the target reached before and after hold on its 512 search seeds (claims 1, 4, 5, 6, 7); the
 # no-fence specificity (0) and the {BT, D} structure (2, hence 3) do not. Confirmed on 4,096 fresh
