@@ -2,8 +2,10 @@
 
 Reads, and runs where missing (each run through ``python -m acslwl_jax.cli``, skipped when DONE):
 
-* the search: every finished trial of ``+sweep=detour_search`` (``multirun/detour_search/*``: its
-  ``run.json`` overrides and ``summary.json`` claims; the Optuna study in ``study.db``);
+* the search: every finished trial of the first design-space search (``multirun/detour_search/*``,
+  written by the retired ``acslwl-run -m +sweep=detour_search``; ``acslwl-search search=detour_tpe``
+  writes the same files under ``multirun/detour_search_tpe/trials/*``): its ``run.json`` overrides
+  and ``summary.json`` claims;
 * the confirmation: the SPEC defaults and ``+variant=detour`` on seeds the search never saw
   (``experiment.seed=1``; the search used ``experiment.seed=0``), ``--confirm-seeds`` seeds each;
 * the calibration report: the epoch false-detection rate in the model world without latent (size),
@@ -93,7 +95,7 @@ def study_trials(study_dir: pathlib.Path) -> list[dict]:
     from acslwl_jax.output import objective
 
     trials = []
-    for run in sorted(study_dir.glob("*/run.json")):
+    for run in sorted([*study_dir.glob("*/run.json"), *study_dir.glob("trials/*/run.json")]):
         s = _summary(run.parent)
         if s is None or not s.get("claims"):
             continue
@@ -101,7 +103,7 @@ def study_trials(study_dir: pathlib.Path) -> list[dict]:
         params = {}
         for o in info.get("overrides", []):
             k, _, v = o.partition("=")
-            if k.startswith(("agent.", "utility.", "surprise.", "em.")):
+            if k.startswith(("agent.", "utility.", "surprise.", "em.")) and k != "surprise.calibration_seeds":
                 params[k] = v
         held = tuple(c["id"] for c in s["claims"] if c["verdict"] == "holds")
         trials.append({"dir": run.parent.name, "params": params, "claims": s["claims"], "held": held,
@@ -223,19 +225,22 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
     trials = trials_all
     add("## The search")
     add("")
-    add("`acslwl-run -m +sweep=detour_search` (conf/sweep/detour_search.yaml): a seeded TPE study")
-    add("(Optuna, `seed=15`, storage `multirun/detour_search/study.db`) over the prior family (`agent.*`),")
+    add("`acslwl-run -m +sweep=detour_search` (hydra-optuna-sweeper, optuna 2.10; now retired: the same")
+    add("study is `acslwl-search search=detour_tpe`, conf/search/detour_tpe.yaml, docs/sweeps.md): a seeded TPE")
+    add("study (Optuna, `seed=15`, storage `multirun/detour_search/study.db`) over the prior family (`agent.*`),")
     add("the utility weights (`utility.*`) and the detection/learning switches, 512 seeds a trial")
     add("(`experiment.seed=0`) with the SPEC defaults otherwise; objective: the number of claims that hold")
     add("plus a margin tie-break (acslwl_jax/output/objective.py).")
     add("")
     add(f"Finished trials: **{len(trials)}**. The first were enqueued, in this order, by")
-    add("`python scripts/seed_search.py` (the points `paper`, `sidestep`, `cheap_aside`, `calibrated`) and,")
-    add("while the search ran, `python scripts/seed_search.py --add --points grouped_heading,grouped_heading_cheap`")
-    add("and `--points grouped_strict,grouped_calibrated,grouped_paper_strict` (the points are defined and")
-    add("motivated in that script); TPE chose the others. A pilot of 4 random trials over wider ranges")
-    add("(`multirun/detour_search_pilot`, not used here) preceded it; the search was stopped by hand after")
-    add("the trials listed (its last, unfinished trial stays RUNNING in the study).")
+    add("`scripts/seed_search.py` (since removed: the points `paper`, `sidestep`, `cheap_aside`, `calibrated`)")
+    add("and, while the search ran, `grouped_heading`, `grouped_heading_cheap`, then `grouped_strict`,")
+    add("`grouped_calibrated`, `grouped_paper_strict` (the points are defined and motivated in")
+    add("conf/search/detour_tpe.yaml; there: `acslwl-search search=detour_tpe")
+    add("search.enqueue=[grouped_heading,grouped_heading_cheap]`); TPE chose the others. A pilot of 4 random")
+    add("trials over wider ranges (`multirun/detour_search_pilot`, not used here) preceded it; the search was")
+    add("stopped by hand after the trials listed (its last, unfinished trial stays RUNNING in the study: the")
+    add("sweeper had no recovery; acslwl-search marks such a trial FAIL).")
     add("")
     if trials:
         best = sorted(trials, key=lambda t: -t["value"])
