@@ -234,6 +234,7 @@ def test_search_runs_two_trials_then_resumes_for_a_third_without_rerunning_a_rep
     assert list(results.trial) == [0, 1] and set(results.run_dir) == {"trials/00000", "trials/00001"}
     assert {"claims_held", "detour_margin", "false_detection", "agent.p", "em.kappa", "claim0_verdict"} <= set(
         results.columns)
+    assert ax.load_study(root).study_name == "tiny"
     swept = ax.load_sweep(root)  # the study directory reads as a sweep, one job per trial
     assert set(swept.job) == set(results.run_dir)
     stamps = {p: p.stat().st_mtime_ns for p in root.glob("trials/*/DONE")}
