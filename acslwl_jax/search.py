@@ -193,15 +193,15 @@ def _prepare(args: Sequence[str], cwd: os.PathLike | None = None, check_dirs: bo
 
 
 def _host_pid_alive(host, pid) -> bool:
-    """True when ``pid`` on ``host`` is this machine's live acslwl process (a safeguard: under the
-    study lock no other invocation's trial can be running)."""
+    """True when ``pid`` on ``host`` is a live ``acslwl-search`` process of this machine (a safeguard:
+    under the study lock no other invocation's trial can be running)."""
     if host != socket.gethostname() or not isinstance(pid, int) or pid == os.getpid():
         return False
     try:
         cmd = pathlib.Path(f"/proc/{pid}/cmdline").read_bytes()
     except OSError:
         return False
-    return b"acslwl" in cmd
+    return b"acslwl-search" in cmd or b"acslwl_jax.search" in cmd
 
 
 def _open_study(defn, base: dict, n_existing_hint: int = 0, worker: int = 0, create: bool = False):
@@ -270,6 +270,12 @@ def _run_dir_values(defn, attrs: dict):
     return objective.values(defn.objective_names, summary.get("claims") or []), summary
 
 
+def _set_attr(st, trial, key: str, value) -> None:
+    """A user attribute of a trial this process did not ask (a FrozenTrial): Optuna has no public
+    setter for it, so through the study's storage."""
+    st._storage.set_trial_user_attr(trial._trial_id, key, value)
+
+
 def recover(st, defn) -> list[str]:
     """Trials left RUNNING by a killed invocation (call under the study lock): completed from their
     run directory when it finished, else marked FAIL. Returns one text per trial."""
@@ -286,14 +292,14 @@ def recover(st, defn) -> list[str]:
         found = _run_dir_values(defn, t.user_attrs)
         if found is not None:
             values, summary = found
-            st._storage.set_trial_user_attr(t._trial_id, "recovered", True)
-            st._storage.set_trial_user_attr(t._trial_id, "claims", _verdicts(summary))
+            _set_attr(st, t, "recovered", True)
+            _set_attr(st, t, "claims", _verdicts(summary))
             st.tell(t.number, values)
             notes.append(f"trial {t.number} was left RUNNING by pid {pid} on {host}, but its run directory "
                          f"finished: completed from {t.user_attrs.get('run_dir')}/summary.json")
             continue
         reason = f"stale: left RUNNING by pid {pid} on {host}, which ended (a killed {PROG})"
-        st._storage.set_trial_user_attr(t._trial_id, "error", reason)
+        _set_attr(st, t, "error", reason)
         st.tell(t.number, state=optuna.trial.TrialState.FAIL)
         rel = t.user_attrs.get("run_dir")
         if rel and (defn.dir / rel).is_dir() and store.read_done(defn.dir / rel) is None:

@@ -417,3 +417,26 @@ def test_a_torn_journal_write_and_a_stale_journal_lock_are_repaired(tmp_path):
     assert [t.state for t in optuna.load_study(study_name="s", storage=study.journal_storage(journal)).trials] == [
         S.WAITING, S.WAITING]
     assert study.repair_journal(journal) == []  # a sound journal is left alone
+
+
+def test_a_running_trial_whose_run_finished_is_completed_from_its_run_directory(tmp_path, capsys):
+    """Killed between the run's commit (DONE) and Optuna's tell: the next invocation completes the
+    trial from the run directory's summary instead of failing it."""
+    import shutil
+
+    path = _yaml(tmp_path, n_trials=1)
+    assert search.main([f"search={path}"]) == 0
+    st = study.load_study(tmp_path / "study")
+    first = st.trials[0]
+    dead = subprocess.Popen(["true"])
+    dead.wait()  # a pid that has ended
+    trial = st.ask(study.distributions(study.load_definition(str(path))))
+    for key, value in (("host", first.user_attrs["host"]), ("pid", dead.pid),
+                       ("config_hash", first.user_attrs["config_hash"]), ("run_dir", f"trials/{trial.number:05d}")):
+        trial.set_user_attr(key, value)
+    shutil.copytree(tmp_path / "study" / first.user_attrs["run_dir"], tmp_path / "study" / f"trials/{trial.number:05d}")
+    capsys.readouterr()
+    assert search.main([f"search={path}", "search.n_trials=1"]) == 0
+    assert f"trial {trial.number} was left RUNNING by pid {dead.pid}" in capsys.readouterr().out
+    t = study.load_study(tmp_path / "study").trials[trial.number]
+    assert t.state == S.COMPLETE and t.values == first.values and t.user_attrs["recovered"] is True
