@@ -26,7 +26,8 @@ _pin_cpu_isa()
 # The public API, imported on first use (PEP 562), so that ``import acslwl_jax`` (and every submodule
 # import, which runs this file first) stays cheap: no pandas, SciPy or JAX until a name is used.
 _API = {"run": "acslwl_jax.api", "RunResult": "acslwl_jax.api", "load_run": "acslwl_jax.api",
-        "load_sweep": "acslwl_jax.api", "aggregate_sweep": "acslwl_jax.api",
+        "load_sweep": "acslwl_jax.api", "aggregate_sweep": "acslwl_jax.api", "write_aggregate": "acslwl_jax.api",
+        "compare": "acslwl_jax.api", "compare_sweep": "acslwl_jax.api", "format_comparison": "acslwl_jax.api",
         "load_config": "acslwl_jax.config", "Config": "acslwl_jax.config", "ConfigError": "acslwl_jax.config",
         "load_study": "acslwl_jax.study"}
 # Modules that are part of the public API: ``acslwl_jax.claims`` scores the paper's claims (SPEC §7).

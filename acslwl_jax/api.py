@@ -9,14 +9,15 @@
     r.save("runs/tiny")                                               # the files acslwl-run writes
     ax.load_run("runs/tiny")                                          # back as a RunResult
     ax.load_sweep("multirun/alpha/<timestamp>")                       # every job's seeds + config
+    ax.compare("runs/a", "runs/b")                                    # differences, intervals, tests
 
 :func:`run` is what ``acslwl-run`` does minus the files: the CLI calls it with the configuration
 Hydra composed, then :meth:`RunResult.save`. Overrides given to :func:`run` are composed with Hydra's
 compose API from the same embedded ``conf/`` (``+variant=NAME`` and ``+sweep=tiny`` group selections
 included) and validated by the same :func:`~acslwl_jax.config.load_config`, so ``acslwl-run k=v`` and
 ``run(overrides=["k=v"])`` give identical tables. The initial DDN (``agent.initial_ddn``: paper |
-file | learned) is chosen here, in :func:`initial_ddn`, and nowhere else. Nothing here prints; a
-progress callable can be passed.
+file | learned) is chosen here, in :func:`initial_ddn`, and nowhere else. Nothing here prints: progress
+goes to the callable given (``progress=True``: the CLI's printer, :mod:`acslwl_jax.progress`).
 """
 
 from __future__ import annotations
@@ -45,9 +46,9 @@ CPT_KEYS = ("hv", "cpt_D", "cpt_HA", "cpt_BT", "cpt_TVF", "structure", "detect_e
             "stop_epoch")
 
 __all__ = ["CPT_KEYS", "DONE", "AggregateError", "Phase1Result", "Phase1Tables", "RunError", "RunResult",
-           "aggregate_sweep", "calibrate", "compose", "format_table", "initial_ddn", "is_finished", "load_run",
-           "load_sweep", "resolve", "run", "run_directory", "run_phase1", "save_run", "set_precision",
-           "write_files"]
+           "aggregate_sweep", "calibrate", "compare", "compare_sweep", "compose", "format_comparison",
+           "format_table", "initial_ddn", "is_finished", "load_run", "load_sweep", "resolve", "run",
+           "run_directory", "run_phase1", "save_run", "set_precision", "write_aggregate", "write_files"]
 
 
 #: A run directory that cannot be written or read as asked (finished with another configuration, in
@@ -171,6 +172,9 @@ class RunResult:
       info: ``run.json``: resolved config, overrides, versions, git revision, devices, timings.
       control: the no-fence control's rows (``control.parquet``; ``experiment.control=no_fence``),
         else None.
+
+    :attr:`claims` gives the claims' verdicts as a DataFrame, :meth:`cpt` an array of ``cpts`` with named
+    axes (xarray).
     """
 
     config: Config
@@ -186,13 +190,61 @@ class RunResult:
         """Write the run directory (see :func:`save_run`); returns its path."""
         return save_run(self, directory, overwrite=overwrite)
 
+    @property
+    def claims(self) -> pd.DataFrame:
+        """The paper's claims as this run scores them (``summary["claims"]``, SPEC §7): one row per claim,
+        columns ``id, name, verdict, statistic, lo, hi, n, measure`` (and ``after`` where the summary
+        says which model "after" is). Empty for a run without claims."""
+        from acslwl_jax.output import claims as claims_lib
+
+        records = self.summary.get("claims") or []
+        df = claims_lib.table(records)
+        for extra in ("after",):
+            if any(extra in r for r in records):
+                df[extra] = [r.get(extra) for r in records]
+        return df
+
+    def cpt(self, name: str):
+        """One array of :attr:`cpts` as an ``xarray.DataArray`` with named axes (``cpt("hv")`` has dims
+        ``(seed, D, HA, BT, TVF)``, ``cpt("cpt_BT")`` ``(seed, BT_next, BT, SF, SA, HV)``; every name and
+        meaning: :data:`acslwl_jax.output.schema.CPT_DOCS`, docs/outputs.md). Coordinates: ``seed`` the
+        global seed indices, ``variable`` the observation names, other axes their category indices.
+
+        Raises:
+          KeyError: ``name`` is not an array of the run (the message lists them).
+        """
+        import xarray as xr
+
+        from acslwl_jax.output.schema import CPT_DOCS
+        from acslwl_jax.vocab import OBS_NAMES
+
+        if name not in self.cpts or name not in CPT_DOCS:
+            import difflib
+
+            known = [k for k in CPT_DOCS if k in self.cpts]
+            lower = {k.lower(): k for k in known}
+            close = [lower[c] for c in difflib.get_close_matches(str(name).lower(), list(lower), n=1)]
+            raise KeyError(f"no array {name!r} in this run's cpts" + (f"; did you mean {close[0]!r}?" if close else "")
+                           + f" (arrays: {', '.join(known)})")
+        dims, desc = CPT_DOCS[name]
+        values = np.asarray(self.cpts[name])
+        coords: dict[str, Any] = {}
+        if "seed" in self.cpts and len(self.cpts["seed"]) == values.shape[0]:
+            coords["seed"] = np.asarray(self.cpts["seed"])
+        for axis, dim in enumerate(dims[1:], start=1):
+            coords[dim] = list(OBS_NAMES) if dim == "variable" else np.arange(values.shape[axis])
+        return xr.DataArray(values, dims=dims, coords=coords, name=name, attrs={"description": desc})
+
 
 # ----------------------------------------------------------------------------------------------
 # Running
 
 
-def run_phase1(config: Any = None, overrides: Sequence[str] = ()) -> Phase1Result:
+def run_phase1(config: Any = None, overrides: Sequence[str] = (), *, progress: Any = None) -> Phase1Result:
     """Phase 1 (causal discovery, SPEC §6.1) for ``experiment.n_seeds`` seeds of a configuration.
+
+    Args:
+      progress: as in :func:`run` (True: a bar on stderr).
 
     Returns:
       :class:`Phase1Result`: ``priors`` (DDN, cpts float[n_seeds, |X|, |X|, 5, 11, 2]), ``edges``
@@ -200,21 +252,54 @@ def run_phase1(config: Any = None, overrides: Sequence[str] = ()) -> Phase1Resul
     """
     cfg = resolve(config, overrides)
     set_precision(cfg)
-    return _phase1(cfg)
+    return _phase1(cfg, _printer(progress))
 
 
-def _phase1(cfg: Config) -> Phase1Result:
+def _printer(progress: Any):
+    """``progress`` as :func:`run` takes it: True -> a :class:`acslwl_jax.progress.Progress` on stderr,
+    False/None -> None, anything else as given."""
+    if progress is True:
+        from acslwl_jax.progress import Progress
+
+        return Progress()
+    return None if progress is False else progress
+
+
+def _stage(progress: Any, name: str, total: int, unit: str, start: str) -> Callable | None:
+    """The callable that reports one stage: a :class:`~acslwl_jax.progress.Progress` (or any object
+    with a ``stage`` method) gets a stage of its own; a plain callable gets phase 2's events only, as
+    ``progress(done, total, text)``."""
+    if progress is None:
+        return None
+    if hasattr(progress, "stage"):
+        return progress.stage(name, total, unit, start)
+    return progress if name == "phase 2" else None
+
+
+def _end(stage: Callable | None, progress: Any) -> None:
+    if stage is not None and hasattr(progress, "stage"):
+        stage(None, None, None)
+
+
+def _phase1(cfg: Config, progress: Any = None) -> Phase1Result:
     from acslwl_jax import params
     from acslwl_jax.engine import phase1 as phase1_engine
     from acslwl_jax.output import phase1 as phase1_out
 
-    learned = phase1_engine.run_phase1(params.phase1_static(cfg), params.phase1_hyper(cfg), params.batch(cfg))
+    n = cfg.experiment.n_seeds
+    stage = _stage(progress, "phase 1", n, "seed", f"phase 1: causal discovery, {n:,} seeds x "
+                   f"{cfg.phase1.steps:,} random steps without the fence (the first chunk compiles)")
+    try:
+        learned = phase1_engine.run_phase1(params.phase1_static(cfg), params.phase1_hyper(cfg), params.batch(cfg),
+                                           progress=stage)
+    finally:
+        _end(stage, progress)
     report = phase1_out.report(learned.raw, params.phase1_settings(cfg), params.paper_prior(cfg))
     edges = phase1_out.edges_table(learned.raw, cfg.experiment.seed_start)
     return Phase1Result(learned.priors, edges, report, learned.raw)
 
 
-def initial_ddn(cfg: Config):
+def initial_ddn(cfg: Config, progress: Any = None):
     """The initial DDN of phase 2 (``agent.initial_ddn``), chosen in this one place.
 
     * ``paper``: the appendix DDN with ``agent.p``, shared by every seed;
@@ -223,7 +308,8 @@ def initial_ddn(cfg: Config):
 
     Returns:
       ``(prior, priors_per_seed, phase1)``: exactly one of ``prior`` / ``priors_per_seed`` is set;
-      ``phase1`` is the :class:`Phase1Result` for ``learned`` (else None).
+      ``phase1`` is the :class:`Phase1Result` for ``learned`` (else None). ``progress`` reports
+      phase 1 (see :func:`run`).
     """
     from acslwl_jax import params
 
@@ -233,7 +319,7 @@ def initial_ddn(cfg: Config):
     if kind == "file":
         return params.load_prior_file(cfg.agent.cpt_file), None, None
     if kind == "learned":
-        learned = _phase1(cfg)
+        learned = _phase1(cfg, progress)
         return None, learned.priors, learned
     raise ConfigError("agent.initial_ddn", kind, "must be one of paper, learned, file")  # pragma: no cover
 
@@ -258,16 +344,20 @@ def calibrate(cfg: Config, prior, phase_params):
     return phase_params._replace(rollout=calibration.apply(rp, calib)), calib
 
 
-def run(config: Any = None, overrides: Sequence[str] = (), *, progress: Callable | None = None) -> RunResult:
+def run(config: Any = None, overrides: Sequence[str] = (), *, progress: Any = None) -> RunResult:
     """Run one configuration: validation, the initial DDN, phase 1 (if learned) and phase 2.
 
-    Writes nothing and prints nothing (see :meth:`RunResult.save`).
+    Writes nothing, and prints nothing unless ``progress=True`` (see :meth:`RunResult.save`).
 
     Args:
       config: None (the embedded defaults), a :class:`Config`, a mapping or a ``DictConfig``;
         validated with the CLI's :func:`~acslwl_jax.config.load_config` in every case.
       overrides: ``"key=value"`` strings as on the ``acslwl-run`` command line (see :func:`resolve`).
-      progress: optional ``progress(done, total, text)`` called after every jitted epoch call.
+      progress: ``True`` for what ``acslwl-run`` shows on stderr (a line per stage and while
+        compiling, a bar per stage in seeds / seed-epochs, the rate at the end:
+        :class:`acslwl_jax.progress.Progress`, also accepted itself); or a callable
+        ``progress(done, total, text)`` called after every jitted epoch call of phase 2 (``done == 0``
+        or a text starting with "compiling": a status event); None or False: nothing.
 
     Returns:
       the :class:`RunResult`.
@@ -282,7 +372,7 @@ def run(config: Any = None, overrides: Sequence[str] = (), *, progress: Callable
     return _run(cfg, list(overrides), progress)
 
 
-def _run(cfg: Config, overrides: list[str], progress: Callable | None, stream_dir: pathlib.Path | None = None
+def _run(cfg: Config, overrides: list[str], progress: Any, stream_dir: pathlib.Path | None = None
          ) -> RunResult:
     """Phases 1 and 2 of a validated configuration. With ``stream_dir`` phase 2 streams each chunk's
     rows and CPTs into that directory (:func:`acslwl_jax.output.stream.run_streaming`: memory grows
@@ -294,18 +384,31 @@ def _run(cfg: Config, overrides: list[str], progress: Callable | None, stream_di
     from acslwl_jax.engine import experiment
     from acslwl_jax.output import tables
 
+    progress = _printer(progress)
     t_start = time.perf_counter()
     # The checkout that runs: read before the (possibly hours-long) run, not after it.
     revision = _git_revision()
-    prior, priors, learned = initial_ddn(cfg)  # a bad agent.cpt_file fails here, before compiling
+    # a bad agent.cpt_file fails here, before compiling
+    prior, priors, learned = initial_ddn(cfg, progress)
     phase1_s = time.perf_counter() - t_start if learned is not None else 0.0
     static, phase_params, spec = params.phase2_inputs(cfg)
+    if cfg.surprise.calibration != "none" and hasattr(progress, "line"):
+        progress.line(f"calibrating the detection thresholds in the model world "
+                      f"({cfg.surprise.calibration_seeds:,} seeds, one epoch each) ...")
     phase_params, calib = calibrate(cfg, prior, phase_params)
     control_params = params.control_params(cfg, phase_params)
+    n, epochs = cfg.experiment.n_seeds, cfg.experiment.max_epochs
+    control = " (+ the no-fence control's epoch 0)" if control_params is not None else ""
 
     def phase2(sink=None):
-        return experiment.run_phase2(static, phase_params, spec, prior=prior, priors_per_seed=priors,
-                                     progress=progress, sink=sink, control_params=control_params)
+        stage = _stage(progress, "phase 2", n * epochs, "seed-epoch",
+                       f"phase 2: {n:,} seeds x up to {epochs} epochs of {cfg.experiment.t_max} steps{control}; "
+                       "the first call compiles (or loads the compilation cache)")
+        try:
+            return experiment.run_phase2(static, phase_params, spec, prior=prior, priors_per_seed=priors,
+                                         progress=stage, sink=sink, control_params=control_params)
+        finally:
+            _end(stage, progress)
 
     seeds = steps = cpts = control = None
     if stream_dir is None:
@@ -391,7 +494,8 @@ def write_files(result: RunResult, directory: os.PathLike) -> None:
     Files: ``phase1_edges.parquet`` and ``phase1.json`` (learned initial DDN), ``seeds.parquet``,
     ``steps.parquet``, ``cpts.npz`` (unless streamed there already: ``result.seeds is None``),
     ``control.parquet`` (the no-fence control, when the run has one),
-    ``summary.json``, ``run.json``, ``figures/*.png`` (with ``output.figures``).
+    ``summary.json``, ``run.json``, ``figures/*.png`` (with ``output.figures``: the learning curve, the
+    claims panel, trajectories and surprise traces, :func:`acslwl_jax.output.plots.run_figures`).
     """
     from acslwl_jax.output import store
 
@@ -415,7 +519,8 @@ def write_files(result: RunResult, directory: os.PathLike) -> None:
 
         if seeds is None:  # streamed: the tables are on disk only
             seeds, steps = pd.read_parquet(out / "seeds.parquet"), pd.read_parquet(out / "steps.parquet")
-        plots.run_figures(out, seeds, steps, params.arena(result.config), params.detect_threshold(result.config))
+        plots.run_figures(out, seeds, steps, params.arena(result.config), params.detect_threshold(result.config),
+                          summary=result.summary)
 
 
 def save_run(result: RunResult, directory: os.PathLike, overwrite: bool = False) -> pathlib.Path:
@@ -436,7 +541,7 @@ def save_run(result: RunResult, directory: os.PathLike, overwrite: bool = False)
 
 
 def run_directory(cfg: Config, directory: os.PathLike, overrides: Sequence[str] = (), *,
-                  progress: Callable | None = None, hydra_files: Mapping[str, str] | None = None):
+                  progress: Any = None, hydra_files: Mapping[str, str] | None = None):
     """One ``acslwl-run`` job: :func:`run` into a run directory under its protocol (one owner, staged
     files, ``DONE`` last, a resume checked against the configuration hash), with the memory, disk
     and writability checks before anything is traced (:mod:`acslwl_jax.preflight`). With
@@ -446,7 +551,7 @@ def run_directory(cfg: Config, directory: os.PathLike, overrides: Sequence[str] 
     Args:
       cfg: a validated configuration; directory: the run directory.
       overrides: the command line's overrides (recorded in run.json).
-      progress: optional ``progress(done, total, text)``.
+      progress: as in :func:`run` (the CLI passes a :class:`acslwl_jax.progress.Progress`).
       hydra_files: ``{name: YAML text}`` written to ``.hydra/`` with the job's files.
 
     Returns:
@@ -517,6 +622,27 @@ def _flatten(tree: Mapping, prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def _config_column(values: Sequence[Any], lengths: np.ndarray) -> pd.Series:
+    """One configuration key's column over the jobs (``values[j]`` repeated ``lengths[j]`` times), with
+    ``null`` kept as a missing value of a nullable dtype, never as NaN: bools ``boolean``, integers
+    ``Int64``, numbers ``Float64`` (``pd.NA`` for null), anything else ``object`` (``None`` for null)."""
+    present = [v for v in values if v is not None]
+    if present and all(isinstance(v, bool | np.bool_) for v in present):
+        dtype = "boolean"
+    elif present and all(isinstance(v, int | np.integer) and not isinstance(v, bool) for v in present):
+        dtype = "Int64"
+    elif present and all(isinstance(v, int | float | np.number) and not isinstance(v, bool) for v in present):
+        dtype = "Float64"
+    else:
+        dtype = object
+    if dtype is object:
+        arr = np.empty(int(lengths.sum()), dtype=object)
+        arr[:] = [v for v, n in zip(values, lengths, strict=True) for _ in range(int(n))]
+        return pd.Series(arr, dtype=object)
+    job = pd.array([pd.NA if v is None else v for v in values], dtype=dtype)
+    return pd.Series(job.take(np.repeat(np.arange(len(values)), lengths)), dtype=dtype)
+
+
 def load_sweep(directory: os.PathLike) -> pd.DataFrame:
     """Every finished job's ``seeds`` rows under ``directory``, with the job's resolved configuration.
 
@@ -524,12 +650,19 @@ def load_sweep(directory: os.PathLike) -> pd.DataFrame:
       one row per (job, seed, epoch): ``job`` (the job directory relative to ``directory``), the
       seeds columns (``tables.SEED_COLUMNS``), then one column per configuration key with its dotted
       name (``surprise.alpha``, ``env.target``, ...; lists as tuples) holding the value the job ran
-      with (``run.json`` ``"config"``, defaults included). ``df.attrs["unfinished"]`` lists the jobs
-      without ``DONE`` (skipped).
+      with (``run.json`` ``"config"``, defaults included). A ``null`` stays null, distinct from any
+      value: numbers are ``Float64``/``Int64`` columns with ``pd.NA``, flags ``boolean``, text ``object``
+      with ``None`` (group with ``dropna=False`` to keep those jobs). Every key whose null means a
+      computed default also gets ``<key>_effective``, the value the job used
+      (:func:`acslwl_jax.config.effective_values`: ``surprise.detect_threshold_effective`` = 1 - alpha/2
+      where the threshold is null, ``experiment.control_effective``), so
+      ``groupby("surprise.detect_threshold_effective")`` keeps every job. ``df.attrs["unfinished"]``
+      lists the jobs without ``DONE`` (skipped); ``df.attrs["root"]`` is ``directory``.
 
     Raises:
       AggregateError: no finished job, or a job's files are unreadable.
     """
+    from acslwl_jax.config import EFFECTIVE_SUFFIX, effective_values
     from acslwl_jax.output import aggregate as agg
 
     root = pathlib.Path(directory)
@@ -538,25 +671,164 @@ def load_sweep(directory: os.PathLike) -> pd.DataFrame:
     finished, unfinished = agg.find_jobs(root)
     if not finished:
         raise AggregateError(f"no finished job (a directory holding DONE) under {root}")
-    frames = []
+    frames, configs = [], []
     for path in finished:
         seeds, info = agg._read_job(path)
-        config = _flatten(info.get("config") or {})
+        raw = info.get("config") or {}
+        config = _flatten(raw)
+        try:
+            effective = effective_values(load_config(raw))
+        except ConfigError:  # a run.json of an older schema: its defaults cannot be resolved here
+            effective = {}
+        for key in effective_values(Config()):
+            if key in config:
+                config[key + EFFECTIVE_SUFFIX] = effective.get(key)
         frame = seeds.copy()
         frame.insert(0, "job", path.relative_to(root).as_posix() or ".")
-        for key, value in config.items():
-            frame[key] = [value] * len(frame)
         frames.append(frame)
+        configs.append(config)
     df = pd.concat(frames, ignore_index=True)
+    lengths = np.array([len(f) for f in frames])
+    keys = list(dict.fromkeys(k for c in configs for k in c))
+    columns = {k: _config_column([c.get(k) for c in configs], lengths) for k in keys}
+    df = pd.concat([df, pd.DataFrame(columns, index=df.index)], axis=1)
     df.attrs["unfinished"] = [p.relative_to(root).as_posix() for p in unfinished]
+    df.attrs["root"] = str(root)
     return df
 
 
-def aggregate_sweep(directory: os.PathLike, out: os.PathLike | None = None, figures: bool = False
+def aggregate_sweep(directory: os.PathLike) -> pd.DataFrame:
+    """The sweep's aggregate table, one row per (finished job, epoch): rates with Wilson intervals,
+    behaviour means and claim verdicts (:func:`acslwl_jax.output.aggregate.aggregate_table`). Reads
+    only: nothing is written (:func:`write_aggregate` writes the table and its figures)."""
+    from acslwl_jax.output import aggregate as agg
+
+    return agg.aggregate_table(directory)
+
+
+def write_aggregate(directory: os.PathLike, out: os.PathLike | None = None, figures: bool = True
                     ) -> pd.DataFrame:
-    """The sweep's aggregate table, one row per (finished job, epoch): rates with Wilson intervals and
-    behaviour means (:func:`acslwl_jax.output.aggregate.aggregate_directory`, what
-    ``acslwl-aggregate`` prints); also written to ``out`` (default ``DIRECTORY/aggregate.parquet``)."""
+    """:func:`aggregate_sweep`, written: the table to ``out`` (default ``DIRECTORY/aggregate.parquet``)
+    and, with ``figures``, the sweep's figures to ``figures/`` beside it (what ``acslwl-aggregate``
+    and the end of ``acslwl-run -m`` do; :func:`acslwl_jax.output.aggregate.aggregate_directory`).
+    Returns the table; ``df.attrs["out"]`` and ``df.attrs["figures"]`` name the files written."""
     from acslwl_jax.output import aggregate as agg
 
     return agg.aggregate_directory(directory, out=out, figures=figures)
+
+
+# ----------------------------------------------------------------------------------------------
+# Comparing configurations
+
+
+def _read_tables(directory: pathlib.Path) -> tuple[pd.DataFrame, dict, pd.DataFrame | None]:
+    """``seeds.parquet``, ``summary.json`` and ``control.parquet`` (or None) of a finished run."""
+    if not is_finished(directory):
+        raise RunError(f"{directory} is not a finished run (no DONE)")
+    try:
+        seeds = pd.read_parquet(directory / "seeds.parquet")
+        summary = json.loads((directory / "summary.json").read_text())
+    except FileNotFoundError as err:
+        raise RunError(f"{directory} holds DONE but lacks {pathlib.Path(err.filename).name}") from None
+    control = directory / "control.parquet"
+    return seeds, summary, pd.read_parquet(control) if control.is_file() else None
+
+
+def _sample(run: Any, label: str | None, index: int):
+    """A :class:`acslwl_jax.output.compare.Sample` from a RunResult, a run directory or sweep rows."""
+    from acslwl_jax.output.compare import Sample
+
+    if isinstance(run, RunResult):
+        if run.seeds is None:
+            raise ValueError("a streamed RunResult holds no tables; compare its run directory instead")
+        name = " ".join(run.info.get("overrides") or []) or f"run {index + 1}"
+        return Sample(label or name, run.seeds, run.summary, run.control)
+    if isinstance(run, pd.DataFrame):
+        jobs = run["job"].unique() if "job" in run.columns else []
+        if len(jobs) > 1:
+            raise ValueError(f"sweep rows of {len(jobs)} jobs ({', '.join(map(str, jobs[:4]))}, ...): select "
+                             "one job's rows per argument, e.g. runs[runs.job == NAME]")
+        summary = control = None
+        root = run.attrs.get("root")
+        if root is not None and len(jobs) == 1:  # the job's own summary and control (claims, claim 0)
+            d = pathlib.Path(root) / str(jobs[0])
+            if (d / "summary.json").is_file():
+                summary = json.loads((d / "summary.json").read_text())
+            if (d / "control.parquet").is_file():
+                control = pd.read_parquet(d / "control.parquet")
+        name = str(jobs[0]) if len(jobs) == 1 else f"rows {index + 1}"
+        return Sample(label or name, run, summary, control)
+    if isinstance(run, str | os.PathLike):
+        d = pathlib.Path(run)
+        seeds, summary, control = _read_tables(d)
+        return Sample(label or str(d), seeds, summary, control)
+    raise TypeError(f"cannot compare a {type(run).__name__}: give RunResults, run directories or sweep rows "
+                    "(a load_sweep DataFrame of one job)")
+
+
+def compare(a: Any, b: Any, *others: Any, labels: Sequence[str] | None = None,
+            epochs: Sequence[int] | None = None) -> pd.DataFrame:
+    """Compare configurations: every metric of ``b`` (and of each of ``others``) against the baseline ``a``.
+
+    Per metric (detection rates, related-set shares, final structures, bumps and reach per epoch,
+    learning stopped, the no-fence control, claim statistics and verdicts) the difference B - A with
+    its 95 % interval and a test: two proportions by Newcombe's interval and Fisher's exact test,
+    two means by Welch's interval and t test, with Holm's correction across all the table's tests
+    (``p_holm``). See :mod:`acslwl_jax.output.compare`.
+
+    Args:
+      a, b, *others: each a :class:`RunResult`, a finished run directory, or sweep rows (the rows of one
+        job of :func:`load_sweep`, e.g. ``runs[runs.job == "surprise.alpha=0.01"]``: its summary and
+        control are read from the sweep directory for the claims).
+      labels: names of the runs in the table (default: the overrides of a RunResult, the directory,
+        the job).
+      epochs: the epochs whose per-epoch metrics are compared (default: every epoch both have).
+
+    Returns:
+      one row per (comparison, metric): :data:`acslwl_jax.output.compare.COLUMNS`;
+      :func:`format_comparison` prints it.
+    """
+    from acslwl_jax.output import compare as compare_lib
+
+    runs = [a, b, *others]
+    labels = list(labels) if labels is not None else [None] * len(runs)
+    if len(labels) != len(runs):
+        raise ValueError(f"{len(labels)} labels for {len(runs)} runs")
+    samples = [_sample(r, lab, i) for i, (r, lab) in enumerate(zip(runs, labels, strict=True))]
+    return compare_lib.compare_samples(samples[0], samples[1:], epochs)
+
+
+def compare_sweep(directory: os.PathLike, baseline: str | None = None, epochs: Sequence[int] | None = None
+                  ) -> pd.DataFrame:
+    """Every finished job of a sweep against one of them (:func:`compare`, Holm's correction across all
+    the sweep's comparisons).
+
+    Args:
+      directory: the sweep directory.
+      baseline: the job (its directory relative to ``directory``) the others are compared with;
+        default the first job in sorted order.
+      epochs: as in :func:`compare`.
+    """
+    runs = load_sweep(directory)
+    jobs = sorted(runs.job.unique())
+    if len(jobs) < 2:
+        raise AggregateError(f"{directory} holds {len(jobs)} finished job(s); a comparison needs two")
+    base = jobs[0] if baseline is None else baseline
+    if base not in jobs:
+        import difflib
+
+        close = difflib.get_close_matches(base, jobs, n=1)
+        hint = f"; did you mean {close[0]}?" if close else f"; jobs: {', '.join(jobs)}"
+        raise AggregateError(f"no finished job {base!r} in {directory}{hint}")
+    parts = {j: runs[runs.job == j] for j in jobs}
+    for frame in parts.values():
+        frame.attrs["root"] = runs.attrs.get("root")
+    return compare(parts[base], *(parts[j] for j in jobs if j != base), epochs=epochs)
+
+
+def format_comparison(df: pd.DataFrame, significant_only: bool = False) -> str:
+    """:func:`compare`'s table as text (what ``acslwl-compare`` prints; see
+    :func:`acslwl_jax.output.compare.format_comparison`)."""
+    from acslwl_jax.output import compare as compare_lib
+
+    return compare_lib.format_comparison(df, significant_only)

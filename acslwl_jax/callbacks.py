@@ -17,7 +17,7 @@ launching process of every run and pickles it to the launcher's workers.
   launcher, caps the BLAS/OpenMP thread pools of each worker at ``cpus // n_jobs``
   (``OMP_NUM_THREADS``, ``OPENBLAS_NUM_THREADS``, ``MKL_NUM_THREADS``, ...). A variable that is
   already set is left alone. XLA's own CPU thread pool has no such switch (docs/sweeps.md).
-* ``on_multirun_end`` (after the last job): :func:`acslwl_jax.api.aggregate_sweep` on
+* ``on_multirun_end`` (after the last job): :func:`acslwl_jax.api.write_aggregate` on
   ``hydra.sweep.dir``, printing the table. Hydra wraps callbacks in ``except Exception`` and turns
   an exception into a one-line *warning* with exit status 0, so a failure here is reported by this
   callback itself: an ``acslwl-run: error: ...`` message on stderr, then ``SystemExit(2)`` (which
@@ -29,12 +29,16 @@ from __future__ import annotations
 import os
 import pathlib
 import sys
+import time
 from typing import Any
 
 from hydra.experimental.callback import Callback
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                "BLIS_NUM_THREADS", "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+# Set by on_multirun_start for the jobs (same process, or the launcher's workers, which inherit it):
+SWEEP_JOBS_ENV = "ACSLWL_SWEEP_JOBS"  # how many jobs the sweep has (when known)
+SWEEP_START_ENV = "ACSLWL_SWEEP_START"  # time.time() when the sweep started
 
 
 def parallel_jobs(n_jobs: Any, cpus: int) -> int:
@@ -84,6 +88,44 @@ def colliding_job_dirs(config) -> dict[str, int]:
     return {k: v for k, v in names.items() if v > 1}
 
 
+def sweep_size(config) -> int | None:
+    """How many jobs a sweep launches: the basic sweeper's grid (``hydra.sweeper.params`` and the
+    command line's sweeps), an Optuna sweeper's ``n_trials``; None when it cannot be known here."""
+    try:
+        hydra_cfg = config.hydra
+        target = str(hydra_cfg.sweeper.get("_target_", ""))
+        if "optuna" in target.lower():
+            trials = hydra_cfg.sweeper.get("n_trials")
+            return int(trials) if trials is not None else None
+        if not target.endswith("BasicSweeper"):
+            return None
+        from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+        from hydra.core.override_parser.overrides_parser import OverridesParser
+
+        params = [f"{k}={v}" for k, v in (hydra_cfg.sweeper.get("params") or {}).items()]
+        params += list(hydra_cfg.overrides.task)
+        parser = OverridesParser.create()
+        return len(BasicSweeper.split_arguments(parser.parse_overrides(params), None)[0])
+    except Exception:  # noqa: BLE001 - a count that cannot be made only loses the "of N"
+        return None
+
+
+def _duration(seconds: float) -> str:
+    m, s = divmod(int(round(max(seconds, 0.0))), 60)
+    return f"{m // 60} h {m % 60:02d} min" if m >= 60 else f"{m} min {s:02d} s"
+
+
+def sweep_line(k: int, n: int | None, name: str, finished: int, finished_now: int, elapsed: float) -> str:
+    """``job k of N (name): F finished, elapsed T, ETA E``. The ETA is the jobs left (N - F) at the rate
+    the sweep has finished jobs since it started (``finished_now`` in ``elapsed`` seconds, parallel
+    workers included); none before the first job of this sweep finished."""
+    text = f"acslwl-run: job {k}" + (f" of {n}" if n else "") + (f" ({name})" if name else "")
+    text += f": {finished} finished, elapsed {_duration(elapsed)}"
+    if n and finished_now > 0:
+        text += f", ETA {_duration(elapsed / finished_now * max(n - finished, 0))}"
+    return text
+
+
 class SweepCallback(Callback):
     """Launcher environment before a sweep and aggregation of its directory after it.
 
@@ -113,7 +155,10 @@ class SweepCallback(Callback):
             task = OmegaConf.masked_copy(config, [k for k in config if k != "hydra"])
             preflight.check_memory(load_config(task))
         except ConfigError as err:
-            print(f"acslwl-run: error: {err}", file=sys.stderr, flush=True)
+            from acslwl_jax.config import suggestions
+
+            hints = suggestions(a for a in config.hydra.overrides.task if "=" in a)
+            print("; ".join([f"acslwl-run: error: {err}", *hints]), file=sys.stderr, flush=True)
             raise SystemExit(2) from None
         except Exception:  # noqa: BLE001 - anything else is reported by the job itself, as before
             return
@@ -142,11 +187,40 @@ class SweepCallback(Callback):
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
         launcher = config.hydra.launcher
         target = str(launcher.get("_target_", ""))
-        if self.limit_threads and "joblib" in target.lower():
-            cpus = os.cpu_count() or 1
-            threads = max(1, cpus // parallel_jobs(launcher.get("n_jobs", -1), cpus))
-            for var in THREAD_VARS:
-                os.environ.setdefault(var, str(threads))
+        n_jobs = sweep_size(config)
+        os.environ[SWEEP_START_ENV] = repr(time.time())
+        if n_jobs is not None:
+            os.environ[SWEEP_JOBS_ENV] = str(n_jobs)
+        else:
+            os.environ.pop(SWEEP_JOBS_ENV, None)
+        if "joblib" in target.lower():
+            # Several workers write to one stream: lines, not bars (acslwl_jax/progress.py).
+            os.environ.setdefault("ACSLWL_PROGRESS", "lines")
+            if self.limit_threads:
+                cpus = os.cpu_count() or 1
+                threads = max(1, cpus // parallel_jobs(launcher.get("n_jobs", -1), cpus))
+                for var in THREAD_VARS:
+                    os.environ.setdefault(var, str(threads))
+
+    def on_job_start(self, config, **kwargs: Any) -> None:
+        """A job of a sweep starts: one line ``job k of N (its overrides): F finished, elapsed, ETA``
+        on stderr (finished jobs counted from the sweep directory's ``DONE`` markers), unless
+        ``output.progress=false``."""
+        try:
+            from hydra.core.hydra_config import HydraConfig
+            from hydra.types import RunMode
+
+            hc = HydraConfig.get()
+            if hc.mode != RunMode.MULTIRUN or not (config.get("output") or {}).get("progress", True):
+                return
+            start = float(os.environ.get(SWEEP_START_ENV, time.time()))
+            total = os.environ.get(SWEEP_JOBS_ENV)
+            done = [p / "DONE" for p in pathlib.Path(str(hc.sweep.dir)).iterdir() if (p / "DONE").is_file()]
+            finished_now = sum(1 for d in done if d.stat().st_mtime >= start)
+            print(sweep_line(int(hc.job.num) + 1, int(total) if total else None, str(hc.job.override_dirname),
+                             len(done), finished_now, time.time() - start), file=sys.stderr, flush=True)
+        except Exception:  # noqa: BLE001 - a progress line must never stop a job
+            return
 
     def on_multirun_end(self, config, **kwargs: Any) -> None:
         if not self.aggregate:
@@ -155,7 +229,7 @@ class SweepCallback(Callback):
         try:
             from acslwl_jax import api
 
-            table = api.aggregate_sweep(sweep_dir, figures=self.figures)
+            table = api.write_aggregate(sweep_dir, figures=self.figures)
             print(api.format_table(table), flush=True)
         except Exception as err:  # noqa: BLE001 - every failure must be reported, loudly
             print(f"acslwl-run: error: the sweep's jobs ran, but aggregating {sweep_dir} failed: "
@@ -164,3 +238,77 @@ class SweepCallback(Callback):
                   file=sys.stderr, flush=True)
             if self.strict:
                 raise SystemExit(2) from None
+
+
+class MLflowCallback(Callback):
+    """``+logger=mlflow``: finished runs into an MLflow tracking store (:mod:`acslwl_jax.tracking`).
+
+    A single run is logged when it ends (``on_run_end``), into the MLflow experiment ``experiment``
+    (default ``experiment.name``); a sweep's finished jobs are logged when the sweep ends
+    (``on_multirun_end``, in the launching process: one writer, whatever the launcher), as one MLflow
+    experiment (default ``<experiment.name>/<sweep directory's name>``). A job logged before (same
+    ``DONE`` run id) is skipped, so a resumed sweep adds only its new jobs. Without mlflow installed
+    the command stops at once with one line (exit 2), before any job runs.
+
+    Args:
+      tracking_uri: where the runs go; None: ``MLFLOW_TRACKING_URI``, else MLflow's default local store.
+      experiment: the MLflow experiment's name (None: see above).
+      strict: exit with status 2 when logging fails (the run directories are complete either way).
+    """
+
+    def __init__(self, tracking_uri: str | None = None, experiment: str | None = None, strict: bool = True) -> None:
+        self.tracking_uri = tracking_uri
+        self.experiment = experiment
+        self.strict = bool(strict)
+
+    def _require(self) -> None:
+        from acslwl_jax import tracking
+
+        if not tracking.available():
+            print(f"acslwl-run: error: +logger=mlflow needs the mlflow package: {tracking.INSTALL_HINT}",
+                  file=sys.stderr, flush=True)
+            raise SystemExit(2)
+
+    def _report(self, what: str, err: BaseException) -> None:
+        print(f"acslwl-run: error: the runs are written, but logging {what} to MLflow failed: "
+              f"{type(err).__name__}: {err}", file=sys.stderr, flush=True)
+        if self.strict:
+            raise SystemExit(2) from None
+
+    def on_run_start(self, config, **kwargs: Any) -> None:
+        self._require()
+
+    def on_multirun_start(self, config, **kwargs: Any) -> None:
+        self._require()
+
+    def on_run_end(self, config, job_return=None, **kwargs: Any) -> None:
+        from acslwl_jax import tracking
+
+        hydra_cfg = getattr(job_return, "hydra_cfg", None)
+        run_dir = None
+        if hydra_cfg is not None:
+            run_dir = pathlib.Path(str(hydra_cfg.hydra.runtime.output_dir))
+        if run_dir is None or not (run_dir / "DONE").is_file():
+            return
+        name = self.experiment or str((config.get("experiment") or {}).get("name") or "default")
+        try:
+            rid = tracking.log_run(run_dir, name, tracking_uri=self.tracking_uri)
+        except Exception as err:  # noqa: BLE001 - reported loudly, the run itself is safe
+            self._report(str(run_dir), err)
+            return
+        if rid is not None:
+            print(f"acslwl-run: MLflow: run {rid} in experiment {name!r} (browse: mlflow ui)", flush=True)
+
+    def on_multirun_end(self, config, **kwargs: Any) -> None:
+        from acslwl_jax import tracking
+
+        sweep_dir = pathlib.Path(str(config.hydra.sweep.dir))
+        study = str((config.get("experiment") or {}).get("name") or "default")
+        name = self.experiment or tracking.sweep_experiment_name(study, sweep_dir)
+        try:
+            ids = tracking.log_sweep(sweep_dir, name, tracking_uri=self.tracking_uri)
+        except Exception as err:  # noqa: BLE001
+            self._report(str(sweep_dir), err)
+            return
+        print(f"acslwl-run: MLflow: {len(ids)} run(s) logged in experiment {name!r} (browse: mlflow ui)",
+              flush=True)

@@ -43,7 +43,7 @@ def _hydra_main(dcfg) -> None:
     try:
         cfg = load_config(dcfg)
     except ConfigError as err:
-        _fail(str(err))
+        _fail(_with_suggestions(str(err)))
     hydra_cfg = HydraConfig.get()
     runtime_dir = hydra_cfg.runtime.output_dir
     # In a sweep every job has its own directory (output.dir, when set, is the sweep's directory).
@@ -52,15 +52,12 @@ def _hydra_main(dcfg) -> None:
     from acslwl_jax import api
 
     out_dir = pathlib.Path(out_dir)
-    bar = _progress_bar(cfg)
+    printer = _progress(cfg, hydra_cfg if hydra_cfg.mode == RunMode.MULTIRUN else None)
     try:
-        done = api.run_directory(cfg, out_dir, overrides=overrides, progress=bar,
+        done = api.run_directory(cfg, out_dir, overrides=overrides, progress=printer,
                                  hydra_files=_hydra_files(dcfg, hydra_cfg))
     except (ConfigError, store.RunDirError) as err:
         _fail(str(err))
-    finally:
-        if bar is not None:
-            bar(None, None, None)
     if done is None:
         # print, not log: a skipped job must not even open its directory's log file
         print(f"acslwl-run: {out_dir} is finished with this configuration (DONE, same config "
@@ -116,7 +113,7 @@ def _install_error_reporting() -> None:
             if os.environ.get("HYDRA_FULL_ERROR") == "1":
                 raise
             if _is_config_error(err):
-                _fail(_one_line(err))
+                _fail(_with_suggestions(_one_line(err)))
             if isinstance(err, OSError) and err.filename is not None:
                 _fail(f"cannot create the run directory {err.filename}: {err.strerror}")
 
@@ -129,8 +126,28 @@ def _install_error_reporting() -> None:
     hydra_utils.run_and_report = run_and_report
 
 
+def _with_suggestions(message: str, argv: list[str] | None = None) -> str:
+    """``message`` with "did you mean ...?" for every override of the command line whose key or group
+    is unknown but close to a known one (:func:`acslwl_jax.config.suggest`)."""
+    from acslwl_jax.config import suggestions
+
+    args = [a for a in (sys.argv[1:] if argv is None else argv) if "=" in a and not a.startswith("-")]
+    hints = suggestions(args)
+    return "; ".join([message, *hints]) if hints else message
+
+
 def run() -> None:
-    """Console script ``acslwl-run``: a Hydra app with the embedded config (no files needed)."""
+    """Console script ``acslwl-run``: a Hydra app with the embedded config (no files needed).
+
+    ``acslwl-run --help`` prints the config groups and every key with its default and meaning
+    (:func:`acslwl_jax.config_docs.help_text`); ``--hydra-help`` is Hydra's own. An unknown key or
+    group gets one error line with "did you mean ...?" and exit status 2.
+    """
+    if any(a in ("--help", "-h") for a in sys.argv[1:]):
+        from acslwl_jax.config_docs import help_text
+
+        sys.stdout.write(help_text())
+        sys.exit(0)
     import hydra
 
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
@@ -165,7 +182,7 @@ def aggregate(argv: list[str] | None = None) -> None:
                         help="do not draw the detection-rate figures")
     args = parser.parse_args(argv)
     try:
-        table = api.aggregate_sweep(pathlib.Path(args.directory), out=args.out, figures=not args.no_figures)
+        table = api.write_aggregate(pathlib.Path(args.directory), out=args.out, figures=not args.no_figures)
     except api.AggregateError as err:
         print(f"acslwl-aggregate: error: {err}", file=sys.stderr)
         sys.exit(2)
@@ -174,6 +191,45 @@ def aggregate(argv: list[str] | None = None) -> None:
     if unfinished:
         print(f"acslwl-aggregate: warning: {len(unfinished)} unfinished job(s) skipped (no DONE)",
               file=sys.stderr)
+
+
+def compare(argv: list[str] | None = None) -> None:
+    """Console script ``acslwl-compare A B [C ...]``: configurations side by side.
+
+    Each argument is a finished run directory; every metric of B (and C, ...) is compared with A:
+    the difference with its 95 % interval and a test (two proportions: Newcombe interval, Fisher's
+    exact test; two means: Welch), Holm's correction across all of them. With one argument, a sweep
+    directory: every job against the first (or ``--baseline JOB``). Prints the table; ``--csv FILE``
+    also writes it. Exit status 2 when a directory cannot be read.
+    """
+    import argparse
+
+    from acslwl_jax import api
+
+    parser = argparse.ArgumentParser(prog="acslwl-compare", description=compare.__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", help="run directories (A is the baseline), or one sweep directory")
+    parser.add_argument("--baseline", default=None, help="with a sweep directory: the job compared with the others")
+    parser.add_argument("--labels", default=None, help="comma-separated names of the runs in the table")
+    parser.add_argument("--epochs", default=None, help="comma-separated epochs of the per-epoch metrics "
+                        "(default: every epoch both runs have)")
+    parser.add_argument("--significant", action="store_true",
+                        help="print only the rows with Holm-corrected p < 0.05 and the changed verdicts")
+    parser.add_argument("--csv", default=None, help="also write the table to this CSV file")
+    args = parser.parse_args(argv)
+    epochs = [int(e) for e in args.epochs.split(",")] if args.epochs else None
+    try:
+        if len(args.runs) == 1:
+            table = api.compare_sweep(args.runs[0], baseline=args.baseline, epochs=epochs)
+        else:
+            labels = args.labels.split(",") if args.labels else None
+            table = api.compare(*args.runs, labels=labels, epochs=epochs)
+    except (api.RunError, api.AggregateError, ValueError) as err:
+        print(f"acslwl-compare: error: {err}", file=sys.stderr)
+        sys.exit(2)
+    print(api.format_comparison(table, significant_only=args.significant))
+    if args.csv:
+        table.to_csv(args.csv, index=False)
+        print(f"table: {args.csv}")
 
 
 def _say(text: str) -> None:
@@ -185,26 +241,20 @@ def _say(text: str) -> None:
         print(text, flush=True)
 
 
-def _progress_bar(cfg):
-    """A tqdm bar over phase 2's chunk x epoch calls on stderr (``output.progress``), or None."""
+def _progress(cfg, hydra_cfg=None):
+    """The job's console progress (``output.progress``; :class:`acslwl_jax.progress.Progress` on
+    stderr), or None. In a sweep its lines start with ``job k/N:``."""
     if not cfg.output.progress:
         return None
-    from tqdm.auto import tqdm
+    from acslwl_jax.progress import Progress
 
-    state: dict = {}
+    prefix = ""
+    if hydra_cfg is not None:
+        from acslwl_jax.callbacks import SWEEP_JOBS_ENV
 
-    def update(done, total, text):
-        if done is None:
-            if "bar" in state:
-                state["bar"].close()
-            return
-        if "bar" not in state:
-            state["bar"] = tqdm(total=total, desc="phase 2", unit="epoch-chunk", file=sys.stderr,
-                                disable=not sys.stderr.isatty() and os.environ.get("CI") == "true")
-        state["bar"].set_postfix_str(text)
-        state["bar"].update(done - state["bar"].n)
-
-    return update
+        total = os.environ.get(SWEEP_JOBS_ENV)
+        prefix = f"job {int(hydra_cfg.job.num) + 1}{'/' + total if total else ''}: "
+    return Progress(prefix=prefix)
 
 
 def format_summary(summary: dict, run_info: dict, out_dir: pathlib.Path) -> str:

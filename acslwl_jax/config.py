@@ -176,7 +176,7 @@ class OutputConfig:
     figures: bool = False  # write PNG figures next to the tables
     resume: bool = True  # a job whose DONE exists is skipped; with false it refuses to overwrite
     dir: str | None = None  # output directory; None = Hydra's run directory; in a sweep (-m): the sweep's directory
-    progress: bool = True  # progress bar over chunks and epochs
+    progress: bool = True  # progress on stderr: a line per stage and while compiling, a bar (seed-epochs) per stage
     wait: bool = False  # a run directory in use by another run: wait for it (true) or exit 2 at once (false)
 
 
@@ -408,7 +408,11 @@ def _build(schema: type, data: Mapping[str, Any], prefix: str) -> Any:
     kwargs = {}
     for key, value in data.items():
         if key not in fields:
-            raise ConfigError(f"{prefix}{key}", value, f"unknown key; allowed: {', '.join(fields)}")
+            import difflib
+
+            close = difflib.get_close_matches(str(key), list(fields), n=1, cutoff=0.75)
+            hint = f"did you mean {prefix}{close[0]}? " if close else ""
+            raise ConfigError(f"{prefix}{key}", value, f"unknown key; {hint}allowed: {', '.join(fields)}")
         sub = fields[key].type
         sub = globals().get(sub, sub) if isinstance(sub, str) else sub
         if dataclasses.is_dataclass(sub):
@@ -477,3 +481,96 @@ def control_mode(cfg: Config) -> str:
 def detect_threshold(cfg: SurpriseConfig) -> float:
     """The IP_HV threshold of a latent event: the configured value or 1 - alpha/2 (SPEC §4)."""
     return 1.0 - cfg.alpha / 2.0 if cfg.detect_threshold is None else float(cfg.detect_threshold)
+
+
+#: Keys whose ``null`` means a value computed from other keys, the suffix of the column that holds
+#: that value (:func:`effective_values`; ``acslwl_jax.load_sweep`` adds ``<key>_effective``).
+EFFECTIVE_SUFFIX = "_effective"
+
+
+def effective_values(cfg: Config) -> dict[str, Any]:
+    """The value each defaulted (``null``-able) key takes in the run, by dotted key.
+
+    ``surprise.detect_threshold`` (null: 1 - alpha/2, :func:`detect_threshold`) and
+    ``experiment.control`` (null: ``no_fence`` with the fence in the detour world, else ``none``,
+    :func:`control_mode`). ``agent.cpt_file`` and ``output.dir`` are left out: their null means
+    "not used" / "Hydra's directory", not a value of the model.
+    """
+    return {"surprise.detect_threshold": detect_threshold(cfg.surprise),
+            "experiment.control": control_mode(cfg)}
+
+
+# ----------------------------------------------------------------------------------------------
+# Names on the command line: "did you mean ...?"
+
+#: Hydra config groups of the embedded ``conf/`` selected with ``+GROUP=OPTION`` (or ``GROUP=OPTION``).
+CONFIG_GROUPS = ("variant", "sweep", "logger", "hydra/launcher")
+
+
+def schema_keys() -> list[str]:
+    """Every dotted key of the schema (``env.kind``, ..., ``output.wait``), in schema order."""
+    out = []
+    for group in dataclasses.fields(Config):
+        cls = group.type if dataclasses.is_dataclass(group.type) else globals()[group.type]
+        out += [f"{group.name}.{f.name}" for f in dataclasses.fields(cls)]
+    return out
+
+
+def group_options() -> dict[str, list[str]]:
+    """``{group: [option, ...]}`` of :data:`CONFIG_GROUPS`: the YAML files of the embedded ``conf/``
+    (``hydra/launcher`` also lists Hydra's ``basic`` and the plugins' ``joblib``)."""
+    import pathlib
+
+    conf = pathlib.Path(__file__).resolve().parent / "conf"
+    out = {}
+    for group in CONFIG_GROUPS:
+        names = sorted(p.stem for p in (conf / group).glob("*.yaml"))
+        if group == "hydra/launcher":
+            names = sorted({"basic", "joblib", "submitit_local", "submitit_slurm", *names})
+        out[group] = names
+    return out
+
+
+def suggest(override: str) -> str | None:
+    """The closest known name for the key or group of one command-line override that Hydra or the
+    schema does not know (``surprise.alpah=0.1`` -> ``surprise.alpha``, ``+varient=clip`` ->
+    ``+variant=clip``, ``+variant=clipp`` -> ``+variant=clip``), by ``difflib`` similarity; None when
+    the name is known or nothing is close. ``hydra.*`` keys are left to Hydra."""
+    import difflib
+
+    text = override.strip()
+    plus = "++" if text.startswith("++") else "+" if text.startswith("+") else ""
+    key, eq, value = text.lstrip("+~").partition("=")
+    if not key or key.startswith("hydra.") or key == "hydra":
+        return None
+    groups = group_options()
+    if key in groups:
+        options = groups[key]
+        if value in options or not eq or "," in value or value.startswith("["):
+            return None
+        close = difflib.get_close_matches(value, options, n=1)
+        return f"{plus}{key}={close[0]}" if close else None
+    if "." in key:
+        keys = schema_keys()
+        if key in keys:
+            return None
+        close = difflib.get_close_matches(key, keys, n=1)
+        return close[0] if close else None
+    top = [f.name for f in dataclasses.fields(Config)]
+    if key in top:
+        return None
+    close = difflib.get_close_matches(key, list(groups), n=1)
+    if close:
+        return f"{plus or '+'}{close[0]}={value}" if eq else f"{plus or '+'}{close[0]}"
+    close = difflib.get_close_matches(key, top, n=1)
+    return close[0] if close else None
+
+
+def suggestions(overrides) -> list[str]:
+    """``"did you mean X?"`` texts for the overrides :func:`suggest` finds a closer name for."""
+    out = []
+    for ov in overrides:
+        close = suggest(str(ov))
+        if close:
+            out.append(f"did you mean {close} (for {str(ov).partition('=')[0]})?")
+    return out

@@ -186,14 +186,18 @@ def test_cli_prints_the_table_and_exits_2_on_error(tmp_path, capsys):
     assert "acslwl-aggregate: error:" in capsys.readouterr().err
 
 
-def test_figure_for_swept_numeric_columns_only(tmp_path):
+def test_sweep_figures_detection_for_swept_numeric_columns_only(tmp_path):
     for a, t in ((0.01, "pooled"), (0.1, "per_step")):
         make_job(tmp_path / f"a={a},t={t}", overrides=[f"surprise.alpha={a}", f"surprise.test={t}"])
     df = aggregate.aggregate_directory(tmp_path)
     figs = sorted(p.name for p in (tmp_path / "figures").iterdir())
-    assert figs == ["detection_rate_vs_surprise.alpha.png"]
-    assert df.attrs["figures"] == [str(tmp_path / "figures" / figs[0])]
-    assert mpimg.imread(tmp_path / "figures" / figs[0]).shape[2] in (3, 4)
+    # detection rate only against the numeric column; related sets against both; the learning curves
+    # of every configuration (no claims: these hand-made jobs have no summary.json)
+    assert figs == ["detection_rate_vs_surprise.alpha.png", "learning_curves.png",
+                    "related_sets_vs_surprise.alpha.png", "related_sets_vs_surprise.test.png"]
+    assert sorted(df.attrs["figures"]) == [str(tmp_path / "figures" / f) for f in figs]
+    for f in figs:
+        assert mpimg.imread(tmp_path / "figures" / f).shape[2] in (3, 4)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """Aggregation from run.json's resolved config, null lines kept, failed and missing jobs reported."""
 
 import json
+import pathlib
 
 import numpy as np
 import pandas as pd
@@ -100,3 +101,39 @@ def test_seed_tables_with_a_dictionary_still_aggregate(tmp_path):
     df = aggregate.aggregate_directory(tmp_path, figures=False)
     assert np.allclose(df.rate_detected, [0.7, 0.3])
     assert isinstance(pd.read_parquet(path / "seeds.parquet"), pd.DataFrame)
+
+
+def test_null_survives_load_sweep_with_its_effective_value(tmp_path):
+    """surprise.detect_threshold=null stays null (pd.NA in a Float64 column, not NaN, so isna() and
+    groupby(dropna=False) see it), and surprise.detect_threshold_effective holds 1 - alpha/2 there."""
+    import acslwl_jax as ax
+
+    alpha_grid(tmp_path)
+    df = ax.load_sweep(tmp_path)
+    thr = df["surprise.detect_threshold"]
+    assert str(thr.dtype) == "Float64"
+    null = thr.isna().to_numpy()
+    assert null.sum() == len(df) // 2 and all(v is pd.NA for v in thr[null])
+    assert set(thr[~null]) == {0.9}
+    eff = df["surprise.detect_threshold_effective"]
+    alpha = df["surprise.alpha"].astype(float)
+    np.testing.assert_allclose(eff[null].astype(float), 1 - alpha[null] / 2)
+    np.testing.assert_allclose(eff[~null].astype(float), 0.9)
+    assert df.groupby(["surprise.alpha", "surprise.detect_threshold_effective"]).ngroups == 4
+    assert df.groupby(["surprise.alpha", "surprise.detect_threshold"], dropna=False).ngroups == 4
+    assert (df["experiment.control_effective"] == "no_fence").all() and df["experiment.control"].isna().all()
+    assert df.attrs["root"] == str(tmp_path)
+
+
+def test_aggregate_sweep_reads_and_write_aggregate_writes(tmp_path):
+    import acslwl_jax as ax
+
+    alpha_grid(tmp_path)
+    df = ax.aggregate_sweep(tmp_path)
+    assert len(df) == 8 and not (tmp_path / "aggregate.parquet").exists() and not (tmp_path / "figures").exists()
+    written = ax.write_aggregate(tmp_path)
+    assert (tmp_path / "aggregate.parquet").is_file()
+    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "aggregate.parquet"), df, check_dtype=False)
+    names = sorted(pathlib.Path(f).name for f in written.attrs["figures"])
+    assert "learning_curves.png" in names and "related_sets_vs_surprise.alpha.png" in names
+    assert "detection_rate_vs_surprise.alpha.png" in names

@@ -74,6 +74,22 @@ def test_save_then_load_round_trips(api_run, tmp_path):
     assert ax.load_run(out).seeds.equals(api_run.seeds)
 
 
+def test_claims_and_named_cpt_axes(api_run):
+    claims = api_run.claims
+    assert list(claims.id) == list(range(8)) and set(claims.verdict) <= {"holds", "fails", "undetermined"}
+    assert claims.verdict.tolist() == [c["verdict"] for c in api_run.summary["claims"]]
+    hv = api_run.cpt("hv")
+    assert hv.dims == ("seed", "D", "HA", "BT", "TVF") and hv.shape == (5, 5, 11, 2, 2)
+    np.testing.assert_array_equal(hv.seed, api_run.cpts["seed"])
+    np.testing.assert_array_equal(hv.values, api_run.cpts["hv"])
+    bt = api_run.cpt("cpt_BT")
+    assert bt.dims == ("seed", "BT_next", "BT", "SF", "SA", "HV")
+    np.testing.assert_allclose(bt.sum("BT_next"), 1.0, atol=1e-5)  # column-stochastic, by axis name
+    assert api_run.cpt("structure").sel(variable="BT").dtype == bool
+    with pytest.raises(KeyError, match="did you mean 'cpt_BT'"):
+        api_run.cpt("cpt_bt")
+
+
 def test_git_revision_is_read_before_the_run(monkeypatch):
     """run.json's git_revision names the checkout that started the run: a checkout changed while a
     long run goes on (its modules already imported) must not be recorded instead."""
@@ -105,10 +121,17 @@ def test_bad_override_and_unknown_group_are_config_errors():
         ax.run(overrides=["+variant=no_such_variant"])
 
 
-def test_nothing_below_the_api_prints(capsys):
+def test_nothing_below_the_api_prints(capsys, monkeypatch):
     ax.run(overrides=["+sweep=tiny", "experiment.n_seeds=2", "experiment.max_epochs=1"])
     captured = capsys.readouterr()
     assert captured.out == "" and captured.err == ""
+    # progress=True: what acslwl-run shows, on stderr only (lines: stderr is not a terminal here)
+    monkeypatch.delenv("ACSLWL_PROGRESS", raising=False)
+    ax.run(overrides=["+sweep=tiny", "experiment.n_seeds=2", "experiment.max_epochs=1"], progress=True)
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert "phase 2: 2 seeds x up to 1 epochs" in captured.err and "compiles" in captured.err
+    assert "phase 2: done, 2 seed-epochs in" in captured.err and "seed-epochs/s" in captured.err
 
 
 # ----------------------------------------------------------------------------------- initial DDN
@@ -136,8 +159,28 @@ def test_initial_ddn_file_is_used(tmp_path):
         ax.run(overrides=[*SMALL, "agent.initial_ddn=file", f"agent.cpt_file={tmp_path / 'missing.npz'}"])
 
 
+class StageRecorder:
+    """A progress object with stages (as acslwl_jax.progress.Progress): records every event."""
+
+    def __init__(self):
+        self.events = []
+
+    def stage(self, name, total, unit, start=None):
+        self.events.append((name, "start", total, unit))
+        return lambda done, total_units, text: self.events.append((name, done, total_units, text))
+
+    def line(self, text):
+        self.events.append(("line", text))
+
+
 def test_initial_ddn_paper_and_learned(tmp_path):
-    learned = ax.run(overrides=[*SMALL, "agent.initial_ddn=learned", "phase1.steps=500"])
+    rec = StageRecorder()
+    learned = ax.run(overrides=[*SMALL, "agent.initial_ddn=learned", "phase1.steps=500"], progress=rec)
+    stages = [e for e in rec.events if e[1] == "start"]
+    assert stages == [("phase 1", "start", 3, "seed"), ("phase 2", "start", 3 * 2, "seed-epoch")]
+    p1 = [e for e in rec.events if e[0] == "phase 1" and e[1] not in ("start", None)]
+    assert p1 and p1[-1][1:3] == (3, 3)  # a phase-1 bar: seeds done of seeds
+    assert rec.events[-1] == ("phase 2", None, None, None)  # each stage is closed
     assert learned.phase1 is not None and set(learned.phase1.edges.seed) == set(range(3))
     assert learned.phase1.report["n_seeds"] == 3 and learned.info["phase1"] == learned.phase1.report
     cfg = learned.config

@@ -77,3 +77,47 @@ def test_learned_initial_ddn_runs_phase1_then_phase2(tmp_path):
     assert "phase1" in run and run["phase1_wall_s"] > 0
     cpts = np.load(out / "cpts.npz")
     np.testing.assert_allclose(cpts["cpt_D"].sum(axis=1), 1.0, atol=1e-5)
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "acslwl_jax.cli", *args], capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_help_lists_the_config_groups_and_the_keys_with_their_meaning():
+    proc = _cli("--help")
+    assert proc.returncode == 0, proc.stderr
+    out = proc.stdout
+    for group in ("+variant=NAME", "+sweep=NAME", "+logger=NAME", "hydra/launcher=NAME"):
+        assert group in out
+    assert "mlflow" in out and "clip" in out and "tiny" in out  # the groups' options
+    # every key of the schema, with its default and the comment of acslwl_jax/config.py
+    assert "surprise.alpha = 0.05  level of the observation surprise test" in out
+    from acslwl_jax.config import schema_keys
+
+    missing = [k for k in schema_keys() if f"    {k} = " not in out]
+    assert not missing, missing
+    assert "acslwl-compare" in out
+
+
+@pytest.mark.parametrize(("override", "suggestion"), [
+    ("surprise.alpah=0.1", "did you mean surprise.alpha"),
+    ("experment.n_seeds=3", "did you mean experiment.n_seeds"),
+    ("+variant=clipp", "did you mean +variant=clip"),
+    ("+varient=clip", "did you mean +variant=clip"),
+])
+def test_a_typo_gets_its_suggestion_and_exit_2(override, suggestion):
+    proc = _cli(override)
+    assert proc.returncode == 2, proc.stderr
+    line = proc.stderr.strip()
+    assert "\n" not in line and line.startswith("acslwl-run: error:")
+    assert suggestion in line
+
+
+def test_suggestions_leave_known_names_alone():
+    from acslwl_jax.config import suggest
+
+    for ok in ("surprise.alpha=0.1", "+variant=clip", "+sweep=[alpha,tiny]", "hydra.launcher.n_jobs=2",
+               "+logger=mlflow", "hydra/launcher=joblib"):
+        assert suggest(ok) is None, ok
+    assert suggest("+logger=mlfow") == "+logger=mlflow"

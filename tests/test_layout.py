@@ -20,7 +20,8 @@ ALLOWED = {
     "errors": set(),
 }
 #: Modules that may print (the Hydra edge).
-EDGE = {"acslwl_jax.cli", "acslwl_jax.callbacks", "acslwl_jax.search"}
+EDGE = {"acslwl_jax.cli", "acslwl_jax.callbacks", "acslwl_jax.search",
+        "acslwl_jax.progress"}  # progress: the console printer of run(progress=True) and the CLI
 
 
 def _modules() -> dict[str, pathlib.Path]:

@@ -53,3 +53,53 @@ def test_docs_outputs_md_is_generated():
     text = schema.render_outputs_doc()
     for c in tables.SEED_COLUMNS + tables.STEP_COLUMNS:
         assert f"| `{c}` |" in text
+
+
+def test_every_summary_key_is_documented():
+    """summarise_run's keys (on a synthetic run with a control) are all in schema.SUMMARY_DOCS, hence in
+    docs/outputs.md."""
+    import numpy as np
+    from test_claims import summary_frame
+
+    seeds = summary_frame(n=40, n_epochs=3)
+    n = seeds.seed.nunique()
+    rng = np.random.default_rng(0)
+    hv = rng.uniform(size=(n, 5, 11, 2, 2))
+    bt = rng.dirichlet([1, 1], size=(n, 2, 5, 11, 2)).transpose(0, 5, 1, 2, 3, 4)
+    structure = np.zeros((n, 4), bool)
+    structure[: n // 2, [0, 2]] = True
+    control = seeds[seeds.epoch == 0].reset_index(drop=True)
+    summary = tables.summarise_run(seeds, hv, bt, structure, None, control)
+    documented = set(schema.SUMMARY_DOCS) | set(schema.SUMMARY_OPTIONAL_DOCS)
+    assert not set(summary) - documented, f"document in schema.SUMMARY_DOCS: {set(summary) - documented}"
+    text = schema.render_outputs_doc()
+    for key in documented:
+        assert f"| `{key}` |" in text
+
+
+def test_every_aggregate_column_is_documented(tmp_path):
+    from test_aggregate import make_job, seeds_frame
+
+    from acslwl_jax.output import aggregate
+
+    for a in (0.01, 0.1):
+        make_job(tmp_path / f"a={a}", overrides=[f"surprise.alpha={a}"], seeds=seeds_frame())
+    df = aggregate.aggregate_table(tmp_path)
+    undocumented = [c for c in df.columns if schema.aggregate_pattern(c) is None]
+    assert not undocumented, f"document in schema.AGGREGATE_COLUMN_DOCS: {undocumented}"
+    assert schema.aggregate_pattern("rate_related_D+BT_lo") == "rate_NAME_lo"
+    assert schema.aggregate_pattern("claim3_verdict") == "claim<id>_verdict"
+    assert schema.aggregate_pattern("surprise.alpha") == "<group>.<key>"
+    assert schema.aggregate_pattern("mystery") is None
+    text = schema.render_outputs_doc()
+    for pattern in schema.AGGREGATE_COLUMN_DOCS:
+        assert f"| `{pattern}` |" in text
+
+
+def test_every_cpt_array_is_documented_with_its_axes():
+    from acslwl_jax import api
+
+    assert set(schema.CPT_DOCS) == set(api.CPT_KEYS)
+    text = schema.render_outputs_doc()
+    assert "| `hv` | (seed, D, HA, BT, TVF) |" in text
+    assert "| `cpt_BT` | (seed, BT_next, BT, SF, SA, HV) |" in text

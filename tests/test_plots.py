@@ -12,7 +12,7 @@ from PIL import Image
 from acslwl_jax import params
 from acslwl_jax.config import load_config
 from acslwl_jax.output import plots
-from acslwl_jax.output.tables import OBS, STEP_COLUMNS
+from acslwl_jax.output.tables import OBS, SEED_COLUMNS, STEP_COLUMNS
 
 TINY = {"experiment.n_seeds": 4, "experiment.t_max": 15, "experiment.max_epochs": 2,
         "em.max_iters": 3, "output.trace_seeds": 2, "output.progress": False,
@@ -39,7 +39,7 @@ def tiny_run(tmp_path_factory):
 
 def test_a_tiny_run_writes_its_figures(tiny_run):
     figs = sorted(p.name for p in (tiny_run / "figures").glob("*.png"))
-    assert figs == ["surprise_seed0_epoch0.png", "surprise_seed0_epoch1.png",
+    assert figs == ["claims.png", "learning_curve.png", "surprise_seed0_epoch0.png", "surprise_seed0_epoch1.png",
                     "trajectories_epoch0.png", "trajectories_epoch1.png"]
     for name in figs:
         _check_png(tiny_run / "figures" / name)
@@ -150,3 +150,90 @@ def test_plots_do_not_switch_the_global_backend():
     plots.aggregate_figure(_agg([0.1, 0.2], [0.3, 0.4]), "surprise.alpha")
     assert matplotlib.get_backend() == before
     assert "import matplotlib.pyplot" not in inspect.getsource(plots)  # explicit Agg canvases
+
+
+# ----------------------------------------------------------------------------------- what matters
+
+
+def _seeds(n=20, n_epochs=3):
+    rows = []
+    for s in range(n):
+        for e in range(n_epochs):
+            row = {c: 0 for c in SEED_COLUMNS}
+            row.update(seed=s, epoch=e, epoch_active=e < 2 or s < 5, bumps=10 - 3 * e + s % 2, reached=s < 4 * e,
+                       n_impossible_D=e + 1, n_impossible_BT=0)
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def test_learning_curve_from_the_seeds_table_and_from_the_summary():
+    seeds = _seeds()
+    curve = plots.learning_curve(None, seeds)
+    assert list(curve.epoch) == [0, 1, 2] and list(curve.n_active) == [20, 20, 5]
+    np.testing.assert_allclose(curve.bumps_mean, [10.5, 7.5, 4.5])
+    assert (curve.bumps_lo < curve.bumps_mean).all() and (curve.bumps_hi > curve.bumps_mean).all()
+    np.testing.assert_allclose(curve.reached_rate, [0.0, 0.2, 0.4])
+    # summary["learning_curve"] (issue 20's key) wins when the summary has it
+    given = {"learning_curve": [{"epoch": e, "n": 20, "n_active": 7, "bumps": {"mean": 1.0 + e, "lo": 0.5, "hi": 9.0},
+                                 "reached": {"rate": 0.5, "lo": 0.3, "hi": 0.7}} for e in range(2)]}
+    from_summary = plots.learning_curve(given, seeds)
+    assert list(from_summary.bumps_mean) == [1.0, 2.0] and list(from_summary.n_active) == [7, 7]
+    # an unknown layout falls back to the seeds table
+    assert len(plots.learning_curve({"learning_curve": {"x": 1}}, seeds)) == 3
+    fig = plots.learning_curve_figure(curve)
+    line = fig.axes[0].containers[0].lines[0]
+    np.testing.assert_allclose(line.get_ydata(), [10.5, 7.5, 4.5])
+    with pytest.raises(ValueError, match="no learning curve"):
+        plots.learning_curve(None, None)
+
+
+def test_claims_panel_colours_each_claim_by_its_verdict(tmp_path):
+    claims = [{"id": i, "name": f"c{i}", "verdict": v, "statistic": s, "lo": lo, "hi": hi, "n": 10,
+               "measure": m} for i, (v, s, lo, hi, m) in enumerate([
+                   ("holds", 0.9, 0.8, 0.95, "share (Wilson 95 %)"), ("fails", -1.0, -2.0, 0.5, "mean difference"),
+                   ("undetermined", None, None, None, "no seed")])]
+    fig = plots.claims_figure(claims, tmp_path / "claims.png")
+    _check_png(tmp_path / "claims.png", min_side=150)
+    assert len(fig.axes) == 3
+    for ax, verdict in zip(fig.axes[:2], ("holds", "fails"), strict=True):
+        colour = ax.containers[0].lines[0].get_color()
+        assert matplotlib.colors.to_rgba(colour) == matplotlib.colors.to_rgba(plots.VERDICT_COLOURS[verdict])
+    texts = [t.get_text() for ax in fig.axes for t in ax.texts]
+    assert any(t.startswith("undetermined (n=10)") for t in texts)
+
+
+def test_surprise_figure_marks_floor_dependent_values():
+    steps = steps_frame(n_seeds=1, n_epochs=1)
+    counts = plots.impossible_counts(_seeds(), 0, 0)
+    assert counts == {"D": 1, "HA": 0, "BT": 0, "TVF": 0}
+    fig = plots.surprise_figure(steps, seed=0, epoch=0, impossible=counts)
+    notes = [t.get_text() for t in fig.axes[0].texts]
+    assert any(plots.FLOOR_NOTE in t and "1 step(s)" in t for t in notes)
+    assert not any(plots.FLOOR_NOTE in t.get_text() for t in fig.axes[2].texts)  # BT: none
+
+
+def test_sweep_figures_related_sets_claims_and_curves(tmp_path):
+    rows = []
+    for i, (alpha, verdict) in enumerate(((0.01, "holds"), (0.1, "fails"))):
+        for e in range(2):
+            rows.append({"job": f"j{i}", "epoch": e, "n": 100, "surprise.alpha": alpha,
+                         "rate_related_D+BT": 0.2 + 0.5 * i, "rate_related_D+BT_lo": 0.1, "rate_related_D+BT_hi": 0.9,
+                         "rate_related_BT": 0.7 - 0.5 * i, "rate_related_BT_lo": 0.1, "rate_related_BT_hi": 0.9,
+                         "rate_detected": 1.0, "rate_detected_lo": 0.96, "rate_detected_hi": 1.0,
+                         "bumps_mean": 10.0 - e, "bumps_sem": 0.5, "rate_reached": 0.1 * e,
+                         "rate_reached_lo": 0.0, "rate_reached_hi": 0.3, "claim1_verdict": verdict,
+                         "claim1_stat": 0.9 - 0.5 * i})
+    df = pd.DataFrame(rows)
+    written = plots.sweep_figures(df, tmp_path)
+    assert sorted(p.name for p in written) == ["claims.png", "detection_rate_vs_surprise.alpha.png",
+                                               "learning_curves.png", "related_sets_vs_surprise.alpha.png"]
+    for p in written:
+        _check_png(p, min_side=150)
+    fig = plots.related_sets_figure(df, "surprise.alpha")
+    assert sorted(ax.get_title() for ax in fig.axes) == ["related set = BT", "related set = D+BT"]
+    d_bt = next(ax for ax in fig.axes if ax.get_title().endswith("D+BT"))
+    np.testing.assert_allclose(d_bt.containers[0].lines[0].get_ydata(), [0.2, 0.7])
+    grid = plots.claims_sweep_figure(df)
+    assert [t.get_text() for t in grid.axes[0].texts] == ["0.9", "0.4"]
+    curves = plots.learning_curves_figure(df)
+    assert len(curves.axes[0].containers) == 2

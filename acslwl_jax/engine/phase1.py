@@ -8,6 +8,7 @@ result depends only on its key, never on the chunk size.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -25,13 +26,15 @@ class Phase1Batch(NamedTuple):
     raw: discovery.SeedDiscovery  # per-seed arrays (NumPy, leading seed axis)
 
 
-def run_chunks(static: discovery.Static, hyper: discovery.Hyper, batch: BatchSpec) -> discovery.SeedDiscovery:
+def run_chunks(static: discovery.Static, hyper: discovery.Hyper, batch: BatchSpec,
+               progress: Callable | None = None) -> discovery.SeedDiscovery:
     """:func:`~acslwl_jax.model.discovery.discover_batch` for ``batch.n_seeds`` seeds, chunk by chunk.
 
     Args:
       static: phase-1 shapes, estimator and barrier-free world (:func:`acslwl_jax.params.phase1_static`).
       hyper: numeric phase-1 parameters (:func:`acslwl_jax.params.phase1_hyper`).
       batch: seeds, root seed, first seed and chunk size (:func:`acslwl_jax.params.batch`).
+      progress: optional ``progress(done_seeds, n_seeds, text)`` called after every chunk.
 
     Returns:
       :class:`~acslwl_jax.model.discovery.SeedDiscovery` of NumPy arrays with leading axis n_seeds.
@@ -46,15 +49,19 @@ def run_chunks(static: discovery.Static, hyper: discovery.Hyper, batch: BatchSpe
         keys = discovery.phase1_keys(batch.seed, g, g + chunk)  # pad the last chunk: one compiled shape
         res = jax.device_get(discovery.discover_batch(keys, hyper, static))
         parts.append(jax.tree.map(lambda a, m=hi - lo: np.asarray(a)[:m], res))
+        if progress is not None:
+            progress(hi, n, f"seeds {g}-{batch.seed_start + hi - 1}")
     return jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *parts)
 
 
-def run_phase1(static: discovery.Static, hyper: discovery.Hyper, batch: BatchSpec) -> Phase1Batch:
+def run_phase1(static: discovery.Static, hyper: discovery.Hyper, batch: BatchSpec,
+               progress: Callable | None = None) -> Phase1Batch:
     """Phase 1 for ``batch.n_seeds`` seeds (SPEC §6.1; paper §5 phase 1): :func:`run_chunks`, then the
     learned CPTs as DDNs (:func:`~acslwl_jax.model.discovery.to_ddn`).
 
     Returns:
       :class:`Phase1Batch`: ``priors`` (DDN, cpts float[n_seeds, |X|, |X|, 5, 11, 2]) and ``raw``.
+      ``progress`` as in :func:`run_chunks`.
     """
-    raw = run_chunks(static, hyper, batch)
+    raw = run_chunks(static, hyper, batch, progress)
     return Phase1Batch(priors=discovery.to_ddn(raw.cpts), raw=raw)

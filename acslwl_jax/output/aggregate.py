@@ -1,14 +1,14 @@
 """Aggregation across a sweep: every finished job's tables -> one tidy table of rates.
 
-``aggregate_directory(DIR)`` walks ``DIR`` (a sweep directory ``multirun/<study>/<timestamp>``, a
+``aggregate_table(DIR)`` walks ``DIR`` (a sweep directory ``multirun/<study>/<timestamp>``, a
 study directory holding several timestamps, or one run directory) for *jobs*: directories holding
 ``DONE`` are finished, directories holding ``FAILED`` (a job that raised: the marker holds the
 error) are failed, directories that Hydra or a job started (``.hydra/``, ``run.json``, a staging
 directory, a temporary file, ...) without either are unfinished; failed and unfinished jobs are
 skipped and reported (``df.attrs["failed"]``, ``df.attrs["unfinished"]``, :func:`format_table`).
 When ``DIR`` holds Hydra's ``multirun.yaml``, the jobs the sweep defines but that have no directory
-at all are reported as ``df.attrs["missing"]``. It returns, and writes to ``DIR/aggregate.parquet``,
-one row per (finished job, epoch):
+at all are reported as ``df.attrs["missing"]``. It returns (and ``aggregate_directory(DIR)`` also
+writes to ``DIR/aggregate.parquet``) one row per (finished job, epoch):
 
 * ``job`` (the job's directory relative to ``DIR``), ``study`` (``experiment.name``), and one column
   per configuration key that a job overrode on the command line or that differs between jobs, with
@@ -42,9 +42,11 @@ indices, so the rows are those of one run over all seeds): ``job`` lists the sha
 dropped. Overlapping seed ranges in one group are an error. :func:`merge_shards` gives the merged
 seeds table and the run summary (``summary.json``'s content) over all seeds of such a group.
 
-With ``figures=True`` (default) it also draws, for every swept numeric override column,
-``figures/detection_rate_vs_<column>.png`` next to the table
-(:func:`acslwl_jax.output.plots.aggregate_figure`).
+:func:`aggregate_directory` (``figures=True``, default) also draws
+the sweep's figures next to the table (:func:`acslwl_jax.output.plots.sweep_figures`): for every swept
+numeric override column ``detection_rate_vs_<column>.png`` and ``related_sets_vs_<column>.png``, and
+``claims.png`` (the verdicts of every job) and ``learning_curves.png`` (bumps and reach per epoch of
+every job). :func:`aggregate_table` computes the table without writing anything.
 """
 
 from __future__ import annotations
@@ -403,20 +405,17 @@ def merge_shards(job_dirs: Iterable[os.PathLike]) -> tuple[pd.DataFrame, dict]:
 # The directory
 
 
-def aggregate_directory(path: os.PathLike, out: os.PathLike | None = None,
-                        figures: bool = True) -> pd.DataFrame:
-    """Aggregate every finished job under ``path`` into one table (see the module docstring).
+def aggregate_table(path: os.PathLike) -> pd.DataFrame:
+    """Aggregate every finished job under ``path`` into one table (see the module docstring); reads
+    only (:func:`aggregate_directory` also writes it).
 
     Args:
       path: a sweep directory, a directory of sweeps, or one run directory.
-      out: the parquet file to write (default ``path/aggregate.parquet``).
-      figures: also write ``figures/detection_rate_vs_<column>.png`` next to ``out`` for every
-        swept numeric override column.
 
     Returns:
       the table, one row per (finished job, epoch); ``df.attrs`` holds ``"finished"`` and
-      ``"unfinished"`` (job directories relative to ``path``), ``"swept"`` (swept override columns),
-      ``"out"`` (the parquet written) and ``"figures"`` (the PNGs written).
+      ``"unfinished"`` (job directories relative to ``path``), ``"failed"``, ``"missing"``,
+      ``"expected"`` and ``"swept"`` (swept override columns).
 
     Raises:
       AggregateError: ``path`` is not a directory, holds no finished job, or a finished job's
@@ -496,28 +495,40 @@ def aggregate_directory(path: os.PathLike, out: os.PathLike | None = None,
     df = df[[c for c in df.columns if c not in tail] + tail]
     df = df.sort_values(["job", "epoch"], kind="stable").reset_index(drop=True)
 
+    df.attrs.update(finished=[rel(p) for p in finished], unfinished=[rel(p) for p in unfinished],
+                    failed=failed, missing=missing, expected=expected, swept=swept_columns(df))
+    return df
+
+
+def aggregate_directory(path: os.PathLike, out: os.PathLike | None = None,
+                        figures: bool = True) -> pd.DataFrame:
+    """:func:`aggregate_table`, written to ``out`` (default ``path/aggregate.parquet``) with the
+    sweep's figures in ``figures/`` next to it (:func:`acslwl_jax.output.plots.sweep_figures`).
+
+    Returns:
+      the table; ``df.attrs`` as :func:`aggregate_table`'s plus ``"out"`` (the parquet written) and
+      ``"figures"`` (the PNGs written).
+
+    Raises:
+      AggregateError: as :func:`aggregate_table`, or the table or a figure cannot be written.
+    """
+    root = pathlib.Path(path)
+    df = aggregate_table(root)
     out_path = pathlib.Path(out) if out is not None else root / AGGREGATE_FILE
     try:
         store.write_parquet(df, out_path)
     except Exception as err:  # noqa: BLE001
         raise AggregateError(f"cannot write {out_path}: {type(err).__name__}: {err}") from None
-    swept = swept_columns(df)
     written: list[str] = []
     if figures:
         from acslwl_jax.output import plots
 
-        for col in swept:
-            if not pd.api.types.is_numeric_dtype(df[col]) or pd.api.types.is_bool_dtype(df[col]):
-                continue
-            target = out_path.parent / "figures" / f"detection_rate_vs_{col}.png"
-            try:
-                plots.aggregate_figure(df, col, target)
-            except Exception as err:  # noqa: BLE001
-                raise AggregateError(f"cannot draw {target}: {type(err).__name__}: {err}") from None
-            written.append(str(target))
-    df.attrs.update(finished=[rel(p) for p in finished], unfinished=[rel(p) for p in unfinished],
-                    failed=failed, missing=missing, expected=expected, swept=swept, out=str(out_path),
-                    figures=written)
+        try:
+            written = [str(f) for f in plots.sweep_figures(df, out_path.parent / "figures")]
+        except Exception as err:  # noqa: BLE001
+            raise AggregateError(f"cannot draw the sweep's figures in {out_path.parent / 'figures'}: "
+                                 f"{type(err).__name__}: {err}") from None
+    df.attrs.update(out=str(out_path), figures=written)
     return df
 
 

@@ -135,6 +135,115 @@ del _v
 
 TABLES = {"seeds": SEED_COLUMN_DOCS, "steps": STEP_COLUMN_DOCS}
 
+# The arrays of cpts.npz: their axes (after the leading seed axis) and meaning. ``RunResult.cpt(name)``
+# returns each as an xarray DataArray with these dimension names (categories as integer coordinates,
+# ``variable`` as the observation names). X' is the value at t+1, X at t; SF, SA the decision categories.
+_OBS_DIMS = tuple(OBS_NAMES)
+CPT_DOCS: dict[str, tuple[tuple[str, ...], str]] = {
+    "hv": (("seed", *_OBS_DIMS), "final P(HV_t = 1 | D_t, HA_t, BT_t, TVF_t) per seed (constant along the axes "
+           "that are not HV parents; all 0 without HV)"),
+    **{f"cpt_{v}": (("seed", f"{v}_next", v, "SF", "SA", "HV"),
+                    f"final T_{v}[{v}', {v}, SF, SA, HV] = P({v}_t+1 = {v}' | {v}_t, SF, SA, HV) per seed "
+                    "(column-stochastic: sums to 1 over the {v}_next axis)".replace("{v}", v))
+       for v in OBS_NAMES},
+    "structure": (("seed", "variable"), "final HV parents (= children) over D, HA, BT, TVF; all false "
+                  "without HV"),
+    "detect_epoch": (("seed",), "the epoch whose detection added the HV; -1 when it never was"),
+    "stop_epoch": (("seed",), "the epoch at whose end the seed stopped learning; -1 when it never stopped"),
+    "seed": (("seed",), "global seed index of each row"),
+    "hv_visits": (("seed", *_OBS_DIMS), "transitions per state x_t in the data of the seed's last fit"),
+}
+
+# summary.json, key by key (nested keys joined by "."). Rates are {rate, lo, hi, k, n} (Wilson 95 %);
+# behaviour blocks are {<column>: {mean, sem}, floor_dependent, reached}.
+RATE = "a rate {rate, lo, hi, k, n} (Wilson 95 %)"
+BEHAVIOUR_BLOCK = ("{<seeds column>: {mean, sem}} over the bumps, steps, fence, step-aside and surprise columns, "
+                   "`reached` (a rate) and `floor_dependent` (the names of the floor-dependent means)")
+SUMMARY_DOCS: dict[str, str] = {
+    "n_seeds": "seeds in the run",
+    "detection_rate_epoch0": f"share of seeds with a latent event in epoch 0: {RATE}",
+    "detection_rate_any_epoch": f"share of seeds with a latent event in any epoch: {RATE}",
+    "hv_added_rate": f"share of seeds whose model ends with the hidden variable: {RATE}",
+    "structure_sets": "{SET: rate} over the final HV parents (= children) sets, e.g. `D+BT`; `none`: no HV",
+    "related_sets_epoch0": "{SET: rate} over epoch 0's related-variable sets",
+    "hv_table_bt_d": "the learned P(HV=1 | BT_t, D_t) over the seeds whose structure is exactly {D, BT}: "
+                     "{n_seeds, index, mean, q05, q95} (tables as [bt][d]); {n_seeds: 0} when there is none",
+    "bt_marginal_before": "P(BT_t+1 | BT_t) of the initial model, uniform over the 55 actions, as [bt_t][bt_t+1]",
+    "bt_marginal_hv1": "the learned P(BT_t+1 | HV=1, BT_t) over the seeds with BT in the structure (same "
+                       "layout); null when there is none",
+    "bt_marginal_index": "the layout of the two `bt_marginal_*` tables",
+    "before": f"behaviour in epoch 0: {BEHAVIOUR_BLOCK}",
+    "after": "the same over the last epoch of the seeds that play it with the HV; null when none does",
+    "after_n_seeds": "seeds counted in `after`",
+    "with_hv_all_epochs": "the same over every (seed, epoch) played with the HV; null when none",
+    "per_epoch": "{epoch: behaviour block} for every epoch (all seeds)",
+    "control_no_fence": "the no-fence control (experiment.control=no_fence): `detection_rate` (a rate) and its "
+                        "behaviour block; absent without a control",
+    "convergence": "{stopped_share, lo, hi, k, n, median_epochs, median_epochs_stopped, max_epochs}: seeds "
+                   "whose learning stopped (experiment.stop; Wilson 95 %) and the epochs played",
+    "claims": "SPEC §7's claims 0-7: a list of {id, name, verdict (holds | fails | undetermined), statistic, "
+              "lo, hi, n, measure} (acslwl_jax/output/claims.py; RunResult.claims as a table)",
+}
+# Keys another part of the engine may add (read where present; documented here so the page lists them).
+SUMMARY_OPTIONAL_DOCS: dict[str, str] = {
+    "claims_first": "the claims scored at the first epoch with the HV (`after` = first), beside `claims`",
+    "learning_curve": "per epoch: mean bumps and reach with 95 % intervals and the seeds still learning",
+}
+
+# aggregate.parquet (acslwl-aggregate, output/aggregate.py): one row per (job, epoch). NAME and SET
+# stand for families of columns; every column of a table matches exactly one pattern.
+AGGREGATE_COLUMN_DOCS: dict[str, str] = {
+    "job": "the job's directory relative to the aggregated directory (shards of one run: joined by `;`)",
+    "study": "experiment.name of the job",
+    "<group>.<key>": "one column per configuration key a job overrode or that differs between jobs: the "
+                     "job's resolved value (lists as JSON text; null as a missing value)",
+    "epoch": "epoch index, 0-based",
+    "n_seeds": "seeds of the job",
+    "n": "seeds counted in the row's rates",
+    "n_active": "seeds still learning at the start of the epoch",
+    "n_hv_active": "seeds playing the epoch with the HV",
+    "n_shards": "seed-range shards merged into the row (experiment.seed_start); present when a job is sharded",
+    "k_NAME": "count of seeds for the rate NAME",
+    "rate_NAME": "k_NAME / n; NAME is detected, hv_added, hv_active, reached, reached_before (epoch 0), "
+                 "related_SET (the epoch's related-variable set is exactly SET, e.g. related_D+BT, "
+                 "related_none) or structure_SET (the seed's final HV parents = children)",
+    "rate_NAME_lo": "lower end of the rate's Wilson 95 % interval",
+    "rate_NAME_hi": "upper end of the rate's Wilson 95 % interval",
+    "NAME_mean": "mean over the epoch's seeds of bumps, steps or right_share",
+    "NAME_sem": "its standard error",
+    "NAME_mean_before": "the same mean in epoch 0 (before learning)",
+    "NAME_sem_before": "its standard error",
+    "claim<id>_verdict": "claim <id> (0-7) of the job: holds, fails or undetermined (the same on every row "
+                         "of the job; missing for runs without claims)",
+    "claim<id>_stat": "the statistic the claim's verdict rests on",
+    "claim<id>_lo": "lower end of its 95 % interval",
+    "claim<id>_hi": "upper end of its 95 % interval",
+    "claim<id>_first_verdict": "the claim's verdict at the first epoch with the HV (`claims_first`), where "
+                               "the runs have it",
+    "wall_time_s": "wall time of the job (s; summed over shards)",
+    "seed_steps_per_s": "simulated seed-steps per second of phase 2, the first call's compile included",
+}
+
+
+def aggregate_pattern(column: str) -> str | None:
+    """The :data:`AGGREGATE_COLUMN_DOCS` entry that an aggregate column belongs to (None: undocumented)."""
+    import re
+
+    if column in AGGREGATE_COLUMN_DOCS:
+        return column
+    rules = [(r"^k_.+$", "k_NAME"), (r"^rate_.+_lo$", "rate_NAME_lo"), (r"^rate_.+_hi$", "rate_NAME_hi"),
+             (r"^rate_.+$", "rate_NAME"), (r"^claim\d+_first_verdict$", "claim<id>_first_verdict"),
+             (r"^claim\d+_verdict$", "claim<id>_verdict"), (r"^claim\d+_stat$", "claim<id>_stat"),
+             (r"^claim\d+_lo$", "claim<id>_lo"), (r"^claim\d+_hi$", "claim<id>_hi"),
+             (r"^(bumps|steps|right_share)_mean_before$", "NAME_mean_before"),
+             (r"^(bumps|steps|right_share)_sem_before$", "NAME_sem_before"),
+             (r"^(bumps|steps|right_share)_mean$", "NAME_mean"), (r"^(bumps|steps|right_share)_sem$", "NAME_sem"),
+             (r"^[a-z0-9_]+\.[a-z0-9_.]+$", "<group>.<key>")]
+    for pattern, name in rules:
+        if re.match(pattern, column):
+            return name
+    return None
+
 
 class UndescribedColumn(KeyError):
     """A table column without an entry in the data dictionary."""
@@ -183,6 +292,29 @@ def read_dictionary(path) -> dict[str, dict[str, str]]:
     out["__schema__"] = {"version": meta.get(VERSION_KEY, b"").decode(),
                          "table": meta.get(TABLE_KEY, b"").decode()}
     return out
+
+
+def _rows(docs: dict[str, str]) -> list[str]:
+    return [f"| `{k}` | {v.replace('|', chr(92) + '|')} |" for k, v in docs.items()]
+
+
+def markdown_other_files() -> str:
+    """``summary.json``'s keys, ``cpts.npz``'s arrays and ``aggregate.parquet``'s columns as markdown."""
+    lines = ["## Keys of the other files", "", "### `summary.json`", "",
+             "`RunResult.summary` in Python. Nested blocks are described by their layout.", "",
+             "| key | content |", "|---|---|", *_rows(SUMMARY_DOCS),
+             *_rows({k: v + " (where the engine writes it)" for k, v in SUMMARY_OPTIONAL_DOCS.items()}), "",
+             "### `cpts.npz` (and `cpts/part-*.npz`)", "",
+             "`RunResult.cpts[name]` is the NumPy array; `RunResult.cpt(name)` the same as an xarray DataArray "
+             "with these named axes (coordinates: `seed` the global seed index, `variable` the observation "
+             "names, every other axis its category index).", "",
+             "| array | axes | content |", "|---|---|---|"]
+    for name, (dims, desc) in CPT_DOCS.items():
+        lines.append(f"| `{name}` | ({', '.join(dims)}) | {desc.replace('|', chr(92) + '|')} |")
+    lines += ["", "### `aggregate.parquet` (`acslwl-aggregate`, `acslwl_jax.aggregate_sweep`)", "",
+              "One row per (finished job, epoch). `NAME`, `SET` and `<id>` stand for families of columns.", "",
+              "| column | content |", "|---|---|", *_rows(AGGREGATE_COLUMN_DOCS), ""]
+    return "\n".join(lines)
 
 
 def markdown_tables() -> str:
@@ -264,6 +396,12 @@ print(schema.field("bumps").metadata)                        # {b'description': 
 # Check a finished directory against its manifest:
 from acslwl_jax.output import store
 assert store.verify(run) == []
+
+# The same through the public API:
+import acslwl_jax as ax
+r = ax.load_run(run)                                         # RunResult: seeds, steps, summary, cpts, ...
+r.claims                                                     # the claims' verdicts as a DataFrame
+r.cpt("hv")                                                  # xarray DataArray (seed, D, HA, BT, TVF)
 ```
 
 `acslwl_jax.output.schema.read_dictionary(path)` returns the dictionary of a file as a dict. A sweep's
@@ -281,6 +419,6 @@ scale; `nats`: a natural-log likelihood; `set`: variable names joined by `+`.
 
 
 def render_outputs_doc() -> str:
-    """The whole ``docs/outputs.md`` page: the run-directory files, how to load them, and the data
-    dictionary (:func:`markdown_tables`)."""
-    return DOC_HEADER + "\n" + markdown_tables()
+    """The whole ``docs/outputs.md`` page: the run-directory files, how to load them, the data
+    dictionary (:func:`markdown_tables`) and the keys of the other files (:func:`markdown_other_files`)."""
+    return DOC_HEADER + "\n" + markdown_tables() + "\n" + markdown_other_files()

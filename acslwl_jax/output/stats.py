@@ -1,8 +1,14 @@
-"""Statistics of a batch of seeds: binomial rates with Wilson intervals, paired before/after tests.
+"""Statistics of a batch of seeds: binomial rates with Wilson intervals, paired before/after tests,
+and the two-sample comparisons of :mod:`acslwl_jax.output.compare`.
 
-One module for every interval and test the engine reports, built on ``scipy.stats`` (no hand-written
-interval formulas): Wilson score intervals from ``binomtest(k, n).proportion_ci(method="wilson")``,
-paired tests from ``scipy.stats.wilcoxon``.
+One module for every interval and test the engine reports, built on ``scipy.stats`` and
+``statsmodels`` (no hand-written interval formulas): Wilson score intervals from
+``binomtest(k, n).proportion_ci(method="wilson")``, paired tests from ``scipy.stats.wilcoxon``, the
+difference of two proportions with Newcombe's hybrid score interval
+(``statsmodels.stats.proportion.confint_proportions_2indep(method="newcomb")``) and Fisher's exact
+test (``scipy.stats.fisher_exact``), the difference of two means with Welch's interval and test
+(``statsmodels.stats.weightstats.CompareMeans``, ``usevar="unequal"``), and Holm's step-down
+correction (``statsmodels.stats.multitest.multipletests(method="holm")``).
 """
 
 from __future__ import annotations
@@ -78,11 +84,23 @@ def paired_test(before, after, confidence: float = CONFIDENCE) -> dict:
     """Paired before/after comparison of one per-seed statistic (SPEC §7).
 
     Pairs where either value is not finite are dropped. Returns ``{n, median_diff, lo, hi,
-    mean_diff, p_less, p_greater}``: the median of ``after - before`` with its order-statistic
-    interval (:func:`median_interval`), the mean difference, and the one-sided p-values of the
-    Wilcoxon signed-rank test (``scipy.stats.wilcoxon``, zero differences dropped: ``zero_method=
-    "wilcox"``) for "after < before" and "after > before". With no non-zero difference both
-    p-values are 1 (no evidence either way); with no pair every number is nan.
+    mean_diff, mean_lo, mean_hi, median_degenerate, headline, diff, diff_lo, diff_hi, p_less,
+    p_greater}``:
+
+    * ``median_diff`` with its order-statistic interval ``[lo, hi]`` (:func:`median_interval`) of
+      ``after - before``;
+    * ``mean_diff`` with its t interval ``[mean_lo, mean_hi]``
+      (``statsmodels DescrStatsW.tconfint_mean``; the point itself when every difference is equal);
+    * ``median_degenerate``: the median's interval has no width (``lo == hi``) although the
+      differences are not all equal, as when most seeds do not change (a median of 0 [0, 0] next to a
+      mean of 15.4 says only that more than half the seeds tie);
+    * the headline a reader needs: ``headline`` is ``"mean"`` when the median is degenerate, else
+      ``"median"``, and ``diff``, ``diff_lo``, ``diff_hi`` are that statistic and its interval;
+    * the one-sided p-values of the Wilcoxon signed-rank test (``scipy.stats.wilcoxon``, zero
+      differences dropped: ``zero_method="wilcox"``) for "after < before" and "after > before". With
+      no non-zero difference both p-values are 1 (no evidence either way).
+
+    With no pair every number is nan.
     """
     b = np.asarray(before, dtype=np.float64)
     a = np.asarray(after, dtype=np.float64)
@@ -90,8 +108,12 @@ def paired_test(before, after, confidence: float = CONFIDENCE) -> dict:
     d = a[ok] - b[ok]
     n = int(d.size)
     med, lo, hi = median_interval(d, confidence)
-    out = {"n": n, "median_diff": med, "lo": lo, "hi": hi,
-           "mean_diff": float(d.mean()) if n else math.nan, "p_less": math.nan, "p_greater": math.nan}
+    mean, mean_lo, mean_hi = _mean_t_interval(d, confidence)
+    degenerate = bool(n > 1 and lo == hi and np.ptp(d) > 0)
+    head = ("mean", mean, mean_lo, mean_hi) if degenerate else ("median", med, lo, hi)
+    out = {"n": n, "median_diff": med, "lo": lo, "hi": hi, "mean_diff": mean, "mean_lo": mean_lo,
+           "mean_hi": mean_hi, "median_degenerate": degenerate, "headline": head[0], "diff": head[1],
+           "diff_lo": head[2], "diff_hi": head[3], "p_less": math.nan, "p_greater": math.nan}
     if n == 0:
         return out
     if not np.any(d != 0):
@@ -99,4 +121,118 @@ def paired_test(before, after, confidence: float = CONFIDENCE) -> dict:
         return out
     out["p_less"] = float(_st.wilcoxon(d, zero_method="wilcox", alternative="less").pvalue)
     out["p_greater"] = float(_st.wilcoxon(d, zero_method="wilcox", alternative="greater").pvalue)
+    return out
+
+
+def _mean_t_interval(values: np.ndarray, confidence: float) -> tuple[float, float, float]:
+    """Mean and its Student t interval (statsmodels); the point when the values do not vary; nan for
+    none."""
+    v = np.asarray(values, np.float64)
+    if v.size == 0:
+        return math.nan, math.nan, math.nan
+    m = float(v.mean())
+    if v.size < 2 or np.ptp(v) == 0:
+        return m, m, m
+    from statsmodels.stats.weightstats import DescrStatsW
+
+    lo, hi = DescrStatsW(v).tconfint_mean(alpha=1 - confidence)
+    return m, float(lo), float(hi)
+
+
+# ----------------------------------------------------------------------------------------------
+# Two independent samples (two runs, two configurations)
+
+
+def two_proportions(k_a: int, n_a: int, k_b: int, n_b: int, confidence: float = CONFIDENCE) -> dict:
+    """Difference of two independent binomial proportions, ``p_b - p_a``.
+
+    Interval: Newcombe's hybrid score interval (his method 10, from the two Wilson intervals;
+    ``statsmodels.stats.proportion.confint_proportions_2indep(method="newcomb")``). Test: Fisher's
+    exact test of the 2 x 2 table ``[[k_b, n_b - k_b], [k_a, n_a - k_a]]``, two-sided
+    (``scipy.stats.fisher_exact``): exact at any n, and 1 when both proportions are 0 or both 1.
+
+    Returns:
+      ``{a, b, diff, lo, hi, p, n_a, n_b}``; nan when either sample is empty.
+    """
+    k_a, n_a, k_b, n_b = int(k_a), int(n_a), int(k_b), int(n_b)
+    out = {"a": k_a / n_a if n_a else math.nan, "b": k_b / n_b if n_b else math.nan, "n_a": n_a,
+           "n_b": n_b, "diff": math.nan, "lo": math.nan, "hi": math.nan, "p": math.nan}
+    if n_a <= 0 or n_b <= 0:
+        return out
+    from statsmodels.stats.proportion import confint_proportions_2indep
+
+    lo, hi = confint_proportions_2indep(k_b, n_b, k_a, n_a, method="newcomb", compare="diff",
+                                        alpha=1 - confidence)
+    p = float(_st.fisher_exact([[k_b, n_b - k_b], [k_a, n_a - k_a]]).pvalue)
+    out.update(diff=out["b"] - out["a"], lo=max(-1.0, float(lo)), hi=min(1.0, float(hi)), p=min(1.0, p))
+    return out
+
+
+def two_means(values_a, values_b, confidence: float = CONFIDENCE) -> dict:
+    """Difference of two independent means, ``mean_b - mean_a``, with Welch's interval and t test
+    (unequal variances; ``statsmodels.stats.weightstats.CompareMeans(...).tconfint_diff`` and
+    ``.ttest_ind`` with ``usevar="unequal"``). Non-finite values are dropped.
+
+    When neither sample varies the difference is known exactly: the interval is the point, and the
+    p-value is 1 for equal means and 0 otherwise. Fewer than two values in a sample: nan.
+
+    Returns:
+      ``{a, b, diff, lo, hi, p, n_a, n_b}``.
+    """
+    va = np.asarray(values_a, np.float64)
+    vb = np.asarray(values_b, np.float64)
+    va, vb = va[np.isfinite(va)], vb[np.isfinite(vb)]
+    out = {"a": float(va.mean()) if va.size else math.nan, "b": float(vb.mean()) if vb.size else math.nan,
+           "n_a": int(va.size), "n_b": int(vb.size), "diff": math.nan, "lo": math.nan, "hi": math.nan,
+           "p": math.nan}
+    if va.size < 2 or vb.size < 2:
+        return out
+    diff = out["b"] - out["a"]
+    out["diff"] = diff
+    if np.ptp(va) == 0 and np.ptp(vb) == 0:
+        out.update(lo=diff, hi=diff, p=1.0 if diff == 0 else 0.0)
+        return out
+    from statsmodels.stats.weightstats import CompareMeans, DescrStatsW
+
+    cm = CompareMeans(DescrStatsW(vb), DescrStatsW(va))
+    lo, hi = cm.tconfint_diff(alpha=1 - confidence, usevar="unequal")
+    _, p, _ = cm.ttest_ind(usevar="unequal")
+    out.update(lo=float(lo), hi=float(hi), p=float(p))
+    return out
+
+
+def two_estimates(a: float, a_lo: float, a_hi: float, b: float, b_lo: float, b_hi: float,
+                  confidence: float = CONFIDENCE) -> dict:
+    """Difference ``b - a`` of two independent estimates known only by their 95 % intervals (a
+    claim's statistic): each standard error is the interval's width / (2 z), the difference's is
+    their root sum of squares, and the p-value is the two-sided z test of ``b - a = 0``. A normal
+    approximation, used where the per-seed values behind the estimates are not at hand.
+
+    Returns:
+      ``{a, b, diff, lo, hi, p}`` (nan when an input is missing).
+    """
+    vals = [a, a_lo, a_hi, b, b_lo, b_hi]
+    out = {"a": a, "b": b, "diff": math.nan, "lo": math.nan, "hi": math.nan, "p": math.nan}
+    if any(v is None or not math.isfinite(float(v)) for v in vals):
+        return out
+    z = float(_st.norm.ppf(0.5 + confidence / 2))
+    se = math.hypot((a_hi - a_lo) / (2 * Z95), (b_hi - b_lo) / (2 * Z95))
+    diff = float(b) - float(a)
+    if se == 0:
+        out.update(diff=diff, lo=diff, hi=diff, p=1.0 if diff == 0 else 0.0)
+        return out
+    out.update(diff=diff, lo=diff - z * se, hi=diff + z * se, p=float(2 * _st.norm.sf(abs(diff) / se)))
+    return out
+
+
+def holm(pvalues) -> np.ndarray:
+    """Holm's step-down adjusted p-values of a family of tests (``multipletests(method="holm")``);
+    nan entries stay nan and are not counted in the family."""
+    p = np.asarray(pvalues, np.float64)
+    out = np.full(p.shape, math.nan)
+    ok = np.isfinite(p)
+    if ok.any():
+        from statsmodels.stats.multitest import multipletests
+
+        out[ok] = multipletests(p[ok], method="holm")[1]
     return out
