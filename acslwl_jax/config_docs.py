@@ -405,17 +405,91 @@ def render() -> str:
         "| `hydra.job.name` | `acslwl-run` | the job's name (its log file) |",
         "| `hydra.sweep.subdir` | `${hydra.job.override_dirname}` | one job's directory: its "
         "overrides, without `experiment.seed`, `experiment.name`, `experiment.chunk_size`, "
-        "`output.*` flags, `hydra.launcher.n_jobs` and `sweep` |",
+        "`output.*` flags, `hydra.launcher.n_jobs`, `sweep` and `logger` |",
         "| `hydra/launcher` | `basic` | `joblib` (parallel jobs on one machine, "
         "`hydra.launcher.n_jobs`), `slurm` (a cluster preset, needs hydra-submitit-launcher) |",
         "| `hydra.callbacks.sweep.aggregate` | `true` | aggregate the sweep directory when the "
         "sweep ends (`aggregate.parquet`, figures) |",
         "| `hydra.callbacks.sweep.strict` | `true` | exit with status 2 when that aggregation "
         "fails |",
-        "| `hydra.callbacks.sweep.figures` | `true` | draw `figures/detection_rate_vs_<key>.png` "
-        "for every swept numeric key |",
+        "| `hydra.callbacks.sweep.figures` | `true` | draw the sweep's figures: `detection_rate_vs_<key>.png` "
+        "(swept numeric keys), `related_sets_vs_<key>.png`, `claims.png`, `learning_curves.png` |",
         "| `hydra.callbacks.sweep.limit_threads` | `true` | joblib: cap each worker's BLAS/OpenMP "
         "threads at cpus // n_jobs |",
+        "| `hydra.callbacks.mlflow.tracking_uri` | `null` | with `+logger=mlflow`: the MLflow store; null: "
+        "`$MLFLOW_TRACKING_URI`, else MLflow's default local store in the working directory "
+        "(docs/tracking.md) |",
+        "| `hydra.callbacks.mlflow.experiment` | `null` | with `+logger=mlflow`: the MLflow experiment; null: "
+        "`experiment.name` for a run, `<experiment.name>/<sweep dir name>` for a sweep |",
+        "| `hydra.callbacks.mlflow.strict` | `true` | with `+logger=mlflow`: exit with status 2 when logging "
+        "fails |",
         "",
     ]
     return "\n".join(out)
+
+
+# ----------------------------------------------------------------------------------------------
+# acslwl-run --help
+
+
+def _option_notes(group: str) -> list[tuple[str, str]]:
+    """``(option, first sentence of its leading comment)`` of a config group's YAML files."""
+    import re
+
+    out = []
+    for path in sorted((CONF / group).glob("*.yaml")):
+        block = []
+        for ln in path.read_text().splitlines():
+            if ln.startswith("# @package"):
+                continue
+            if not ln.startswith("#"):
+                break
+            block.append(ln.lstrip("#").strip())
+        text = " ".join(block)
+        match = re.search(r"(?<!\.)\.(?!\.)(\s|$)", text)
+        out.append((path.stem, text[:match.start() + 1] if match else text))
+    return out
+
+
+def help_text(width: int = 100) -> str:
+    """What ``acslwl-run --help`` prints: usage, the config groups with their options, and every key of
+    the schema with its default and meaning (the field comments of ``acslwl_jax/config.py``, as in
+    docs/configuration.md)."""
+    import textwrap
+
+    def wrap(text: str, indent: int, hang: int = 2) -> list[str]:
+        return textwrap.wrap(text, width=width, initial_indent=" " * indent,
+                             subsequent_indent=" " * (indent + hang))
+
+    lines = ["acslwl-run: agents learning to detour (active causal structure learning with latent variables),",
+             "thousands of seeds at once; writes a run directory (docs/outputs.md).", "",
+             "usage: acslwl-run [KEY=VALUE ...] [+GROUP=OPTION ...]            one job",
+             "       acslwl-run -m KEY=V1,V2 [KEY=...] [+sweep=NAME] [...]     a sweep: one job per combination",
+             "",
+             "Config groups:"]
+    selections = [("variant", "a named variant of the model (one key changed and why: conf/variant/)"),
+              ("sweep", "a named study (a grid; docs/sweeps.md); tiny: a size preset for any run or study"),
+              ("logger", "track runs in MLflow (needs the [track] extra; docs/tracking.md)")]
+    for group, about in selections:
+        lines += wrap(f"+{group}=NAME  {about}", 2)
+        for name, note in _option_notes(group):
+            lines += wrap(f"{name:<14} {note}", 6, 15)
+    lines += wrap("hydra/launcher=NAME  how a sweep's jobs run: basic (one after another, default), joblib "
+                  "(hydra.launcher.n_jobs at once), slurm (a cluster preset)", 2)
+    lines += ["", "Keys (KEY=VALUE; allowed ranges: docs/configuration.md):"]
+    docs, heads = field_docs(), group_docs()
+    for group, _ in groups():
+        lines += ["", f"  {group}: {heads[group]}"]
+        for key, d in docs.items():
+            if key.startswith(group + "."):
+                meaning = d["comment"] or MEANINGS.get(key, "")
+                lines += wrap(f"{key} = {fmt(d['default'])}  {meaning}", 4)
+    lines += ["", "Examples:",
+              "  acslwl-run experiment.n_seeds=256 output.dir=runs/p02",
+              "  acslwl-run experiment.n_seeds=256 agent.p=0.5 output.dir=runs/p05 +logger=mlflow",
+              "  acslwl-compare runs/p02 runs/p05          the differences, with 95 % intervals and tests",
+              "  acslwl-run -m surprise.alpha=0.01,0.05 hydra/launcher=joblib hydra.launcher.n_jobs=2",
+              "",
+              "Other commands: acslwl-aggregate DIR (a sweep's table), acslwl-compare DIR_A DIR_B.",
+              "Hydra's own options (--cfg job, --info, ...): acslwl-run --hydra-help."]
+    return "\n".join(lines) + "\n"

@@ -58,3 +58,4 @@ hydra:
           - experiment.chunk_size
           - hydra.launcher.n_jobs
           - sweep
+          - logger
