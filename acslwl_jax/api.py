@@ -174,7 +174,7 @@ class RunResult:
         else None.
 
     :attr:`claims` gives the claims' verdicts as a DataFrame, :meth:`cpt` an array of ``cpts`` with named
-    axes (xarray).
+    axes (xarray), :attr:`arena` and :attr:`detect_threshold` what the figures need.
     """
 
     config: Config
@@ -189,6 +189,21 @@ class RunResult:
     def save(self, directory: os.PathLike, overwrite: bool = False) -> pathlib.Path:
         """Write the run directory (see :func:`save_run`); returns its path."""
         return save_run(self, directory, overwrite=overwrite)
+
+    @property
+    def arena(self):
+        """The run's world as the trajectory figures draw it (:class:`acslwl_jax.output.plots.Arena`)."""
+        from acslwl_jax import params
+
+        return params.arena(self.config)
+
+    @property
+    def detect_threshold(self) -> float:
+        """The IP_HV threshold of a latent event the run used (``surprise.detect_threshold``, or
+        1 - alpha/2 where it is null)."""
+        from acslwl_jax.config import detect_threshold
+
+        return detect_threshold(self.config.surprise)
 
     @property
     def claims(self) -> pd.DataFrame:

@@ -17,12 +17,16 @@ NOTEBOOKS = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
 NAMES = ("01_learning_to_detour.ipynb", "02_detection_rates.ipynb")
 
 
-def _execute(path: pathlib.Path, monkeypatch) -> nbformat.NotebookNode:
+def _execute(path: pathlib.Path, monkeypatch, run_dir=None) -> nbformat.NotebookNode:
     cache = os.environ.get("ACSLWL_TEST_CACHE", str(pathlib.Path.home() / ".cache" / "acslwl-jax-tests"))
     monkeypatch.setenv("ACSLWL_NB_TINY", "1")
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", cache)
     monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
     monkeypatch.delenv("ACSLWL_ALPHA_AGGREGATE", raising=False)
+    if run_dir is None:
+        monkeypatch.delenv("ACSLWL_NB_RUN", raising=False)
+    else:
+        monkeypatch.setenv("ACSLWL_NB_RUN", str(run_dir))
     nb = nbformat.read(path, as_version=4)
     client = NotebookClient(nb, timeout=240, kernel_name="python3",
                             resources={"metadata": {"path": str(path.parent)}})
@@ -56,6 +60,29 @@ def test_learning_to_detour_notebook_executes(monkeypatch):
     assert "detection in epoch 0" in text and "target reached before" in text
     html = "\n".join(o["data"].get("text/plain", "") for o in _outputs(nb, "text/plain"))
     assert "paper P(HV=1)" in html and "paper P(BT'=1)" in html
+
+
+def test_learning_to_detour_notebook_loads_an_existing_run(monkeypatch, tmp_path):
+    import acslwl_jax as ax
+
+    out = ax.run(overrides=["+sweep=tiny", "experiment.n_seeds=3", "experiment.seed=7",
+                            "output.trace_seeds=2"]).save(tmp_path / "run")
+    nb = _execute(NOTEBOOKS / NAMES[0], monkeypatch, run_dir=out)
+    assert not _outputs(nb, "error")
+    text = "\n".join(o.get("text", "") for o in _outputs(nb, "stream"))
+    assert f"loaded {out}: 3 seeds x 2 epochs x 15 steps" in text and "2 traced seed(s)" in text
+    html = "\n".join(o["data"].get("text/plain", "") for o in _outputs(nb, "text/plain"))
+    assert "[floor-dependent]" in html and "(floor-invariant)" in html
+
+
+def test_notebooks_use_the_public_api_only():
+    import json
+
+    for name in NAMES:
+        code = "\n".join("".join(c["source"]) for c in json.loads((NOTEBOOKS / name).read_text())["cells"]
+                         if c["cell_type"] == "code")
+        assert "._" not in code.replace("__", ""), name  # no private name (plots._figure, ...)
+        assert "acslwl_jax import params" not in code and "output import tables" not in code, name
 
 
 def test_detection_rates_notebook_runs_its_own_tiny_sweep(monkeypatch):
