@@ -413,11 +413,11 @@ def _run(cfg: Config, overrides: list[str], progress: Any, stream_dir: pathlib.P
     phase_params, calib = calibrate(cfg, prior, phase_params)
     control_params = params.control_params(cfg, phase_params)
     n, epochs = cfg.experiment.n_seeds, cfg.experiment.max_epochs
-    control = " (+ the no-fence control's epoch 0)" if control_params is not None else ""
+    with_control = " (+ the no-fence control's epoch 0)" if control_params is not None else ""
 
     def phase2(sink=None):
         stage = _stage(progress, "phase 2", n * epochs, "seed-epoch",
-                       f"phase 2: {n:,} seeds x up to {epochs} epochs of {cfg.experiment.t_max} steps{control}; "
+                       f"phase 2: {n:,} seeds x up to {epochs} epochs of {cfg.experiment.t_max} steps{with_control}; "
                        "the first call compiles (or loads the compilation cache)")
         try:
             return experiment.run_phase2(static, phase_params, spec, prior=prior, priors_per_seed=priors,

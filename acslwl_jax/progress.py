@@ -7,7 +7,8 @@ What ``acslwl-run`` (``output.progress=true``) and ``acslwl_jax.run(progress=Tru
 * a line for every status event a stage reports (a ``progress(done, total, text)`` call with
   ``done == 0`` or a text starting with "compiling"), shown once per text;
 * a bar per stage counting the stage's real unit (phase 1: seeds; phase 2: seed-epochs), so its rate
-  reads seed-epochs/s, with the engine's text (``seeds 0-1023 epoch 3/10``) beside it;
+  reads seed-epochs/s, with the engine's text (``seeds 0-1023 epoch 3/10``) beside it (in lines
+  mode the rate and the ETA leave out the first call, which includes the compile);
 * a closing line: ``phase 2: done, 10,240 seed-epochs in 52.1 s (197 seed-epochs/s)``.
 
 Modes (``ACSLWL_PROGRESS``): ``bar`` (tqdm; the default on a terminal), ``lines`` (no bar: a line at
@@ -95,10 +96,15 @@ class Progress:
                 if self._bar is not None:
                     self._bar.close()
                     self._bar = None
-                wall = time.perf_counter() - t0
+                now = time.perf_counter()
+                wall = now - t0
                 if state["n"]:
-                    self.line(f"{name}: done, {state['n']:,} {unit}s in {_duration(wall)} "
-                              f"({state['n'] / max(wall, 1e-9):,.3g} {unit}s/s)")
+                    text = (f"{name}: done, {state['n']:,} {unit}s in {_duration(wall)} "
+                            f"({state['n'] / max(wall, 1e-9):,.3g} {unit}s/s")
+                    n0, t1 = state.get("first", (state["n"], now))
+                    if state["n"] > n0 and now > t1:
+                        text += f"; {(state['n'] - n0) / (now - t1):,.3g} {unit}s/s after the first call"
+                    self.line(text + ")")
                 return
             text = "" if text is None else str(text)
             if done == 0 or text.lower().startswith("compiling"):
@@ -118,8 +124,14 @@ class Progress:
                 self._bar.update(n - self._bar.n)
             elif int(n * LINES / total) > state["tick"] or (n == total and state["tick"] < LINES):
                 state["tick"] = int(n * LINES / total)
-                wall = time.perf_counter() - t0
-                rate = n / max(wall, 1e-9)
+                now = time.perf_counter()
+                if "first" not in state:  # the first call includes the compile: no rate from it
+                    state["first"] = (n, now)
+                    self.line(f"{name}: {100 * n / total:3.0f} % ({n:,}/{total:,} {unit}s; the first call, compile "
+                              f"included, took {_duration(now - t0)}) {text}")
+                    return
+                n0, t1 = state["first"]
+                rate = (n - n0) / max(now - t1, 1e-9)
                 eta = (total - n) / rate if rate > 0 else 0.0
                 self.line(f"{name}: {100 * n / total:3.0f} % ({n:,}/{total:,} {unit}s, {rate:,.3g} {unit}s/s, "
                           f"ETA {_duration(eta)}) {text}")

@@ -132,6 +132,7 @@ def test_nothing_below_the_api_prints(capsys, monkeypatch):
     assert captured.out == ""
     assert "phase 2: 2 seeds x up to 1 epochs" in captured.err and "compiles" in captured.err
     assert "phase 2: done, 2 seed-epochs in" in captured.err and "seed-epochs/s" in captured.err
+    assert "None" not in captured.err
 
 
 # ----------------------------------------------------------------------------------- initial DDN

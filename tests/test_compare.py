@@ -146,6 +146,9 @@ def test_two_proportions_and_means_edge_cases():
     const = stats.two_means([3.0, 3.0, 3.0], [5.0, 5.0])
     assert const["diff"] == 2.0 and const["lo"] == const["hi"] == 2.0 and const["p"] == 0.0
     assert math.isnan(stats.two_means([1.0], [1.0, 2.0])["p"])
+    # two quantised claim statistics (lo = hi): a difference, but nothing to test it with
+    flat = stats.two_estimates(0.19, 0.19, 0.19, 0.31, 0.31, 0.31)
+    assert flat["diff"] == pytest.approx(0.12) and math.isnan(flat["p"]) and math.isnan(flat["lo"])
 
 
 def test_paired_test_reports_the_mean_where_the_median_is_degenerate():

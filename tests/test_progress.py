@@ -21,8 +21,9 @@ def test_lines_mode_shows_the_stage_the_compile_event_the_rate_and_the_end():
     assert lines[1] == "job 2/4: phase 2: compiling the epoch function"
     assert sum("compiling" in ln for ln in lines) == 1
     ticks = [ln for ln in lines if "%" in ln]
-    assert len(ticks) == 10 and "(100/1,000 seed-epochs," in ticks[0] and "seed-epochs/s" in ticks[0]
-    assert "ETA" in ticks[0] and "epoch 1/10" in ticks[0]
+    assert len(ticks) == 10 and "(100/1,000 seed-epochs; the first call, compile included, took" in ticks[0]
+    assert "epoch 1/10" in ticks[0] and "ETA" not in ticks[0]  # no rate from the compiling call
+    assert "(200/1,000 seed-epochs, " in ticks[1] and "seed-epochs/s, ETA" in ticks[1]
     assert lines[-1].startswith("job 2/4: phase 2: done, 1,000 seed-epochs in ")
 
 

@@ -88,7 +88,9 @@ def _claim_rows(a: Sample, b: Sample) -> list[dict]:
     rows = []
     for cid in sorted(set(ca) & set(cb)):
         x, y = ca[cid], cb[cid]
-        base = {"metric": f"claim {cid}: {x.get('name', '')}", "kind": "claim", "epoch": None,
+        name = str(x.get("name", ""))
+        name = name if len(name) <= 44 else name[:43].rstrip() + "…"
+        base = {"metric": f"claim {cid}: {name}", "kind": "claim", "epoch": None,
                 "verdict_a": x.get("verdict"), "verdict_b": y.get("verdict"),
                 "n_a": int(x.get("n") or 0), "n_b": int(y.get("n") or 0)}
         share = "wilson" in str(x.get("measure", "")).lower() and "wilson" in str(y.get("measure", "")).lower()
@@ -102,7 +104,7 @@ def _claim_rows(a: Sample, b: Sample) -> list[dict]:
         rows.append({**base, "a": _num(sa), "a_lo": _num(x.get("lo")), "a_hi": _num(x.get("hi")),
                      "b": _num(sb), "b_lo": _num(y.get("lo")), "b_hi": _num(y.get("hi")),
                      "diff": r["diff"], "diff_lo": r["lo"], "diff_hi": r["hi"],
-                     "test": test if math.isfinite(r["diff"]) else "-", "p": r["p"]})
+                     "test": test if math.isfinite(r["lo"]) else "-", "p": r["p"]})
     return rows
 
 
@@ -192,7 +194,7 @@ def _fmt(kind: str, v: float, signed: bool = False) -> str:
         return "-"
     if kind == "proportion":
         return f"{100 * v:+.1f}" if signed else f"{100 * v:.1f}"
-    return f"{v:+.4g}" if signed else f"{v:.4g}"
+    return f"{v:+.3g}" if signed else f"{v:.4g}"
 
 
 def _p(p: float) -> str:
@@ -212,13 +214,16 @@ def format_comparison(df: pd.DataFrame, significant_only: bool = False) -> str:
     for (la, lb), g in df.groupby(["a_label", "b_label"], sort=False):
         if significant_only:
             g = g[(g.p_holm < 0.05) | (g.verdict_a.notna() & (g.verdict_a != g.verdict_b))]
-        kinds = g.kind.to_numpy()
+        # a claim whose statistic is a share reads as one (%, percentage points), any other as a mean
+        kinds = np.where((g.kind == "claim") & (g.test == FISHER), "proportion",
+                         np.where(g.kind == "claim", "mean", g.kind))
+        claim = (g.kind == "claim").to_numpy()
         view = pd.DataFrame({
             "metric": g.metric.to_numpy(),
-            "A": [_fmt(k, v) if k != "claim" else f"{_fmt('mean', v)} {va}" for k, v, va in
-                  zip(kinds, g.a, g.verdict_a, strict=True)],
-            "B": [_fmt(k, v) if k != "claim" else f"{_fmt('mean', v)} {vb}" for k, v, vb in
-                  zip(kinds, g.b, g.verdict_b, strict=True)],
+            "A": [f"{_fmt(k, v)} {va}" if c else _fmt(k, v) for k, v, va, c in
+                  zip(kinds, g.a, g.verdict_a, claim, strict=True)],
+            "B": [f"{_fmt(k, v)} {vb}" if c else _fmt(k, v) for k, v, vb, c in
+                  zip(kinds, g.b, g.verdict_b, claim, strict=True)],
             "B - A": [_fmt(k, v, True) for k, v in zip(kinds, g["diff"], strict=True)],
             "95 % interval": [f"[{_fmt(k, lo, True)}, {_fmt(k, hi, True)}]" if math.isfinite(lo) else "-"
                               for k, lo, hi in zip(kinds, g.diff_lo, g.diff_hi, strict=True)],

@@ -206,7 +206,9 @@ def two_estimates(a: float, a_lo: float, a_hi: float, b: float, b_lo: float, b_h
     """Difference ``b - a`` of two independent estimates known only by their 95 % intervals (a
     claim's statistic): each standard error is the interval's width / (2 z), the difference's is
     their root sum of squares, and the p-value is the two-sided z test of ``b - a = 0``. A normal
-    approximation, used where the per-seed values behind the estimates are not at hand.
+    approximation, used where the per-seed values behind the estimates are not at hand. When both
+    intervals have no width (a quantised median: lo = hi) there is no standard error to test with:
+    the difference is given, its interval and p-value are nan (not "exact").
 
     Returns:
       ``{a, b, diff, lo, hi, p}`` (nan when an input is missing).
@@ -218,10 +220,10 @@ def two_estimates(a: float, a_lo: float, a_hi: float, b: float, b_lo: float, b_h
     z = float(_st.norm.ppf(0.5 + confidence / 2))
     se = math.hypot((a_hi - a_lo) / (2 * Z95), (b_hi - b_lo) / (2 * Z95))
     diff = float(b) - float(a)
+    out["diff"] = diff
     if se == 0:
-        out.update(diff=diff, lo=diff, hi=diff, p=1.0 if diff == 0 else 0.0)
         return out
-    out.update(diff=diff, lo=diff - z * se, hi=diff + z * se, p=float(2 * _st.norm.sf(abs(diff) / se)))
+    out.update(lo=diff - z * se, hi=diff + z * se, p=float(2 * _st.norm.sf(abs(diff) / se)))
     return out
 
 
