@@ -102,8 +102,9 @@ class Progress:
                     text = (f"{name}: done, {state['n']:,} {unit}s in {_duration(wall)} "
                             f"({state['n'] / max(wall, 1e-9):,.3g} {unit}s/s")
                     n0, t1 = state.get("first", (state["n"], now))
-                    if state["n"] > n0 and now > t1:
-                        text += f"; {(state['n'] - n0) / (now - t1):,.3g} {unit}s/s after the first call"
+                    last = state.get("last", now)
+                    if state["n"] > n0 and last > t1:
+                        text += f"; {(state['n'] - n0) / (last - t1):,.3g} {unit}s/s after the first call"
                     self.line(text + ")")
                 return
             text = "" if text is None else str(text)
@@ -113,7 +114,9 @@ class Progress:
                     self.line(f"{name}: {text}")
                 return
             n = total if not total_units else min(total, round(total * done / total_units))
-            state["n"], state["text"] = n, text
+            now = time.perf_counter()
+            state["n"], state["text"], state["last"] = n, text, now
+            state.setdefault("first", (n, now))  # the first call includes the compile: rates start after it
             if self.mode == "bar":
                 if self._bar is None:
                     from tqdm.auto import tqdm
@@ -124,13 +127,11 @@ class Progress:
                 self._bar.update(n - self._bar.n)
             elif int(n * LINES / total) > state["tick"] or (n == total and state["tick"] < LINES):
                 state["tick"] = int(n * LINES / total)
-                now = time.perf_counter()
-                if "first" not in state:  # the first call includes the compile: no rate from it
-                    state["first"] = (n, now)
+                n0, t1 = state["first"]
+                if n == n0:  # the first call includes the compile: no rate from it
                     self.line(f"{name}: {100 * n / total:3.0f} % ({n:,}/{total:,} {unit}s; the first call, compile "
                               f"included, took {_duration(now - t0)}) {text}")
                     return
-                n0, t1 = state["first"]
                 rate = (n - n0) / max(now - t1, 1e-9)
                 eta = (total - n) / rate if rate > 0 else 0.0
                 self.line(f"{name}: {100 * n / total:3.0f} % ({n:,}/{total:,} {unit}s, {rate:,.3g} {unit}s/s, "
