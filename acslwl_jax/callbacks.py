@@ -90,13 +90,10 @@ def colliding_job_dirs(config) -> dict[str, int]:
 
 def sweep_size(config) -> int | None:
     """How many jobs a sweep launches: the basic sweeper's grid (``hydra.sweeper.params`` and the
-    command line's sweeps), an Optuna sweeper's ``n_trials``; None when it cannot be known here."""
+    command line's sweeps); None when it cannot be known here (another sweeper)."""
     try:
         hydra_cfg = config.hydra
         target = str(hydra_cfg.sweeper.get("_target_", ""))
-        if "optuna" in target.lower():
-            trials = hydra_cfg.sweeper.get("n_trials")
-            return int(trials) if trials is not None else None
         if not target.endswith("BasicSweeper"):
             return None
         from hydra._internal.core_plugins.basic_sweeper import BasicSweeper

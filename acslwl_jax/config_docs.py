@@ -490,6 +490,7 @@ def help_text(width: int = 100) -> str:
               "  acslwl-compare runs/p02 runs/p05          the differences, with 95 % intervals and tests",
               "  acslwl-run -m surprise.alpha=0.01,0.05 hydra/launcher=joblib hydra.launcher.n_jobs=2",
               "",
-              "Other commands: acslwl-aggregate DIR (a sweep's table), acslwl-compare DIR_A DIR_B.",
+              "Other commands: acslwl-aggregate DIR (a sweep's table), acslwl-compare DIR_A DIR_B,",
+              "acslwl-search (the design-space search, docs/sweeps.md).",
               "Hydra's own options (--cfg job, --info, ...): acslwl-run --hydra-help."]
     return "\n".join(lines) + "\n"

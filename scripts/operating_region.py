@@ -233,7 +233,7 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
     add("plus a margin tie-break (acslwl_jax/output/objective.py).")
     add("")
     add(f"Finished trials: **{len(trials)}**. The first were enqueued, in this order, by")
-    add("`scripts/seed_search.py` (since removed: the points `paper`, `sidestep`, `cheap_aside`, `calibrated`)")
+    add("the old scripts/seed_search.py (now removed: the points `paper`, `sidestep`, `cheap_aside`, `calibrated`)")
     add("and, while the search ran, `grouped_heading`, `grouped_heading_cheap`, then `grouped_strict`,")
     add("`grouped_calibrated`, `grouped_paper_strict` (the points are defined and motivated in")
     add("conf/search/detour_tpe.yaml; there: `acslwl-search search=detour_tpe")
