@@ -257,6 +257,17 @@ def _progress(cfg, hydra_cfg=None):
     return Progress(prefix=prefix)
 
 
+def _progress_bar(cfg):
+    """Phase 2's console progress as a plain ``progress(done, total, text)`` callable (what
+    ``acslwl-search`` wraps around each trial): the lines and the bar of :mod:`acslwl_jax.progress`,
+    closed by ``progress(None, None, None)``; None with ``output.progress=false``."""
+    printer = _progress(cfg)
+    if printer is None:
+        return None
+    n, epochs = cfg.experiment.n_seeds, cfg.experiment.max_epochs
+    return printer.stage("phase 2", n * epochs, "seed-epoch", f"phase 2: {n:,} seeds x up to {epochs} epochs")
+
+
 def format_summary(summary: dict, run_info: dict, out_dir: pathlib.Path) -> str:
     """A short human-readable summary of a job."""
     def pct(r):
