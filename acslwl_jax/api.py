@@ -353,9 +353,17 @@ def calibrate(cfg: Config, prior, phase_params):
     from acslwl_jax.engine import calibration, world
 
     rp = phase_params.rollout
+    policy = None
+    if cfg.agent.horizon > 1:  # the agent's own policy table (MEU otherwise)
+        import jax
+
+        from acslwl_jax.model import planning
+
+        policy = jax.jit(planning.policy_of, static_argnums=(1, 2))(prior, rp.utility, cfg.agent.horizon,
+                                                                    phase_params.gamma)
     calib = calibration.calibrate_thresholds(prior, rp, world.start_observation(rp.env), cfg.experiment.t_max,
                                              cfg.surprise.calibration_seeds,
-                                             cfg.experiment.seed + calibration.CALIBRATION_SALT)
+                                             cfg.experiment.seed + calibration.CALIBRATION_SALT, policy)
     return phase_params._replace(rollout=calibration.apply(rp, calib)), calib
 
 

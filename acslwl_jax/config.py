@@ -28,6 +28,8 @@ EM_INITS = ("threshold", "sample")
 CALIBRATIONS = ("none", "model_world")
 EM_DATA = ("epoch", "cumulative", "posterior")
 HV_ESTIMATORS = ("map", "mle")
+EM_TYINGS = ("none", "shared", "hierarchical")
+MAX_HORIZON = 100  # agent.horizon: backups per fit (each about 5e5 multiply-adds per seed)
 STOP_RULES = ("visited_tv", "max_change", "policy")
 CONTROLS = ("none", "no_fence")
 # em.data=cumulative keeps t_max * max_epochs transitions per seed (about 50 bytes each on device).
@@ -86,6 +88,9 @@ class AgentConfig:
     c_straight: float = 0.99  # C = P(BT'=0 | BT=0) for SA = 5
     c_aside: float = 0.95  # C for SA != 5
     d_up: float = 0.0  # P(D'=j+1 | D=j), taken from the "stay" mass (the appendix: 0)
+    zero_mass: float = 0.0  # mass added to every zero cell of the prior's D and HA columns, then renormalised (SPEC §5)
+    horizon: int = 1  # planning horizon H: the policy from H finite-horizon backups (1 = the paper's MEU, SPEC §5)
+    gamma: float = 0.9  # discount of the backups when agent.horizon > 1 (SPEC §5; unused at horizon 1)
     initial_ddn: str = "paper"  # paper | learned (phase 1) | file (agent.cpt_file)
     cpt_file: str | None = None  # .npz with arrays cpt_D, cpt_HA, cpt_BT, cpt_TVF when initial_ddn=file
 
@@ -135,6 +140,10 @@ class EMConfig:
     hv_estimator: str = "map"  # map: P(HV=1|pa) = (n_1 + kappa/2) / (n + kappa) | mle: n_1 / n
     learning_rate: float = 0.05  # gradient method: Adam step size
     gradient_steps: int = 200  # gradient method: optimiser steps
+    tying: str = "none"  # none (paper: HV columns per action) | shared | hierarchical (SPEC §5; em.method=hard)
+    tie_l2: float = 1.0  # shared/hierarchical: L2 weight of the shared HV offsets theta (SPEC §5)
+    tie_steps: int = 30  # shared/hierarchical: L-BFGS iterations per M-step
+    tie_lr: float = 1.0  # shared/hierarchical: L-BFGS step size along its direction (1 = the quasi-Newton step)
 
 
 @dataclass
@@ -331,6 +340,13 @@ def _validate(cfg: Config) -> None:
     for key in ("l_left", "l_straight", "l_right", "c_straight", "c_aside"):
         _interval(f"agent.{key}", getattr(agent, key), 0.0, 1.0)
     _interval("agent.d_up", agent.d_up, 0.0, 1.0 / 3.0)
+    _interval("agent.zero_mass", agent.zero_mass, 0.0, 1.0)
+    _check(agent.zero_mass == 0.0 or agent.initial_ddn == "paper", "agent.zero_mass", agent.zero_mass,
+           "smooths the paper prior: must be 0 unless agent.initial_ddn=paper")
+    _check(isinstance(agent.horizon, int) and not isinstance(agent.horizon, bool)
+           and 1 <= agent.horizon <= MAX_HORIZON, "agent.horizon", agent.horizon,
+           f"must be an integer in [1, {MAX_HORIZON}]")
+    _interval("agent.gamma", agent.gamma, 0.0, 1.0)
 
     u = cfg.utility
     _interval("utility.depth", u.depth, -100.0, 0.0)
@@ -365,6 +381,13 @@ def _validate(cfg: Config) -> None:
     _positive_int("em.max_iters", em.max_iters)
     _interval("em.learning_rate", em.learning_rate, 0.0, 10.0, lo_open=True)
     _positive_int("em.gradient_steps", em.gradient_steps)
+    _choice("em.tying", em.tying, EM_TYINGS)
+    _check(em.tying == "none" or em.method == "hard", "em.tying", em.tying,
+           "needs em.method=hard (hard weighted EM is the outer loop of a tied fit)")
+    _interval("em.tie_l2", em.tie_l2, 0.0, 1e6, lo_open=True)
+    _check(isinstance(em.tie_steps, int) and not isinstance(em.tie_steps, bool) and 1 <= em.tie_steps <= 1000,
+           "em.tie_steps", em.tie_steps, "must be an integer in [1, 1000]")
+    _interval("em.tie_lr", em.tie_lr, 0.0, 10.0, lo_open=True)
 
     ex = cfg.experiment
     _positive_int("experiment.n_seeds", ex.n_seeds)

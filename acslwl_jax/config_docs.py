@@ -118,6 +118,11 @@ ALLOWED: dict[str, Allowed] = {
     "agent.l_right": _interval("[0, 1]", [-0.1, 1.1], [0.0, 1.0]),
     "agent.c_straight": _interval("[0, 1]", [-0.1, 1.1], [0.0, 1.0]),
     "agent.c_aside": _interval("[0, 1]", [-0.1, 1.1], [0.0, 1.0]),
+    "agent.zero_mass": Allowed("[0, 1]; 0 unless `agent.initial_ddn=paper` (it smooths the paper prior)",
+                               bad=(-0.01, 1.5, NAN), good=(0.0, 0.03, 1.0)),
+    "agent.horizon": Allowed(f"an integer in [1, {config_lib.MAX_HORIZON}]",
+                             bad=(0, -1, 2.5, config_lib.MAX_HORIZON + 1), good=(1, 5, config_lib.MAX_HORIZON)),
+    "agent.gamma": _interval("[0, 1]", [-0.1, 1.1, NAN], [0.0, 0.9, 1.0]),
     "agent.d_up": _interval("[0, 1/3] (so that every D column stays a distribution)", [-0.1, 0.34],
                             [0.0, 0.3]),
     # utility
@@ -147,6 +152,10 @@ ALLOWED: dict[str, Allowed] = {
     "em.hv_estimator": choice("HV_ESTIMATORS"),
     "em.learning_rate": _interval("(0, 10]", [0.0, 11.0], [1e-4, 10.0]),
     "em.gradient_steps": Allowed("an integer >= 1", bad=(0, -5), good=(1, 50)),
+    "em.tying": choice("EM_TYINGS"),
+    "em.tie_l2": _interval("(0, 1e6]", [0.0, -1.0, 2e6, NAN], [1e-3, 1.0, 1e6]),
+    "em.tie_steps": Allowed("an integer in [1, 1000]", bad=(0, 1001, 2.5), good=(1, 30, 1000)),
+    "em.tie_lr": _interval("(0, 10]", [0.0, -1.0, 11.0], [0.1, 1.0, 10.0]),
     # experiment
     "experiment.name": Allowed("any string (it names the output directories)", checked="schema"),
     "experiment.n_seeds": Allowed("an integer >= 1", bad=(0, -1, 2.5), good=(1, 16384)),

@@ -51,7 +51,8 @@ def prior_constants(cfg: Config) -> ddn_lib.PriorConstants:
     """The appendix prior's constants of a configuration (``agent.*``, SPEC §2)."""
     a = cfg.agent
     return ddn_lib.PriorConstants(p=a.p, l_left=a.l_left, l_straight=a.l_straight, l_right=a.l_right,
-                                  c_straight=a.c_straight, c_aside=a.c_aside, d_up=a.d_up)
+                                  c_straight=a.c_straight, c_aside=a.c_aside, d_up=a.d_up,
+                                  zero_mass=a.zero_mass)
 
 
 def utility_weights(cfg: Config) -> utility.Utility:
@@ -95,6 +96,7 @@ def phase2_static(cfg: Config) -> experiment.Static:
         em_max_iters=cfg.em.max_iters, em_update_hv0=cfg.em.update_hv0, em_data=cfg.em.data,
         em_steps=cfg.em.gradient_steps, em_learning_rate=cfg.em.learning_rate,
         env_kind=cfg.env.kind, em_hv_estimator=cfg.em.hv_estimator, stop=cfg.experiment.stop,
+        em_tying=cfg.em.tying, em_tie_steps=cfg.em.tie_steps, horizon=cfg.agent.horizon,
     )
 
 
@@ -107,13 +109,15 @@ def world_params(cfg: Config, env: env_lib.EnvParams | None = None) -> world.Wor
 
 
 def phase2_params(cfg: Config) -> experiment.PhaseParams:
-    """Phase 2's numeric pytree: rollout (world, floors, alpha, threshold), EM, epoch_tol, world."""
+    """Phase 2's numeric pytree: rollout (world, floors, alpha, threshold), EM (kappa, tol, the tying's
+    tie_l2 and tie_lr), epoch_tol, world, the planning discount ``agent.gamma``."""
     s = cfg.surprise
     rp = rollout.make_rollout_params(env_params(cfg), s.p_floor, s.v_floor, s.alpha, detect_threshold(cfg),
                                      utility_weights(cfg))
+    f = lambda v: jnp.asarray(v, float)  # noqa: E731
     return experiment.PhaseParams(
-        rp, em.EMParams(jnp.asarray(cfg.em.kappa, float), jnp.asarray(cfg.em.tol, float)),
-        jnp.asarray(cfg.experiment.epoch_tol, float), world_params(cfg, env=rp.env))
+        rp, em.EMParams(f(cfg.em.kappa), f(cfg.em.tol), f(cfg.em.tie_l2), f(cfg.em.tie_lr)),
+        f(cfg.experiment.epoch_tol), world_params(cfg, env=rp.env), f(cfg.agent.gamma))
 
 
 def control_params(cfg: Config, phase_params: experiment.PhaseParams) -> experiment.PhaseParams | None:

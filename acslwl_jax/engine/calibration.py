@@ -98,20 +98,22 @@ def upper_threshold(values: np.ndarray, alpha: float, floor: float):
 
 
 def _h0_traces(prior: ddn_lib.DDN, params: rollout_lib.RolloutParams, start_x, t_max: int, n: int,
-               root_seed: int):
-    """One model-world epoch (truth = prior, no latent) for n seeds; the traces, as NumPy."""
+               root_seed: int, policy: ddn_lib.Policy | None = None):
+    """One model-world epoch (truth = prior, no latent) for n seeds; the traces, as NumPy. ``policy``:
+    the agent's policy table (None: MEU)."""
     truth = world_lib.make_truth(prior, np.zeros(4, bool), np.zeros(4, bool), 0.0, 0.0)
     wp = world_lib.WorldParams(truth=truth, start_x=jnp.asarray(start_x, jnp.int32))
     root = jax.random.PRNGKey(root_seed)
     keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.arange(n, dtype=jnp.uint32))
-    fn = jax.jit(jax.vmap(lambda k: world_lib.world_rollout(k, prior, wp, params, t_max)))
-    trace = fn(keys)
+    fn = jax.jit(jax.vmap(lambda k, pol: world_lib.world_rollout(k, prior, wp, params, t_max, policy=pol),
+                          in_axes=(0, None)))
+    trace = fn(keys, policy)
     keep = ("c_u", "ip_hv", "c_s", "s", "active")
     return {name: np.asarray(getattr(trace, name)) for name in keep}
 
 
 def calibrate_thresholds(prior: ddn_lib.DDN, params: rollout_lib.RolloutParams, start_x, t_max: int,
-                         n_seeds: int, root_seed: int) -> Calibration:
+                         n_seeds: int, root_seed: int, policy: ddn_lib.Policy | None = None) -> Calibration:
     """Calibrate the latent-event threshold and the critical values (see the module docstring).
 
     Args:
@@ -119,12 +121,13 @@ def calibrate_thresholds(prior: ddn_lib.DDN, params: rollout_lib.RolloutParams, 
       params: rollout parameters of the run (alpha, floors, utility weights).
       start_x: int32[4] start observation of the model world.
       t_max: steps per epoch (static); n_seeds: calibration seeds; root_seed: their root seed.
+      policy: the agent's policy table of ``prior`` (``agent.horizon > 1``); None: MEU.
     Returns:
       a :class:`Calibration`.
     """
     alpha = float(params.alpha)
     base = params._replace(critical=None, pooled_critical=None, cu_critical=None)
-    tr = _h0_traces(prior, base, start_x, t_max, n_seeds, root_seed)
+    tr = _h0_traces(prior, base, start_x, t_max, n_seeds, root_seed, policy)
     active = tr["active"]
     neg = (tr["c_u"] < 0) & active
     m = np.where(neg, -tr["c_u"], np.float32(0.0)).max(axis=1)  # float[n]

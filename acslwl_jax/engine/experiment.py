@@ -48,7 +48,7 @@ import numpy as np
 from acslwl_jax.engine import rollout, world
 from acslwl_jax.engine.batch import BatchSpec
 from acslwl_jax.model import ddn as ddn_lib
-from acslwl_jax.model import detection, em, surprise, utility
+from acslwl_jax.model import detection, em, planning, surprise, utility
 from acslwl_jax.types import Array
 from acslwl_jax.vocab import N_SA, OBS_CARDS, SA_STRAIGHT
 
@@ -71,6 +71,9 @@ class Static:
     env_kind: str = "detour"  # detour | model_world (observations sampled from a known DDN)
     em_hv_estimator: str = "map"  # map | mle (SPEC §5)
     stop: str = "visited_tv"  # visited_tv | max_change | policy (SPEC §6)
+    em_tying: str = "none"  # none | shared | hierarchical (SPEC §5, em.tying)
+    em_tie_steps: int = 30  # L-BFGS iterations of a tied M-step (em.tie_steps)
+    horizon: int = 1  # planning horizon H of every policy table (agent.horizon; 1 = MEU)
 
     @property
     def n_data(self) -> int:
@@ -85,6 +88,7 @@ class PhaseParams(NamedTuple):
     em: em.EMParams
     epoch_tol: Array
     world: world.WorldParams  # the model world (built for every kind, so the pytree is the same)
+    gamma: Array = 0.9  # float: discount of the planning backups (agent.gamma; unused when horizon = 1)
 
 
 class SeedCarry(NamedTuple):
@@ -95,7 +99,7 @@ class SeedCarry(NamedTuple):
     """
 
     model: ddn_lib.DDN  # the current DDN
-    policy: ddn_lib.Policy  # the MEU decision of every state under ``model`` (the next epoch's policy)
+    policy: ddn_lib.Policy  # the decision of every state under ``model`` (the next epoch's policy)
     hv_on: Array  # bool: the hidden variable has been added
     detect_epoch: Array  # int32: epoch whose detection added the HV (-1: none yet)
     related: Array  # bool[4]: the HV's parents = children (XM)
@@ -166,13 +170,22 @@ def trace_transitions(trace: rollout.Trace) -> em.Transitions:
                           trace.active, first)
 
 
+def policy_of(model: ddn_lib.DDN, params: PhaseParams, static: Static) -> ddn_lib.Policy:
+    """The policy table of a model: MEU (``static.horizon = 1``) or ``static.horizon`` finite-horizon
+    backups with discount ``params.gamma`` (:func:`acslwl_jax.model.planning.policy_of`, SPEC §5)."""
+    return planning.policy_of(model, params.rollout.utility, static.horizon, params.gamma)
+
+
 def init_carry(prior: ddn_lib.DDN, static: Static, w: utility.Utility = utility.PAPER_UTILITY,
                policy: ddn_lib.Policy | None = None) -> SeedCarry:
-    """The carry of one seed before its first epoch: the model is ``prior``, its policy under the
-    utility weights ``w`` (or ``policy``, when the caller computed it once for all seeds)."""
+    """The carry of one seed before its first epoch: the model is ``prior``, its policy ``policy``
+    (:func:`policy_of`; the caller computes it, once for all seeds when they share the prior), or
+    without one the MEU policy under the utility weights ``w`` (only with ``static.horizon = 1``)."""
     dtype = prior.hv.dtype
     visits = em.visit_counts(empty_transitions(1), dtype)
     counts = em.zero_counts(dtype) if static.em_data == "posterior" else None
+    if policy is None and static.horizon != 1:
+        raise ValueError("init_carry needs the policy of the prior when agent.horizon > 1 (experiment.policy_of)")
     policy = ddn_lib.policy_of(prior, w) if policy is None else policy
     return SeedCarry(prior, policy, jnp.array(False), jnp.array(-1, jnp.int32), jnp.zeros(4, bool),
                      jnp.array(False), empty_transitions(static.n_data), jnp.array(-1, jnp.int32),
@@ -356,7 +369,8 @@ def fit_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, prior: d
                             init=static.em_init, max_iters=static.em_max_iters,
                             update_hv0=static.em_update_hv0, steps=static.em_steps,
                             learning_rate=static.em_learning_rate, track_objective=False,
-                            extra=carry.counts, hv_estimator=static.em_hv_estimator)
+                            extra=carry.counts, hv_estimator=static.em_hv_estimator,
+                            tying=static.em_tying, tie_steps=static.em_tie_steps)
     dtype = fitted.hv.dtype
     counts = carry.counts
     fit_visits = em.visit_counts(data, dtype).hv  # the states the fit saw (claim 3)
@@ -366,7 +380,7 @@ def fit_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, prior: d
         fit_counts = em.sufficient_counts(data, weights, result.hv_assign, dtype)
         counts = jax.tree.map(lambda c, f: c + f, carry.counts, fit_counts)
         fit_visits = fit_visits + carry.counts.hv_total
-    policy = ddn_lib.policy_of(fitted, params.rollout.utility)
+    policy = policy_of(fitted, params, static)
     visited_states = (carry.visits.hv > 0) | (pending.visits.hv > 0)
     return FitOutcome(
         model=fitted, policy=policy, iterations=result.iterations.astype(jnp.int32),
@@ -695,12 +709,12 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
     if shared_prior:
         # One prior for all seeds (EM's prior is an argument of the epoch, not per-seed state) and
         # its policy, computed once.
-        prior_policy = jax.jit(ddn_lib.policy_of, static_argnums=1)(prior, w)
+        prior_policy = jax.jit(lambda q, prm: policy_of(q, prm, static))(prior, params)
         prior_arg = put_shared(prior)
         # Built inside jit: every leaf its own buffer (the carry is donated to the epoch).
         init_chunk = jax.jit(jax.vmap(lambda _: init_carry(prior, static, w, prior_policy)))
     else:
-        init_chunk = jax.jit(jax.vmap(lambda q: init_carry(q, static, w)))
+        init_chunk = jax.jit(jax.vmap(lambda q: init_carry(q, static, w, policy_of(q, params, static))))
 
     # Global seed indices: the run holds [start, start + n_seeds). Blocks of LANES seeds must start
     # at multiples of LANES (a seed's lane is its global index % LANES, see ``blocked``), so the

@@ -133,6 +133,10 @@ class PriorConstants:
         appendix gives D increases probability 0). Taken from the "stay" mass: for 1 <= j <= 3,
         ``P(D'=j | D=j) = 1 - SF/6 - d_up``; from D = 0, ``P(D'=1) = 0.0001 + 0.9999 d_up``. In
         [0, 1/3] so that every column stays a distribution (SF/6 <= 2/3).
+      zero_mass: a, prior smoothing (SPEC §5, "Beyond the paper"): a is added to every cell of a D
+        or HA column that is exactly 0, and the column is divided by its new sum (1 + a n_0 with
+        n_0 zero cells), so outcomes the appendix calls impossible become improbable. 0 (the
+        default) leaves the tables untouched (bit for bit). In [0, 1].
     """
 
     p: float = 0.2
@@ -142,6 +146,7 @@ class PriorConstants:
     c_straight: float = 0.99
     c_aside: float = 0.95
     d_up: float = 0.0
+    zero_mass: float = 0.0
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -182,6 +187,8 @@ def _paper_prior_np(p: float | PriorConstants) -> tuple:
     # HA: the printed matrix, entry by entry.
     f = _ha_functions(k.p)
     t_ha = np.stack([np.stack([f[name] for name in row]) for row in _HA_LAYOUT])  # (11, 11, 5, 11)
+    if k.zero_mass > 0.0:
+        t_d, t_ha = smooth_zero_cells(t_d, k.zero_mass), smooth_zero_cells(t_ha, k.zero_mass)
 
     # BT: C = P(BT'=0 | BT=0), L = P(BT'=0 | BT=1).
     c = np.where(sa == 5, k.c_straight, k.c_aside)
@@ -197,6 +204,14 @@ def _paper_prior_np(p: float | PriorConstants) -> tuple:
         ]
     )  # (2, 2, 5, 11)
     return t_d, t_ha, t_bt, t_tvf
+
+
+def smooth_zero_cells(table: np.ndarray, mass: float) -> np.ndarray:
+    """Prior smoothing (``agent.zero_mass``, SPEC §5): ``mass`` added to every cell that is exactly 0,
+    each column (axis 0, the value at t+1) renormalised. float64[K, K, ...] -> the same shape."""
+    t = np.asarray(table, np.float64)
+    t = t + mass * (t == 0.0)
+    return t / t.sum(axis=0, keepdims=True)
 
 
 def _validate_tables_np(cpts, hv, atol: float, where: str) -> None:
@@ -559,21 +574,23 @@ def argmax_action(eu) -> tuple:
 
 
 class Policy(NamedTuple):
-    """The MEU decision of every state x_t under one model (eq:MEU): a lookup table for an epoch.
+    """The decision of every state x_t under one model (eq:MEU): a lookup table for an epoch.
 
     The model is fixed during an epoch and the decision depends on x_t only, so the 220 decisions
-    are computed once (:func:`policy_table`) and the step loop gathers its row. Leading axes
+    are computed once (:func:`policy_table`; with a planning horizon H > 1
+    :func:`acslwl_jax.model.planning.policy_of`) and the step loop gathers its row. Leading axes
     (5, 11, 2, 2) are x_t = (D, HA, BT, TVF); a seed axis comes first when vmapped.
     """
 
     action: Array  # int32[5, 11, 2, 2, 2]: a*(x_t) = (sf, sa), ties to the lowest flat index
-    meu: Array  # float[5, 11, 2, 2]: MEU(x_t) = EU(a*(x_t))
+    # float[5, 11, 2, 2]: EU_1(a*(x_t)), the chosen action's expected immediate utility, the
+    # prediction C_U is scored against (SPEC §5); MEU(x_t) = max_a EU(a) when the horizon is 1.
+    meu: Array
 
 
-def policy_table(tables: StepTables, w: _u.Utility = _u.PAPER_UTILITY) -> Policy:
-    """:class:`Policy` of the model behind ``tables`` (``step_tables(model, w)``): for every x_t,
-    ``a*(x_t) = argmax_a EU(a | x_t)`` and ``MEU(x_t)`` (eq:MEU), each entry the same EU row as
-    :func:`expected_utility_from_tables` gives for that x_t."""
+def eu_table(tables: StepTables, w: _u.Utility = _u.PAPER_UTILITY) -> Array:
+    """``EU_1[x_t, a]`` of every state and action, float[5, 11, 2, 2, 5, 11] (d, ha, bt, tvf, sf, sa):
+    each row the EU table :func:`expected_utility_from_tables` gives for that x_t (same bits)."""
     # The EU rows of all 220 states at once, by broadcasting over x_t = (d, ha, bt, tvf) the same
     # elementwise operations, in the same order, as expected_utility_from_tables (same bits).
     good = (tables.depth[:, None, None, None] + tables.heading[None, :, None, None]
@@ -582,8 +599,14 @@ def policy_table(tables: StepTables, w: _u.Utility = _u.PAPER_UTILITY) -> Policy
     eu_h = p_bt0 * good + (1.0 - p_bt0) * w.bump  # [5, 11, 2, 2, 5, 11, 2]
     ph = tables.hv[..., None, None]
     eu = eu_h[..., 0] * (1.0 - ph) + eu_h[..., 1] * ph
-    eu = eu - jnp.asarray(w.tables().energy, dtype=eu.dtype)
-    action, meu = argmax_action(eu)
+    return eu - jnp.asarray(w.tables().energy, dtype=eu.dtype)
+
+
+def policy_table(tables: StepTables, w: _u.Utility = _u.PAPER_UTILITY) -> Policy:
+    """:class:`Policy` of the model behind ``tables`` (``step_tables(model, w)``): for every x_t,
+    ``a*(x_t) = argmax_a EU(a | x_t)`` and ``MEU(x_t)`` (eq:MEU), each entry the same EU row as
+    :func:`expected_utility_from_tables` gives for that x_t (:func:`eu_table`)."""
+    action, meu = argmax_action(eu_table(tables, w))
     return Policy(action, meu)
 
 

@@ -83,6 +83,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from acslwl_jax.model import em_tying
 from acslwl_jax.model.ddn import DDN
 from acslwl_jax.types import Array
 from acslwl_jax.vocab import N_SA, N_SF, OBS_CARDS
@@ -91,6 +92,7 @@ P_FLOOR = 1e-12  # probability floor before every log (SPEC §3)
 INITS = ("threshold", "sample")
 HV_ESTIMATORS = ("map", "mle")
 METHODS = ("hard", "gradient")
+TYINGS = em_tying.TYINGS
 
 
 class Transitions(NamedTuple):
@@ -121,10 +123,14 @@ class EMParams(NamedTuple):
     Attributes:
       kappa: float scalar, MAP pseudo-count (``em.kappa``; 0 = MLE).
       tol: float scalar, stop when the largest absolute parameter change is <= tol (``em.tol``).
+      tie_l2: float scalar > 0, L2 weight of the shared HV offsets (``em.tie_l2``; ``em.tying``).
+      tie_lr: float scalar > 0, L-BFGS direction scale before the line search (``em.tie_lr``).
     """
 
     kappa: Array
     tol: Array
+    tie_l2: Array = 1.0
+    tie_lr: Array = 1.0
 
 
 class Counts(NamedTuple):
@@ -371,7 +377,8 @@ def initial_assignment(key, ip_hv, valid, init: str = "threshold") -> Array:
 
 
 def m_step(prior: DDN, data: Transitions, weights, hv_assign, parents, children, kappa,
-           update_hv0=False, extra: Counts | None = None, hv_estimator: str = "map") -> DDN:
+           update_hv0=False, extra: Counts | None = None, hv_estimator: str = "map",
+           tying: str = "none", tie_l2=1.0, tie_lr=1.0, tie_steps: int = 30) -> DDN:
     """M-step of Algorithm 1: weighted counts and MAP blend (SPEC §5).
 
     HV CPT over the joint of the masked parents (unmasked axes summed out, broadcast back to
@@ -389,6 +396,12 @@ def m_step(prior: DDN, data: Transitions, weights, hv_assign, parents, children,
     The h = 0 slice is learned only if ``update_hv0`` (default: kept equal to T0_c); a non-child
     has T0_c in both slices. This blend is the exact maximiser of ``map_objective`` over theta.
 
+    With ``tying`` = ``shared`` | ``hierarchical`` (SPEC §5, :mod:`acslwl_jax.model.em_tying`) the
+    children's h = 1 slices are instead :func:`~acslwl_jax.model.em_tying.tied_hv1_columns` of their
+    h = 1 counts (``extra`` included): a log-linear offset of T0_c shared by all actions (``shared``,
+    fitted by L-BFGS with ``tie_l2``, ``tie_lr``, ``tie_steps``), or the per-action blend toward that
+    fit (``hierarchical``); the HV table and the h = 0 slices are as above.
+
     Args:
       prior: DDN whose h = 0 slices are the CPTs before the HV was added.
       data: Transitions [N]; weights: float[N]; hv_assign: int32[N] in {0, 1}.
@@ -397,6 +410,8 @@ def m_step(prior: DDN, data: Transitions, weights, hv_assign, parents, children,
       extra: optional :class:`Counts` added to the counts before the blend (``em.data =
         posterior``: the previous fits' counts as pseudo-counts of the prior).
       hv_estimator: static, ``"map"`` (blend with kappa) | ``"mle"`` (``n_1 / n`` for the HV table).
+      tying: static ``"none"`` | ``"shared"`` | ``"hierarchical"`` (``em.tying``); tie_l2, tie_lr:
+        float scalars (``em.tie_l2``, ``em.tie_lr``); tie_steps: static int (``em.tie_steps``).
     Returns:
       DDN with the learned hv, cpts and masks ``(parents, children)``.
     """
@@ -417,19 +432,30 @@ def m_step(prior: DDN, data: Transitions, weights, hv_assign, parents, children,
     denom = jnp.where(has, total + hv_kappa, jnp.ones_like(total))
     hv = jnp.where(has, (ones + 0.5 * hv_kappa) / denom, jnp.full_like(total, 0.5))
 
+    counts = []
+    for c in range(4):
+        n = _child_counts(data, weights, hv_assign, c, dtype)
+        if extra is not None:
+            n = n + extra.child[c]
+        counts.append(n)
+    tied = None
+    if tying != "none":
+        # em.tying (SPEC §5): the HV = 1 slices from the HV = 1 counts of the children only.
+        p0s = tuple(t[..., 0] for t in prior.cpts)
+        n1s = tuple(jnp.where(children[c], n[..., 1], jnp.zeros_like(n[..., 1])) for c, n in enumerate(counts))
+        tied = em_tying.tied_hv1_columns(p0s, n1s, tying, kappa, tie_l2, tie_lr, tie_steps)
     cpts = []
     for c in range(4):
         p0 = prior.cpts[c][..., 0]  # (K, K, 5, 11)
         pri = jnp.stack([p0, p0], axis=-1)  # (K, K, 5, 11, 2)
-        n = _child_counts(data, weights, hv_assign, c, dtype)
-        if extra is not None:
-            n = n + extra.child[c]
+        n = counts[c]
         tot = jnp.sum(n, axis=0, keepdims=True)
         col_has = tot > 0
         den = jnp.where(col_has, tot + kappa, jnp.ones_like(tot))
         learned = jnp.where(col_has, (n + kappa * pri) / den, pri)
         h0 = jnp.where(update_hv0, learned[..., 0], p0)
-        new = jnp.stack([h0, learned[..., 1]], axis=-1)
+        h1 = learned[..., 1] if tied is None else tied[c].astype(dtype)
+        new = jnp.stack([h0, h1], axis=-1)
         cpts.append(jnp.where(children[c], new, pri))
     return prior._replace(cpts=tuple(cpts), hv=hv, parents=parents, children=children)
 
@@ -527,18 +553,20 @@ class _HardCarry(NamedTuple):
 
 
 def _start(key, prior, data, parents, children, kappa, init, update_hv0, extra=None,
-           hv_estimator="map"):
-    """Weights, E-step 0 and M-step 0 (shared by both methods)."""
+           hv_estimator="map", tie: dict | None = None):
+    """Weights, E-step 0 and M-step 0 (shared by both methods; ``tie``: the tying keywords of
+    :func:`m_step`)."""
     weights = transition_weights(data.utility, data.valid, data.first).astype(_float_dtype(prior))
     z0 = initial_assignment(key, data.ip_hv, data.valid, init)
-    m0 = m_step(prior, data, weights, z0, parents, children, kappa, update_hv0, extra, hv_estimator)
+    m0 = m_step(prior, data, weights, z0, parents, children, kappa, update_hv0, extra, hv_estimator,
+                **(tie or {}))
     return weights, z0, m0
 
 
 def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMParams, *,
              init: str = "threshold", max_iters: int = 100, update_hv0=False,
              track_objective: bool = True, extra: Counts | None = None,
-             hv_estimator: str = "map"):
+             hv_estimator: str = "map", tying: str = "none", tie_steps: int = 30):
     """Hard weighted EM (Algorithm 1, SPEC §5) in one ``lax.while_loop``.
 
     E-step 0 from IP_HV (``init``), M-step 0; then, while the largest absolute parameter change of
@@ -557,11 +585,15 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
         ``EMResult.objective`` equals ``loglik`` (the pseudo-count term left out).
       extra: optional :class:`Counts` of previous fits joining the prior (``em.data=posterior``).
       hv_estimator: static ``"map"`` | ``"mle"`` (see the module docstring).
+      tying: static ``"none"`` | ``"shared"`` | ``"hierarchical"`` (``em.tying``, SPEC §5): the
+        M-step's HV = 1 child columns (:func:`m_step`), with ``params.tie_l2``, ``params.tie_lr``
+        and the static ``tie_steps``; the E-step uses the tied CPTs. With tying the objective has
+        no pseudo-count form here: ``EMResult.objective`` equals ``loglik``.
     Returns:
       ``(model, EMResult)``; ``EMResult.loglik`` / ``objective`` are float[max_iters + 1].
     """
     def prior_term(model):
-        if not track_objective:
+        if not track_objective or tying != "none":
             return jnp.zeros((), dtype)
         log_hv0, log_hv1, log_cpts = _log_tables(model)
         return _log_prior_from_logs(log_hv0, log_hv1, log_cpts, prior, model.parents, model.children,
@@ -571,8 +603,10 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
     kappa = jnp.asarray(params.kappa, dtype)
     hv_kappa = kappa if hv_estimator == "map" else jnp.zeros_like(kappa)
     tol = jnp.asarray(params.tol, dtype)
+    tie = {} if tying == "none" else dict(tying=tying, tie_l2=params.tie_l2, tie_lr=params.tie_lr,
+                                          tie_steps=tie_steps)
     weights, z0, m0 = _start(key, prior, data, parents, children, kappa, init, update_hv0, extra,
-                             hv_estimator)
+                             hv_estimator, tie)
     ll0 = complete_loglik(m0, data, weights, z0)
     obj0 = ll0 + prior_term(m0)
     steps = jnp.arange(max_iters + 1)
@@ -590,7 +624,7 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
     def body(c: _HardCarry) -> _HardCarry:
         z = e_step(c.model, data)
         model = m_step(prior, data, weights, z, parents, children, kappa, update_hv0, extra,
-                       hv_estimator)
+                       hv_estimator, **tie)
         change = max_parameter_change(model, c.model)
         it = c.iterations + 1
         ll = complete_loglik(model, data, weights, z)
@@ -753,19 +787,26 @@ def fit_gradient(key, prior: DDN, data: Transitions, parents, children, params: 
 def fit(key, prior: DDN, data: Transitions, parents, children, params: EMParams, *,
         method: str = "hard", init: str = "threshold", max_iters: int = 100, update_hv0=False,
         steps: int = 200, learning_rate=0.05, track_objective: bool = True,
-        extra: Counts | None = None, hv_estimator: str = "map"):
+        extra: Counts | None = None, hv_estimator: str = "map", tying: str = "none",
+        tie_steps: int = 30):
     """CPT estimation by the static ``method``: "hard" (fit_hard) | "gradient" (fit_gradient).
 
     ``extra``: previous fits' :class:`Counts` (``em.data = posterior``); ``hv_estimator``:
-    ``"map"`` | ``"mle"``.
+    ``"map"`` | ``"mle"``; ``tying``, ``tie_steps``: ``em.tying`` (hard EM only, SPEC §5: hard
+    weighted EM stays the outer loop of a tied fit).
 
     Returns:
       ``(model, EMResult)``.
     """
+    if tying not in TYINGS:
+        raise ValueError(f"em.tying must be one of {TYINGS}, got {tying!r}")
     if method == "hard":
         return fit_hard(key, prior, data, parents, children, params, init=init,
                         max_iters=max_iters, update_hv0=update_hv0,
-                        track_objective=track_objective, extra=extra, hv_estimator=hv_estimator)
+                        track_objective=track_objective, extra=extra, hv_estimator=hv_estimator,
+                        tying=tying, tie_steps=tie_steps)
+    if method == "gradient" and tying != "none":
+        raise ValueError(f"em.tying={tying} needs em.method=hard (hard weighted EM is the outer loop)")
     if method == "gradient":
         return fit_gradient(key, prior, data, parents, children, params, init=init, steps=steps,
                             learning_rate=learning_rate, update_hv0=update_hv0, extra=extra,

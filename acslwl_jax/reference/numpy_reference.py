@@ -265,6 +265,53 @@ def select_action(model: Model, x):
 
 
 # ------------------------------------------------------------------------------------------
+# Planning horizon (SPEC §5 "Planning horizon"): value iteration on the materialised transition
+# ------------------------------------------------------------------------------------------
+
+STATES = list(np.ndindex(*CARDS))  # the 220 observation states, flat index = C order of (d, ha, bt, tvf)
+
+
+def transition_tensor(model: Model):
+    """``P[x, a, x'] = P(x' | x, a)``, the HV-marginalised transition of SPEC §2, float64[220, 55, 220].
+
+    Materialised state by state and action by action from :func:`predictive_joint` (the oracle the
+    engine's factorised contraction must agree with; the engine never builds it).
+    """
+    model = as_model(model)
+    p = np.zeros((len(STATES), N_SF * N_SA, len(STATES)))
+    for i, x in enumerate(STATES):
+        for sf in range(N_SF):
+            for sa in range(N_SA):
+                p[i, sf * N_SA + sa] = predictive_joint(model, x, sf, sa).reshape(-1)
+    return p
+
+
+def reward_table():
+    """``U[a, x'] = U(x', a)``, float64[55, 220] (paper utility)."""
+    return np.array([[utility(xn, sf, sa) for xn in STATES] for sf in range(N_SF) for sa in range(N_SA)])
+
+
+def value_iteration(model, horizon: int, gamma: float = 0.9):
+    """H finite-horizon backups over the 220 states (SPEC §5), on the materialised transition.
+
+    ``Q_k(x, a) = sum_{x'} P(x'|x, a) [U(x', a) + gamma V_{k-1}(x')]``, ``V_k = max_a Q_k``, ``V_0 = 0``.
+
+    Returns:
+      ``(q, eu, action)``: ``Q_H`` and ``EU_1 = Q_1`` as float64[220, 55], and the chosen flat action
+      ``argmax_a Q_H`` (ties: the lowest flat index) as int[220].
+    """
+    p = transition_tensor(model)
+    u = reward_table()
+    eu = np.einsum("iaj,aj->ia", p, u)
+    v = np.zeros(len(STATES))
+    q = eu
+    for _ in range(horizon):
+        q = eu + gamma * np.einsum("iaj,j->ia", p, v)
+        v = q.max(axis=1)
+    return q, eu, np.argmax(q, axis=1)
+
+
+# ------------------------------------------------------------------------------------------
 # Surprise (SPEC §3)
 # ------------------------------------------------------------------------------------------
 
