@@ -140,3 +140,39 @@ def test_utility_weights_are_static_in_rollout_params():
     other = params._replace(utility=u.Utility(tvf=5.0))
     assert len(jax.tree.leaves(params)) == len(jax.tree.leaves(other))
     assert jax.tree.structure(params) != jax.tree.structure(other)
+
+
+def test_zero_mass_zero_is_the_paper_prior_bit_for_bit():
+    """agent.zero_mass = 0 (the default) leaves every table of the paper prior untouched."""
+    for p in sorted(PAPER_DIGEST):
+        assert _digest(ddn._paper_prior_np(ddn.PriorConstants(p=p, zero_mass=0.0))) == PAPER_DIGEST[p]
+    cfg = load_config(overrides={"agent.zero_mass": 0.0})
+    for x, y in zip(params.paper_prior(cfg).cpts, ddn.paper_prior().cpts, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize("d_up", [0.0, 0.1])
+def test_zero_mass_smooths_exactly_the_zero_cells_of_d_and_ha(d_up):
+    a = 0.03
+    base = ddn._paper_prior_np(ddn.PriorConstants(d_up=d_up))
+    smooth = ddn._paper_prior_np(ddn.PriorConstants(d_up=d_up, zero_mass=a))
+    for i in (0, 1):  # D and HA: zero cells get a / (1 + a n0), the others are divided by 1 + a n0
+        t, s = base[i], smooth[i]
+        n0 = (t == 0).sum(axis=0, keepdims=True)
+        assert n0.max() > 0
+        np.testing.assert_allclose(s, np.where(t == 0, a, t) / (1.0 + a * n0), rtol=1e-12)
+        np.testing.assert_allclose(s.sum(axis=0), 1.0, atol=1e-12)
+        assert s.min() > 0
+    for i in (2, 3):  # BT and TVF are not smoothed
+        np.testing.assert_array_equal(smooth[i], base[i])
+    ddn.check_ddn(ddn.paper_prior(ddn.PriorConstants(d_up=d_up, zero_mass=a)))
+    cfg = load_config(overrides={"agent.zero_mass": a, "agent.d_up": d_up})
+    np.testing.assert_allclose(np.asarray(params.paper_prior(cfg).cpts[0][..., 0]), smooth[0], rtol=1e-6)
+
+
+@pytest.mark.parametrize("overrides", [{"agent.zero_mass": -0.01}, {"agent.zero_mass": 1.5},
+                                       {"agent.zero_mass": 0.02, "agent.initial_ddn": "learned"}])
+def test_zero_mass_is_validated(overrides):
+    with pytest.raises(ConfigError) as err:
+        load_config(overrides=overrides)
+    assert "agent.zero_mass" in str(err.value) and "\n" not in str(err.value)
