@@ -23,10 +23,9 @@ constant ``sum n1 log P0`` is left out. J is strictly concave (log Z is a log-su
 functions of theta, lambda > 0), so its maximiser is unique. Counts at cells the prior calls
 impossible (P0 = 0) are left out: no offset can give them mass (a multiplicative offset keeps
 zeros), so they carry no information about theta (docs/model-choices.md). theta is found by
-L-BFGS (``optax.lbfgs``) on ``-J / max(sum n1, 1)`` (the same maximiser,
-better scaled), ``em.tie_steps`` iterations from theta = 0 (so the M-step is a pure function of the
-counts), and ``em.tie_lr`` is the step size along the L-BFGS direction (1 = the quasi-Newton
-step).
+L-BFGS (``optax.lbfgs``) on ``-J / max(sum n1, 1)`` (the same maximiser, better scaled),
+``em.tie_steps`` iterations from theta = 0 (so the M-step is a pure function of the counts), with
+``em.tie_lr`` the step size along the L-BFGS direction (1 = the quasi-Newton step).
 
 ``hierarchical``: per-action columns as in the paper, but the MAP blend pulls each column toward the
 shared fit instead of the prior::

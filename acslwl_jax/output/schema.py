@@ -114,7 +114,8 @@ STEP_COLUMN_DOCS: dict[str, tuple[str, str]] = {
     "aside": ("continuous sideways move sent to the environment", "arena"),
     "bumped": ("BarrierImpact activated: the move was blocked by the fence", "bool"),
     "utility": ("realised utility U(x_{t+1}, a_t)", "utility"),
-    "meu": ("maximum expected utility MEU(t) of the chosen action", "utility"),
+    "meu": ("expected immediate utility EU_1 of the chosen action, the prediction C_U scores against: "
+            "MEU(t) (agent.horizon = 1, the paper), else EU_1 of the action planned over the horizon", "utility"),
     "c_u": ("utility surprise coefficient C_U (eq:Utility_surprise): signed, < 0 when worse than expected",
             "1"),
     "ip_hv": ("IP_HV = P(HV=1 | C_U), the evidence for a latent cause", "probability"),
