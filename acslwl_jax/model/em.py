@@ -123,14 +123,15 @@ class EMParams(NamedTuple):
     Attributes:
       kappa: float scalar, MAP pseudo-count (``em.kappa``; 0 = MLE).
       tol: float scalar, stop when the largest absolute parameter change is <= tol (``em.tol``).
-      tie_l2: float scalar > 0, L2 weight of the shared HV offsets (``em.tie_l2``; ``em.tying``).
-      tie_lr: float scalar > 0, L-BFGS direction scale before the line search (``em.tie_lr``).
+      tie_l2: float scalar > 0, L2 weight of the shared HV offsets (``em.tie_l2``; ``em.tying``);
+        None (no leaf, so an EMParams of kappa and tol alone vmaps as before) means 1.0.
+      tie_lr: float scalar > 0, L-BFGS step size (``em.tie_lr``); None means 1.0.
     """
 
     kappa: Array
     tol: Array
-    tie_l2: Array = 1.0
-    tie_lr: Array = 1.0
+    tie_l2: Array | None = None
+    tie_lr: Array | None = None
 
 
 class Counts(NamedTuple):
@@ -603,8 +604,9 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
     kappa = jnp.asarray(params.kappa, dtype)
     hv_kappa = kappa if hv_estimator == "map" else jnp.zeros_like(kappa)
     tol = jnp.asarray(params.tol, dtype)
-    tie = {} if tying == "none" else dict(tying=tying, tie_l2=params.tie_l2, tie_lr=params.tie_lr,
-                                          tie_steps=tie_steps)
+    tie = {} if tying == "none" else dict(
+        tying=tying, tie_steps=tie_steps, tie_l2=1.0 if params.tie_l2 is None else params.tie_l2,
+        tie_lr=1.0 if params.tie_lr is None else params.tie_lr)
     weights, z0, m0 = _start(key, prior, data, parents, children, kappa, init, update_hv0, extra,
                              hv_estimator, tie)
     ll0 = complete_loglik(m0, data, weights, z0)
