@@ -80,8 +80,14 @@ def test_commit_writes_done_last_with_a_manifest(tmp_path):
     assert set(done["files"]) == {"summary.json"}
     assert done["config_hash"] == store.config_hash(CONFIG)
     assert store.verify(out) == []
+    assert json.loads((out / store.OWNED).read_text())["entries"] == ["summary.json"]  # named before moved
+    good = (out / "summary.json").read_bytes()
     (out / "summary.json").write_text("{}")
-    assert store.verify(out) == ["summary.json differs from the file DONE lists"]
+    assert store.verify(out) == ["summary.json has 2 bytes, DONE lists 12"]  # sizes first
+    flipped = bytearray(good)
+    flipped[3] ^= 1  # the same size, one bit changed
+    (out / "summary.json").write_bytes(bytes(flipped))
+    assert store.verify(out) == ["summary.json differs from the file DONE lists (SHA-256)"]
 
 
 def test_resume_skips_the_same_config_and_touches_nothing(tmp_path):
@@ -181,22 +187,154 @@ def test_a_raising_job_leaves_failed_and_no_done(tmp_path):
 
 
 def test_leftovers_of_a_killed_job_are_cleaned_under_the_lock(tmp_path):
-    """Case 4 of issue 13: a killed learned run's phase1.json must not sit beside a later DONE."""
+    """Case 4 of issue 13: a killed job's files never sit beside a later DONE. What the engine can
+    prove it wrote is removed: staging directories, its temporary files, the entries its ownership
+    record (or an older version's commit journal) names, its FAILED marker."""
     out = tmp_path / "run"
     out.mkdir()
-    (out / "phase1.json").write_text("{}")  # a killed job's file (older protocol)
     (out / ".staging-99999").mkdir()  # a dead process's staging directory
     (out / ".staging-99999" / "seeds.parquet").write_text("x")
-    (out / ".seeds.parquet.abc.tmp").write_text("x")
-    (out / ".commit").write_text(json.dumps(["claims.json"]))  # an interrupted commit's journal
+    (out / ".DONE.abcd1234.tmp").write_text("x")  # an atomic write of DONE cut short
+    (out / ".owned").write_text(json.dumps({"format": 1, "entries": ["phase1.json", "figures"]}))
+    (out / "phase1.json").write_text("{}")  # moved in by a commit that was killed before DONE
+    (out / "figures").mkdir()
+    (out / "figures" / "a.png").write_text("x")
+    (out / ".commit").write_text(json.dumps(["claims.json"]))  # an older version's journal
     (out / "claims.json").write_text("{}")
-    (out / "notes.txt").write_text("the user's own file")
+    store.mark_failed(out, RuntimeError("earlier attempt"))
     with store.RunDirectory(out, CONFIG) as rd:
         store.write_json({"a": 1}, rd.staging / "summary.json")
         rd.commit()
     names = sorted(p.name for p in out.iterdir())
-    assert names == [".lock", "DONE", "notes.txt", "summary.json"]
+    assert names == [".lock", ".owned", "DONE", "summary.json"]
     assert store.verify(out) == []
+
+
+@pytest.mark.parametrize("plant", ["user_figures", "unnamed_result", "user_notes", "lock_with_content"])
+def test_a_directory_with_foreign_entries_is_refused_untouched(tmp_path, plant):
+    """Issue 22, item 1: entries no record of the engine names (a user's figures/, a result file of
+    an unknown writer) make the directory foreign: refused with one line, nothing changed."""
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / ".staging-99999").mkdir()  # the engine's own leftovers are not removed either
+    if plant == "user_figures":
+        (out / "figures").mkdir()
+        (out / "figures" / "mine.png").write_text("the user's figure")
+    elif plant == "unnamed_result":
+        (out / "seeds.parquet").write_text("not named by any record of the engine")
+    elif plant == "user_notes":
+        (out / "FAILED").write_text("not JSON: not the engine's marker")
+    else:
+        (out / ".lock").write_text("the user's own file called .lock")
+    before = {p.relative_to(out).as_posix(): p.read_bytes() if p.is_file() else None for p in out.rglob("*")}
+    with pytest.raises(store.ForeignEntries) as err:
+        with store.RunDirectory(out, CONFIG):
+            pass
+    msg = str(err.value)
+    assert "\n" not in msg and "which this engine did not write" in msg
+    assert {"user_figures": "figures/", "unnamed_result": "seeds.parquet", "user_notes": "FAILED",
+            "lock_with_content": ".lock"}[plant] in msg
+    after = {p.relative_to(out).as_posix(): p.read_bytes() if p.is_file() else None for p in out.rglob("*")}
+    assert after == before
+
+
+def test_planted_links_are_never_followed(tmp_path):
+    """Issue 22, item 2: a symbolic link (or a hard link) named .lock is refused without opening the
+    target for writing; a link in place of a result file is replaced, never written through."""
+    victim = tmp_path / "victim"
+    victim.write_text("precious")
+    for kind in ("symlink", "hardlink"):
+        out = tmp_path / kind
+        out.mkdir()
+        (out / ".lock").symlink_to(victim) if kind == "symlink" else os.link(victim, out / ".lock")
+        with pytest.raises(store.ForeignEntries, match=r"holds \.lock \(a (symbolic link|file with other hard links)"):
+            with store.RunDirectory(out, CONFIG):
+                pass
+        assert victim.read_text() == "precious"
+    out = tmp_path / "run"
+    with store.RunDirectory(out, CONFIG) as rd:
+        (rd.staging / "summary.json").symlink_to(victim)  # planted inside the staging directory
+        with pytest.raises(FileExistsError):
+            store.create_file(rd.staging / "summary.json")
+        store.write_json({"a": 1}, rd.staging / "summary.json")  # atomic: replaces the link
+        rd.commit()
+    assert victim.read_text() == "precious" and not (out / "summary.json").is_symlink()
+
+
+def test_overwrite_and_a_removed_done_keep_proving_ownership(tmp_path):
+    """After DONE is removed by hand (or by an overwrite killed half-way), .owned still names the
+    job's files: the next run removes them and only them."""
+    out = tmp_path / "run"
+    with store.RunDirectory(out, CONFIG) as rd:
+        store.write_json({"a": 1}, rd.staging / "summary.json")
+        store.write_json({"b": 1}, rd.staging / "phase1.json")
+        rd.commit()
+    (out / "DONE").unlink()
+    (out / "acslwl-run.log").write_text("the log Hydra appends to")
+    with store.RunDirectory(out, CONFIG, edge_files=["acslwl-run.log"]) as rd:
+        assert sorted(p.name for p in out.iterdir()) == [".lock", store.STAGING_PREFIX + str(os.getpid()),
+                                                         "acslwl-run.log"]
+        store.write_json({"a": 2}, rd.staging / "summary.json")
+        rd.commit()
+    assert (out / "acslwl-run.log").read_text() == "the log Hydra appends to"
+    (out / "notes.txt").write_text("added by the user beside a finished run")
+    with store.RunDirectory(out, CONFIG) as rd:  # resume: nothing is touched, the user's file may stay
+        assert rd.finished
+    with pytest.raises(store.ForeignEntries, match="notes.txt"):  # overwrite would remove files: refused
+        with store.RunDirectory(out, CONFIG, overwrite=True):
+            pass
+    assert store.verify(out) == [] and (out / "notes.txt").exists()
+
+
+def test_resume_verifies_the_manifest(tmp_path):
+    """Issue 22, item 3: a finished directory is skipped only when its files match DONE."""
+    out = tmp_path / "run"
+    with store.RunDirectory(out, CONFIG) as rd:
+        store.write_json({"config": CONFIG, "n": 12345}, rd.staging / "run.json")
+        rd.commit()
+    text = (out / "run.json").read_text()
+    (out / "run.json").write_text(text.replace("12345", "54321"))  # an edited run.json, same size
+    with pytest.raises(store.Damaged, match=r"run\.json differs from the file DONE lists \(SHA-256\)"):
+        with store.RunDirectory(out, CONFIG):
+            pass
+    (out / "run.json").unlink()
+    with pytest.raises(store.Damaged, match=r"run\.json is missing"):
+        with store.RunDirectory(out, CONFIG):
+            pass
+    done = json.loads((out / "DONE").read_text())
+    done["config"]["experiment"]["n_seeds"] = 5  # a forged configuration in DONE itself
+    (out / "DONE").write_text(json.dumps(done))
+    assert "DONE's configuration does not match its configuration hash (DONE was edited)" in store.verify(out)
+
+
+def test_abort_from_another_thread_marks_failed(tmp_path):
+    """What a SIGINT watcher does (cli._Interrupts): the owner is given up at once, FAILED says why,
+    a later commit fails, and the next run recovers the directory."""
+    out = tmp_path / "run"
+    with store.RunDirectory(out, CONFIG) as rd:
+        store.write_json({"a": 1}, rd.staging / "summary.json")
+        assert store.abort_active("interrupted by SIGINT") == [out]
+        with pytest.raises(store.RunDirError, match="nothing staged"):
+            rd.commit()
+    failed = store.read_failed(out)
+    assert failed["reason"] == "interrupted" and failed["message"] == "interrupted by SIGINT"
+    assert not (out / "DONE").exists() and not list(out.glob(store.STAGING_PREFIX + "*"))
+    assert store.abort_active("again") == []
+    with store.RunDirectory(out, CONFIG) as rd:
+        rd.commit()
+    assert store.read_failed(out) is None and store.verify(out) == []
+
+
+def test_path_component_cannot_leave_its_directory():
+    for text in ("agent.cpt_file=../../x.npz", "a=/etc", "..", ".", "a%2Fb", "x=1,y=a/b"):
+        name = store.path_component(text)
+        assert "/" not in name and name not in (".", "..")
+        from urllib.parse import unquote
+
+        assert unquote(name) == text
+    assert store.path_component("surprise.alpha=0.01,surprise.test=pooled") == \
+        "surprise.alpha=0.01,surprise.test=pooled"
+    assert store.path_component("") == ""
 
 
 def test_second_owner_fails_at_once_or_waits(tmp_path):
@@ -217,7 +355,7 @@ def test_second_owner_fails_at_once_or_waits(tmp_path):
 
 def test_concurrent_jobs_exactly_one_finishes(tmp_path):
     out = tmp_path / "run"
-    a = fake_job(out, 32, pause=0.5)
+    a = fake_job(out, 32, pause=2.0)  # long enough for b to start on a loaded machine
     assert a.stdout.readline().strip() == "locked"
     b = fake_job(out, 64)
     _, err_b = b.communicate(timeout=60)
@@ -256,8 +394,8 @@ def test_sigkill_at_random_moments_never_leaves_a_false_done(tmp_path):
     last = fake_job(out, 5)
     assert last.wait(60) == 0, last.stderr.read()
     consistent(out)
-    assert sorted(p.name for p in out.iterdir()) == [".lock", "DONE", "figures", "run.json", "seeds.parquet",
-                                                     "steps.parquet", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == [".lock", ".owned", "DONE", "figures", "run.json",
+                                                     "seeds.parquet", "steps.parquet", "summary.json"]
 
 
 def test_files_follow_the_umask(tmp_path):

@@ -160,6 +160,7 @@ class StreamWriter:
         self.dir = pathlib.Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
         self._writers: dict = {}
+        self._handles: list = []  # the files under the writers (a writer does not close a file it was given)
         self._part = 0
         # Per seed, for the summary (summary_arrays, visits_input): ~116 bytes. No table rows.
         self._hv: list[np.ndarray] = []
@@ -177,7 +178,10 @@ class StreamWriter:
         table = schema.to_arrow(df, schema_name or name)
         writer = self._writers.get(name)
         if writer is None:
-            writer = pq.ParquetWriter(self.dir / f"{name}.parquet", table.schema)
+            # Created with O_EXCL | O_NOFOLLOW (store.create_file): never through a planted link.
+            handle = store.create_file(self.dir / f"{name}.parquet")
+            self._handles.append(handle)
+            writer = pq.ParquetWriter(handle, table.schema)
             self._writers[name] = writer
         writer.write_table(table.cast(writer.schema))
 
@@ -210,6 +214,8 @@ class StreamWriter:
             self._append("steps", tables.steps_table(_NoTraces()))
         for w in self._writers.values():
             w.close()
+        for h in self._handles:
+            h.close()
         self.closed = True
         hv, bt = np.concatenate(self._hv), np.concatenate(self._bt)
         structure, visits = np.concatenate(self._structure), np.concatenate(self._visits)
@@ -220,7 +226,7 @@ class StreamWriter:
 
     def abort(self) -> None:
         """Close the open files after a failure (the caller discards the directory)."""
-        for w in self._writers.values():
+        for w in [*self._writers.values(), *self._handles]:
             try:
                 w.close()
             except Exception:  # noqa: BLE001 - best effort on the way out
