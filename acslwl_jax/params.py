@@ -18,6 +18,7 @@ tracing) and numeric pytrees (traced). No module under ``model/``, ``engine/`` o
 :func:`paper_prior`         the ``paper`` initial DDN (``agent.*``: :func:`prior_constants`)
 :func:`utility_weights`     the utility weights (``utility.*``; static)
 :func:`load_prior_file`     the ``file`` initial DDN (``agent.cpt_file``), checked before compiling
+:func:`read_prior_arrays`   its arrays (NumPy), every zip and ``.npy`` header checked before reading
 ==========================  =====================================================================
 """
 
@@ -39,7 +40,7 @@ from acslwl_jax.output.plots import Arena
 
 __all__ = ["arena", "batch", "detect_threshold", "env_kwargs", "env_params", "load_prior_file", "paper_prior",
            "phase1_hyper", "phase1_settings", "phase1_static", "phase2_inputs", "phase2_params",
-           "phase2_static", "prior_constants", "utility_weights", "world_params"]
+           "phase2_static", "prior_constants", "read_prior_arrays", "utility_weights", "world_params"]
 
 
 def detect_threshold(cfg: Config) -> float:
@@ -187,46 +188,101 @@ def arena(cfg: Config) -> Arena:
                  spike_length=float(e.spike_length), reach_radius=float(e.reach_radius))
 
 
-def load_prior_file(path: str):
-    """The ``file`` initial DDN (``agent.cpt_file``): an ``.npz`` with ``cpt_D``, ``cpt_HA``, ``cpt_BT``, ``cpt_TVF``.
+#: The largest ``agent.cpt_file`` read: four arrays of at most 11 x 11 x 5 x 11 x 2 numbers fit in a few
+#: hundred KiB, even uncompressed in float64.
+CPT_FILE_MAX_BYTES = 64 * 2**20
+_NPY_HEADER_MAX = 65536  # numpy's own limit on an .npy header
 
-    Each array is ``T_X[x_next, x_prev, sf, sa]`` (column-stochastic) or already has the HV axis.
-    Raises ConfigError naming ``agent.cpt_file`` on a missing file, a wrong shape or a column
-    that does not sum to 1.
+
+def _npy_header(fh, key: str, path: str, arr_name: str):
+    """``(shape, fortran_order, dtype)`` of an ``.npy`` stream, read without reading its data."""
+    version = np.lib.format.read_magic(fh)
+    if version == (1, 0):
+        return np.lib.format.read_array_header_1_0(fh, max_header_size=_NPY_HEADER_MAX)
+    if version == (2, 0):
+        return np.lib.format.read_array_header_2_0(fh, max_header_size=_NPY_HEADER_MAX)
+    raise ConfigError(key, path, f"{arr_name} is an .npy of format version {version}; versions 1.0 and 2.0 "
+                                 "are read")
+
+
+def read_prior_arrays(path: str) -> dict[str, np.ndarray]:
+    """The CPT arrays of an ``agent.cpt_file`` (NumPy), every header checked before any array is read.
+
+    The file must be a zip archive (an ``.npz``) of at most :data:`CPT_FILE_MAX_BYTES`; each
+    ``cpt_X.npy`` member must declare (zip directory) no more bytes than its expected array, and its
+    ``.npy`` header a numeric dtype and the shape ``T_X[x_next, x_prev, sf, sa]`` (or with the HV
+    axis), with a data size matching the member's; only then is the member read (exactly that many
+    bytes, then to its end, so that the zip CRC is checked). No pickle is ever loaded.
+
+    Returns:
+      ``{"cpt_D", "cpt_HA", "cpt_BT", "cpt_TVF"}``: float64 arrays with the HV axis
+      (``T_X[x_next, x_prev, sf, sa, h]``), every entry a probability and every column summing to 1.
+
+    Raises:
+      ConfigError: naming ``agent.cpt_file`` (one line) for a missing, oversized, non-zip or
+        unreadable file, a missing array, a wrong header (dtype, shape, declared size) or values.
     """
+    import zipfile
+
     key = "agent.cpt_file"
     p = pathlib.Path(path)
     if not p.is_file():
         raise ConfigError(key, path, "must be an existing .npz file")
+    size = p.stat().st_size
+    if size > CPT_FILE_MAX_BYTES:
+        raise ConfigError(key, path, f"is {size} bytes; a CPT file (four small arrays) has at most "
+                                     f"{CPT_FILE_MAX_BYTES} bytes")
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(4)
+    except OSError as err:
+        raise ConfigError(key, path, f"cannot be read ({err.strerror})") from None
+    if head not in (b"PK\x03\x04", b"PK\x05\x06"):
+        raise ConfigError(key, path, f"is not an .npz file (not a zip archive: it starts with {head!r})")
     names = [f"cpt_{name}" for name in ("D", "HA", "BT", "TVF")]
+    prior = ddn_lib.paper_prior()
     arrays = {}
     try:
-        # Every array is read (and its zip CRC checked) here, not lazily later; no pickles.
-        with np.load(p, allow_pickle=False) as data:
-            for arr_name in names:
-                if arr_name not in data:
+        with zipfile.ZipFile(p) as zf:
+            members = {info.filename: info for info in zf.infolist()}
+            for arr_name, ref in zip(names, prior.cpts, strict=True):
+                info = members.get(f"{arr_name}.npy")
+                if info is None:
                     raise ConfigError(key, path, f"must contain the array {arr_name}")
-                arrays[arr_name] = data[arr_name]
+                shapes = (tuple(ref.shape[:-1]), tuple(ref.shape))
+                limit = _NPY_HEADER_MAX + int(np.prod(ref.shape)) * 16
+                if info.file_size > limit:  # a zip bomb declares its size here: refused unread
+                    raise ConfigError(key, path, f"{arr_name} declares {info.file_size} bytes; an array of shape "
+                                                 f"{shapes[0]} has at most {limit}")
+                with zf.open(info) as fh:
+                    shape, fortran, dtype = _npy_header(fh, key, path, arr_name)
+                    if dtype.hasobject:
+                        raise ConfigError(key, path, f"{arr_name} holds an object array; every cpt_* must be a "
+                                                     "numeric array")
+                    if dtype.kind not in "biuf" or dtype.subdtype is not None:
+                        raise ConfigError(key, path, f"{arr_name} must be a numeric array, got dtype {dtype}")
+                    if tuple(shape) not in shapes:
+                        raise ConfigError(key, path, f"{arr_name} must have shape {shapes[0]} "
+                                                     f"(x_next, x_prev, sf, sa), got {tuple(shape)}")
+                    nbytes = int(np.prod(shape)) * dtype.itemsize
+                    if info.file_size != fh.tell() + nbytes:
+                        raise ConfigError(key, path, f"{arr_name}'s header says {nbytes} bytes of data, the "
+                                                     f"archive holds {info.file_size - fh.tell()}")
+                    data = fh.read(nbytes)
+                    fh.read()  # to the end of the member: zipfile checks its CRC there
+                if len(data) != nbytes:
+                    raise ConfigError(key, path, f"{arr_name} is truncated")
+                arrays[arr_name] = np.frombuffer(data, dtype=dtype).reshape(shape, order="F" if fortran else "C")
     except ConfigError:
         raise
-    except ValueError as err:
-        if "allow_pickle" in str(err):  # an object array
-            raise ConfigError(key, path, "holds an object array; every cpt_* must be a numeric array") from None
-        raise ConfigError(key, path, f"could not be read as .npz ({err})") from None
-    except Exception as err:  # noqa: BLE001 - any unreadable file (bad zip, bad CRC) is an input error
-        raise ConfigError(key, path, f"could not be read as .npz ({type(err).__name__}: {err})") from None
-    prior = ddn_lib.paper_prior()
-    cpts = []
+    except Exception as err:  # noqa: BLE001 - any unreadable file (bad zip, bad CRC, bad header) is an input error
+        text = str(err).splitlines()[0] if str(err) else ""
+        raise ConfigError(key, path, f"could not be read as .npz ({type(err).__name__}: {text})") from None
+    out = {}
     for arr_name, ref in zip(names, prior.cpts, strict=True):
-        raw = arrays[arr_name]
-        if raw.dtype.kind not in "biuf":
-            raise ConfigError(key, path, f"{arr_name} must be a numeric array, got dtype {raw.dtype}")
-        arr = np.asarray(raw, dtype=np.float64)
+        arr = np.asarray(arrays[arr_name], dtype=np.float64)
         if arr.shape == ref.shape[:-1]:
             arr = np.stack([arr, arr], axis=-1)
-        if arr.shape != ref.shape:
-            raise ConfigError(key, path, f"{arr_name} must have shape {ref.shape[:-1]} "
-                                         f"(x_next, x_prev, sf, sa), got {arr.shape}")
         if not np.all(np.isfinite(arr)) or arr.min() < 0 or arr.max() > 1:
             raise ConfigError(key, path, f"{arr_name} entries must be probabilities in [0, 1]")
         sums = arr.sum(axis=0)
@@ -234,5 +290,20 @@ def load_prior_file(path: str):
             bad = np.argwhere(~np.isclose(sums, 1.0, atol=1e-5))[0].tolist()
             raise ConfigError(key, path, f"every column of {arr_name} must sum to 1; column {bad} "
                                          f"sums to {sums[tuple(bad)]:.6g}")
-        cpts.append(jnp.asarray(arr, dtype=ref.dtype))
+        out[arr_name] = arr
+    return out
+
+
+def load_prior_file(path: str):
+    """The ``file`` initial DDN (``agent.cpt_file``): an ``.npz`` with ``cpt_D``, ``cpt_HA``, ``cpt_BT``, ``cpt_TVF``.
+
+    Each array is ``T_X[x_next, x_prev, sf, sa]`` (column-stochastic) or already has the HV axis.
+    Raises ConfigError naming ``agent.cpt_file`` on a missing or non-zip file, a wrong header, shape
+    or size (checked before any array is read: :func:`read_prior_arrays`) or a column that does not
+    sum to 1.
+    """
+    arrays = read_prior_arrays(path)
+    prior = ddn_lib.paper_prior()
+    cpts = [jnp.asarray(arrays[f"cpt_{name}"], dtype=ref.dtype)
+            for name, ref in zip(("D", "HA", "BT", "TVF"), prior.cpts, strict=True)]
     return prior._replace(cpts=tuple(cpts))

@@ -70,3 +70,59 @@ def test_bad_file_names_the_key(tmp_path, prior_arrays, problem):
         params.load_prior_file(path)
     assert err.value.key == "agent.cpt_file"
     assert "\n" not in str(err.value)
+
+
+def npz_bomb(path, arrays, declared=2**33, shape=(2**28,), data_bytes=1024):
+    """An .npz whose cpt_D member is a few KiB but declares a huge array, as a zip bomb does: its zip
+    directory (a zip64 extra) says ``declared`` bytes uncompressed (None: the true size) and its .npy
+    header the ``shape`` in float64 (default 2 GiB); the other arrays are valid."""
+    import io
+    import zipfile
+
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": shape})
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        info = zipfile.ZipInfo("cpt_D.npy")
+        info.compress_type = zipfile.ZIP_DEFLATED
+        with zf.open(info, "w", force_zip64=True) as fh:
+            fh.write(header.getvalue() + bytes(data_bytes))
+        if declared is not None:
+            info.file_size = declared  # what the central directory will declare
+        for name in ("cpt_HA", "cpt_BT", "cpt_TVF"):
+            with zf.open(f"{name}.npy", "w") as fh:
+                np.lib.format.write_array(fh, arrays[name])
+    return str(path)
+
+
+@pytest.mark.parametrize(("case", "needle"), [
+    ("zip64_bomb", "cpt_D declares 8589934592 bytes"),
+    ("huge_header", "cpt_D must have shape (5, 5, 5, 11) (x_next, x_prev, sf, sa), got (268435456,)"),
+    ("short_data", "cpt_D's header says 11000 bytes of data, the archive holds 1024"),
+    ("not_zip", "is not an .npz file (not a zip archive: it starts with b'0123')"),
+])
+def test_headers_are_checked_before_any_array_is_read(tmp_path, prior_arrays, monkeypatch, case, needle):
+    """Issue 22, item 6: a small file declaring a huge array is refused from its zip directory or its
+    .npy header, reading a few bytes, never the array; a non-zip file says so."""
+    import zipfile
+
+    if case == "not_zip":
+        path = tmp_path / "p.npz"
+        path.write_bytes(b"0123456789abcdef")  # 16 bytes, no zip header
+        path = str(path)
+    else:
+        kw = {"zip64_bomb": {}, "huge_header": {"declared": None},
+              "short_data": {"declared": None, "shape": (5, 5, 5, 11)}}[case]
+        path = npz_bomb(tmp_path / "bomb.npz", prior_arrays, **kw)
+    read = []
+    real_read = zipfile.ZipExtFile.read
+
+    def counting_read(self, n=-1):
+        data = real_read(self, n)
+        read.append(len(data))
+        return data
+
+    monkeypatch.setattr(zipfile.ZipExtFile, "read", counting_read)
+    with pytest.raises(ConfigError) as err:
+        params.load_prior_file(path)
+    assert err.value.key == "agent.cpt_file" and needle in str(err.value) and "\n" not in str(err.value)
+    assert sum(read) < 4096  # the headers only
