@@ -13,6 +13,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
+import re
+import types
+import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -38,6 +42,8 @@ PHASE1_ESTIMATORS = ("mle", "map")
 PHASE1_PARENTS = ("discovered", "paper", "union")
 PRECISIONS = ("float32", "float64")
 MAP_BOUNDS = ("skip", "clip")
+# experiment.name is a component of the run and sweep directories (outputs/<name>/..., multirun/<name>/...).
+NAME_PATTERN = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._+,=-]{0,99}")
 # The number of spikes K is a static shape of every step (K swept-box tests per move), so a
 # degenerate fence (a tiny env.spike_gap along a long barrier) would compile a huge program.
 MAX_SPIKES = 1000
@@ -232,13 +238,19 @@ def moved_sweep(overrides) -> str | None:
 
 
 def register_configs() -> None:
-    """Register the schema in Hydra's ConfigStore as ``config_schema`` (used by conf/config.yaml)
-    and the ``acslwl_or`` resolver (``hydra.run.dir`` is ``output.dir`` when it is set)."""
+    """Register the schema in Hydra's ConfigStore as ``config_schema`` (used by conf/config.yaml),
+    the ``acslwl_or`` resolver (``hydra.run.dir`` is ``output.dir`` when it is set) and the
+    ``acslwl_dirname`` resolver (``${acslwl_dirname:${hydra.job.override_dirname}}``, the default
+    ``hydra.sweep.subdir``: the overrides as one path component,
+    :func:`acslwl_jax.output.store.path_component`)."""
     from hydra.core.config_store import ConfigStore
     from omegaconf import OmegaConf
 
+    from acslwl_jax.output.store import path_component
+
     ConfigStore.instance().store(name="config_schema", node=Config)
     OmegaConf.register_new_resolver("acslwl_or", _first_set, replace=True)
+    OmegaConf.register_new_resolver("acslwl_dirname", path_component, replace=True)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -271,6 +283,14 @@ def _interval(key, value, lo, hi, lo_open=False, hi_open=False):
 def _positive_int(key, value, minimum=1):
     _check(isinstance(value, int) and not isinstance(value, bool) and value >= minimum, key, value,
            f"must be an integer >= {minimum}")
+
+
+def check_name(key: str, value: Any) -> None:
+    """A configuration value used as a directory name (``experiment.name``): one plain path
+    component (:data:`NAME_PATTERN`: no ``/``, no leading dot, so never ``..``), else ConfigError."""
+    _check(isinstance(value, str) and NAME_PATTERN.fullmatch(value) is not None, key, value,
+           "must be a plain directory name: 1 to 100 letters, digits and . _ - + = , not starting with "
+           "'.' (no '/', no '..')")
 
 
 def _choice(key, value, choices):
@@ -390,6 +410,7 @@ def _validate(cfg: Config) -> None:
     _interval("em.tie_lr", em.tie_lr, 0.0, 10.0, lo_open=True)
 
     ex = cfg.experiment
+    check_name("experiment.name", ex.name)
     _positive_int("experiment.n_seeds", ex.n_seeds)
     _check(isinstance(ex.seed, int) and 0 <= ex.seed < 2**31, "experiment.seed", ex.seed,
            "must be an integer in [0, 2^31)")
@@ -425,9 +446,73 @@ def _validate(cfg: Config) -> None:
     _positive_int("output.trace_seeds", out.trace_seeds, minimum=0)
 
 
+_TYPE_TEXT = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+_PLURAL = {bool: "booleans", int: "integers", float: "numbers", str: "strings"}
+
+
+def _typed(key: str, value: Any, tp: Any) -> Any:
+    """``value`` checked against the schema type ``tp`` and converted as the CLI's OmegaConf schema
+    converts it (an integer for a float field becomes a float; a tuple a list). A bool is not an
+    integer or a number here (Python's ``True == 1``), a string is not a number: the same values the
+    CLI rejects are rejected here, with one ConfigError naming the key."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        tp = args[0]
+    if typing.get_origin(tp) is list:
+        (item,) = typing.get_args(tp)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(key, value, f"must be a list of {_PLURAL[item]} (got {type(value).__name__})")
+        return [_typed(f"{key}[{i}]", v, item) for i, v in enumerate(value)]
+    is_bool = isinstance(value, bool) or getattr(getattr(value, "dtype", None), "kind", "") == "b"  # numpy's too
+    if tp is bool:
+        ok = is_bool
+    elif tp is int:
+        ok = isinstance(value, numbers.Integral) and not is_bool
+    elif tp is float:
+        ok = isinstance(value, numbers.Real) and not is_bool
+    else:
+        ok = isinstance(value, tp)
+    if not ok:
+        raise ConfigError(key, value, f"must be {_TYPE_TEXT.get(tp, tp.__name__)} (got {type(value).__name__})")
+    return tp(value) if tp in (bool, int, float) else value
+
+
+def type_error(key: str, value: Any) -> ConfigError | None:
+    """The ConfigError :func:`load_config` gives ``value`` at the dotted ``key`` for its type (e.g.
+    ``experiment.seed``, ``env.target[1]``), or None when the key is unknown or the type is right.
+    The CLI reports Hydra's type errors with it, so that ``acslwl-run experiment.seed=true`` and
+    ``run(config={"experiment": {"seed": True}})`` give the same line."""
+    match = re.fullmatch(r"([\w.]+?)(?:\[(\d+)\])?", key)
+    if match is None:
+        return None
+    node: Any = Config
+    *groups, leaf = match.group(1).split(".")
+    for part in groups:
+        hints = typing.get_type_hints(node) if dataclasses.is_dataclass(node) else {}
+        node = hints.get(part)
+        if node is None or not dataclasses.is_dataclass(node):
+            return None
+    tp = typing.get_type_hints(node).get(leaf) if dataclasses.is_dataclass(node) else None
+    if tp is None or dataclasses.is_dataclass(tp):
+        return None
+    if match.group(2) is not None:
+        if typing.get_origin(tp) is not list:
+            return None
+        (tp,) = typing.get_args(tp)
+    try:
+        _typed(key, value, tp)
+    except ConfigError as err:
+        return err
+    return None
+
+
 def _build(schema: type, data: Mapping[str, Any], prefix: str) -> Any:
-    """Instantiate ``schema`` from a nested mapping; unknown keys are errors."""
+    """Instantiate ``schema`` from a nested mapping; unknown keys and values of the wrong type
+    (:func:`_typed`) are errors."""
     fields = {f.name: f for f in dataclasses.fields(schema)}
+    hints = typing.get_type_hints(schema)
     kwargs = {}
     for key, value in data.items():
         if key not in fields:
@@ -436,14 +521,13 @@ def _build(schema: type, data: Mapping[str, Any], prefix: str) -> Any:
             close = difflib.get_close_matches(str(key), list(fields), n=1, cutoff=0.75)
             hint = f"did you mean {prefix}{close[0]}? " if close else ""
             raise ConfigError(f"{prefix}{key}", value, f"unknown key; {hint}allowed: {', '.join(fields)}")
-        sub = fields[key].type
-        sub = globals().get(sub, sub) if isinstance(sub, str) else sub
+        sub = hints[key]
         if dataclasses.is_dataclass(sub):
             if not isinstance(value, Mapping):
                 raise ConfigError(f"{prefix}{key}", value, "must be a group of keys")
             kwargs[key] = _build(sub, value, f"{prefix}{key}.")
         else:
-            kwargs[key] = list(value) if isinstance(value, list | tuple) else value
+            kwargs[key] = _typed(f"{prefix}{key}", value, sub)
     return schema(**kwargs)
 
 
