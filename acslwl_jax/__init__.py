@@ -29,7 +29,9 @@ _API = {"run": "acslwl_jax.api", "RunResult": "acslwl_jax.api", "load_run": "acs
         "load_sweep": "acslwl_jax.api", "aggregate_sweep": "acslwl_jax.api", "write_aggregate": "acslwl_jax.api",
         "compare": "acslwl_jax.api", "compare_sweep": "acslwl_jax.api", "format_comparison": "acslwl_jax.api",
         "load_config": "acslwl_jax.config", "Config": "acslwl_jax.config", "ConfigError": "acslwl_jax.config",
-        "load_study": "acslwl_jax.study"}
+        "load_study": "acslwl_jax.study",
+        # what load_run / RunResult.save (a run directory) and load_sweep / aggregate_sweep raise
+        "RunError": "acslwl_jax.api", "AggregateError": "acslwl_jax.api"}
 # Modules that are part of the public API: ``acslwl_jax.claims`` scores the paper's claims (SPEC §7).
 _MODULES = {"claims": "acslwl_jax.output.claims"}
 

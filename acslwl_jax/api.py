@@ -564,18 +564,21 @@ def save_run(result: RunResult, directory: os.PathLike, overwrite: bool = False)
 
 
 def run_directory(cfg: Config, directory: os.PathLike, overrides: Sequence[str] = (), *,
-                  progress: Any = None, hydra_files: Mapping[str, str] | None = None):
+                  progress: Any = None, hydra_files: Mapping[str, str] | None = None,
+                  edge_files: Sequence[str] = ()):
     """One ``acslwl-run`` job: :func:`run` into a run directory under its protocol (one owner, staged
-    files, ``DONE`` last, a resume checked against the configuration hash), with the memory, disk
-    and writability checks before anything is traced (:mod:`acslwl_jax.preflight`). With
-    ``experiment.chunk_size > 0`` phase 2 streams its rows and CPT shards (``cpts/part-*.npz``) to
-    disk chunk by chunk. Prints nothing.
+    files, ``DONE`` last, a resume checked against the configuration hash and the manifest), with the
+    ownership, memory, input-file, disk and writability checks before anything is traced
+    (:mod:`acslwl_jax.preflight`). With ``experiment.chunk_size > 0`` phase 2 streams its rows and
+    CPT shards (``cpts/part-*.npz``) to disk chunk by chunk. Prints nothing.
 
     Args:
       cfg: a validated configuration; directory: the run directory.
       overrides: the command line's overrides (recorded in run.json).
       progress: as in :func:`run` (the CLI passes a :class:`acslwl_jax.progress.Progress`).
       hydra_files: ``{name: YAML text}`` written to ``.hydra/`` with the job's files.
+      edge_files: names of files the caller's framework writes into the directory (Hydra's job log):
+        allowed there, never removed (:class:`acslwl_jax.output.store.RunDirectory`).
 
     Returns:
       ``(summary, info)``, or None when the directory is finished with this configuration
@@ -583,51 +586,87 @@ def run_directory(cfg: Config, directory: os.PathLike, overrides: Sequence[str] 
 
     Raises:
       ConfigError: the run does not fit the machine's memory; a bad ``agent.cpt_file``.
-      RunError: not writable, no free space, in use by another run, or finished with another
-        configuration (or with any, under ``output.resume=false``).
+      RunError: the directory holds entries this engine did not write (nothing is touched); not
+        writable, no free space, in use by another run, finished with another configuration (or
+        with any, under ``output.resume=false``), finished but damaged; an operating-system error
+        while the job wrote (``RunWriteError``: no space left, ...; nothing committed).
     """
-    from acslwl_jax import preflight
+    from acslwl_jax import params, preflight
     from acslwl_jax.output import store
 
     out = pathlib.Path(directory)
-    preflight.check_memory(cfg)  # before the directory is touched: a pure configuration check
-    with store.RunDirectory(out, config_to_dict(cfg), resume=cfg.output.resume, wait=cfg.output.wait) as rd:
-        if rd.finished:
-            return None
-        preflight.check_disk(cfg, out)
-        stream_dir = rd.staging if cfg.experiment.chunk_size > 0 else None
-        result = _run(cfg, list(overrides), progress, stream_dir=stream_dir)
-        write_files(result, rd.staging)
-        for name, text in (hydra_files or {}).items():
-            store.atomic_write_bytes(rd.staging / ".hydra" / name, text.encode())
-        rd.commit({"n_seeds": result.summary["n_seeds"]})
+    # Before anything is touched, validated or compiled: a directory holding entries this engine did
+    # not write is refused (and checked again under the lock).
+    store.check_owned(out, edge_files)
+    preflight.check_memory(cfg)  # pure configuration checks
+    if cfg.agent.initial_ddn == "file":
+        params.read_prior_arrays(cfg.agent.cpt_file)  # headers, then arrays, before the directory is locked
+    try:
+        with store.RunDirectory(out, config_to_dict(cfg), resume=cfg.output.resume, wait=cfg.output.wait,
+                                edge_files=edge_files) as rd:
+            if rd.finished:
+                return None
+            preflight.check_disk(cfg, out)
+            stream_dir = rd.staging if cfg.experiment.chunk_size > 0 else None
+            result = _run(cfg, list(overrides), progress, stream_dir=stream_dir)
+            write_files(result, rd.staging)
+            for name, text in (hydra_files or {}).items():
+                store.atomic_write_bytes(rd.staging / ".hydra" / name, text.encode())
+            rd.commit({"n_seeds": result.summary["n_seeds"]})
+    except OSError as err:  # ENOSPC, EIO, ...: the job's FAILED is written (best effort), no DONE
+        raise store.write_error(out, err) from None
     return result.summary, result.info
 
 
-def load_run(directory: os.PathLike) -> RunResult:
+def _read_file(d: pathlib.Path, name: str, read: Callable[[pathlib.Path], Any]) -> Any:
+    """``read(d / name)``; a missing or unreadable file is one :class:`RunError` line naming it."""
+    path = d / name
+    try:
+        return read(path)
+    except FileNotFoundError:
+        raise RunError(f"{d} holds DONE but lacks {name}: the directory is damaged") from None
+    except Exception as err:  # noqa: BLE001 - any unreadable file is reported the same way
+        text = str(err).splitlines()[0] if str(err) else ""
+        raise RunError(f"cannot read {path}: {type(err).__name__}: {text}") from None
+
+
+def load_run(directory: os.PathLike, verify: bool = True) -> RunResult:
     """A saved run directory back as a :class:`RunResult` (the config re-validated from ``run.json``).
 
+    Args:
+      directory: a finished run directory.
+      verify: first check every file against ``DONE``'s manifest (sizes, then SHA-256:
+        :func:`acslwl_jax.output.store.check_done`); False reads the files unchecked.
+
     Raises:
-      RunError: the directory has no ``DONE`` or lacks one of its files.
+      RunError: the directory has no ``DONE``, is damaged (a file missing or changed since ``DONE``
+        was written: one line naming it), or a file is missing or unreadable.
     """
+    from acslwl_jax.output import store, stream
+
     d = pathlib.Path(directory)
     if not is_finished(d):
         raise RunError(f"{d} is not a finished run (no DONE)")
-    try:
-        info = json.loads((d / "run.json").read_text())
-        summary = json.loads((d / "summary.json").read_text())
-        seeds = pd.read_parquet(d / "seeds.parquet")
-        steps = pd.read_parquet(d / "steps.parquet")
-        from acslwl_jax.output import stream
+    if verify:
+        store.check_done(d)
 
-        cpts = stream.read_cpts(d)  # cpts.npz, or the shards cpts/part-*.npz of a streamed run
-    except FileNotFoundError as err:
-        raise RunError(f"{d} holds DONE but lacks {pathlib.Path(err.filename).name}") from None
+    def read_json(p):
+        return json.loads(p.read_text())
+
+    info = _read_file(d, "run.json", read_json)
+    summary = _read_file(d, "summary.json", read_json)
+    seeds = _read_file(d, "seeds.parquet", pd.read_parquet)
+    steps = _read_file(d, "steps.parquet", pd.read_parquet)
+    cpts_name = "cpts.npz" if (d / "cpts.npz").is_file() else stream.CPT_DIR
+    # cpts.npz, or the shards cpts/part-*.npz of a streamed run
+    cpts = _read_file(d, cpts_name, lambda p: stream.read_cpts(d))
     phase1 = None
     if (d / "phase1.json").is_file():
-        phase1 = Phase1Tables(pd.read_parquet(d / "phase1_edges.parquet"),
-                              json.loads((d / "phase1.json").read_text()))
-    control = pd.read_parquet(d / "control.parquet") if (d / "control.parquet").is_file() else None
+        phase1 = Phase1Tables(_read_file(d, "phase1_edges.parquet", pd.read_parquet),
+                              _read_file(d, "phase1.json", read_json))
+    control = _read_file(d, "control.parquet", pd.read_parquet) if (d / "control.parquet").is_file() else None
+    if not isinstance(info, dict) or not isinstance(info.get("config"), dict):
+        raise RunError(f"{d / 'run.json'} holds no configuration")
     return RunResult(load_config(info["config"]), seeds, steps, summary, cpts, phase1, info, control)
 
 
@@ -666,8 +705,17 @@ def _config_column(values: Sequence[Any], lengths: np.ndarray) -> pd.Series:
     return pd.Series(job.take(np.repeat(np.arange(len(values)), lengths)), dtype=dtype)
 
 
-def load_sweep(directory: os.PathLike) -> pd.DataFrame:
+def load_sweep(directory: os.PathLike, verify: bool = True) -> pd.DataFrame:
     """Every finished job's ``seeds`` rows under ``directory``, with the job's resolved configuration.
+
+    The jobs are those :func:`acslwl_jax.output.aggregate.aggregate_directory` counts: with Hydra's
+    ``multirun.yaml`` exactly the sweep's jobs (stray directories are left out and listed), and one
+    job per configuration (a second job with the same configuration hash is left out and listed).
+
+    Args:
+      directory: a sweep directory, a directory of sweeps, or a run directory.
+      verify: check every finished job against its ``DONE`` manifest first (sizes, then SHA-256);
+        a damaged job is an error naming the file. False reads the files unchecked.
 
     Returns:
       one row per (job, seed, epoch): ``job`` (the job directory relative to ``directory``), the
@@ -680,10 +728,12 @@ def load_sweep(directory: os.PathLike) -> pd.DataFrame:
       (:func:`acslwl_jax.config.effective_values`: ``surprise.detect_threshold_effective`` = 1 - alpha/2
       where the threshold is null, ``experiment.control_effective``), so
       ``groupby("surprise.detect_threshold_effective")`` keeps every job. ``df.attrs["unfinished"]``
-      lists the jobs without ``DONE`` (skipped); ``df.attrs["root"]`` is ``directory``.
+      lists the jobs without ``DONE`` (skipped), ``df.attrs["stray"]`` the finished directories
+      ``multirun.yaml`` does not list, ``df.attrs["duplicates"]`` the jobs left out as a repeated
+      configuration (``{"job", "same_as"}``); ``df.attrs["root"]`` is ``directory``.
 
     Raises:
-      AggregateError: no finished job, or a job's files are unreadable.
+      AggregateError: no finished job, a damaged job, or a job's files are unreadable.
     """
     from acslwl_jax.config import EFFECTIVE_SUFFIX, effective_values
     from acslwl_jax.output import aggregate as agg
@@ -691,12 +741,11 @@ def load_sweep(directory: os.PathLike) -> pd.DataFrame:
     root = pathlib.Path(directory)
     if not root.is_dir():
         raise AggregateError(f"{root} is not a directory")
-    finished, unfinished = agg.find_jobs(root)
-    if not finished:
+    jobs = agg.select_jobs(root, verify=verify)
+    if not jobs.counted:
         raise AggregateError(f"no finished job (a directory holding DONE) under {root}")
     frames, configs = [], []
-    for path in finished:
-        seeds, info = agg._read_job(path)
+    for path, seeds, info in jobs.counted:
         raw = info.get("config") or {}
         config = _flatten(raw)
         try:
@@ -715,49 +764,55 @@ def load_sweep(directory: os.PathLike) -> pd.DataFrame:
     keys = list(dict.fromkeys(k for c in configs for k in c))
     columns = {k: _config_column([c.get(k) for c in configs], lengths) for k in keys}
     df = pd.concat([df, pd.DataFrame(columns, index=df.index)], axis=1)
-    df.attrs["unfinished"] = [p.relative_to(root).as_posix() for p in unfinished]
+    df.attrs["unfinished"] = [p.relative_to(root).as_posix() for p in jobs.unfinished]
+    df.attrs["stray"] = jobs.stray
+    df.attrs["duplicates"] = jobs.duplicates
     df.attrs["root"] = str(root)
     return df
 
 
-def aggregate_sweep(directory: os.PathLike) -> pd.DataFrame:
-    """The sweep's aggregate table, one row per (finished job, epoch): rates with Wilson intervals,
+def aggregate_sweep(directory: os.PathLike, verify: bool = True) -> pd.DataFrame:
+    """The sweep's aggregate table, one row per (counted job, epoch): rates with Wilson intervals,
     behaviour means and claim verdicts (:func:`acslwl_jax.output.aggregate.aggregate_table`). Reads
-    only: nothing is written (:func:`write_aggregate` writes the table and its figures)."""
+    only: nothing is written (:func:`write_aggregate` writes the table and its figures). With
+    ``verify`` (default) every job is first checked against its ``DONE`` manifest (a damaged job is an
+    :class:`AggregateError` naming the file); ``verify=False`` reads the files unchecked."""
     from acslwl_jax.output import aggregate as agg
 
-    return agg.aggregate_table(directory)
+    return agg.aggregate_table(directory, verify=verify)
 
 
-def write_aggregate(directory: os.PathLike, out: os.PathLike | None = None, figures: bool = True
-                    ) -> pd.DataFrame:
+def write_aggregate(directory: os.PathLike, out: os.PathLike | None = None, figures: bool = True,
+                    verify: bool = True) -> pd.DataFrame:
     """:func:`aggregate_sweep`, written: the table to ``out`` (default ``DIRECTORY/aggregate.parquet``)
     and, with ``figures``, the sweep's figures to ``figures/`` beside it (what ``acslwl-aggregate``
     and the end of ``acslwl-run -m`` do; :func:`acslwl_jax.output.aggregate.aggregate_directory`).
     Returns the table; ``df.attrs["out"]`` and ``df.attrs["figures"]`` name the files written."""
     from acslwl_jax.output import aggregate as agg
 
-    return agg.aggregate_directory(directory, out=out, figures=figures)
+    return agg.aggregate_directory(directory, out=out, figures=figures, verify=verify)
 
 
 # ----------------------------------------------------------------------------------------------
 # Comparing configurations
 
 
-def _read_tables(directory: pathlib.Path) -> tuple[pd.DataFrame, dict, pd.DataFrame | None]:
-    """``seeds.parquet``, ``summary.json`` and ``control.parquet`` (or None) of a finished run."""
+def _read_tables(directory: pathlib.Path, verify: bool = True) -> tuple[pd.DataFrame, dict, pd.DataFrame | None]:
+    """``seeds.parquet``, ``summary.json`` and ``control.parquet`` (or None) of a finished run, first
+    checked against its ``DONE`` manifest (``verify``)."""
+    from acslwl_jax.output import store
+
     if not is_finished(directory):
         raise RunError(f"{directory} is not a finished run (no DONE)")
-    try:
-        seeds = pd.read_parquet(directory / "seeds.parquet")
-        summary = json.loads((directory / "summary.json").read_text())
-    except FileNotFoundError as err:
-        raise RunError(f"{directory} holds DONE but lacks {pathlib.Path(err.filename).name}") from None
+    if verify:
+        store.check_done(directory)
+    seeds = _read_file(directory, "seeds.parquet", pd.read_parquet)
+    summary = _read_file(directory, "summary.json", lambda p: json.loads(p.read_text()))
     control = directory / "control.parquet"
-    return seeds, summary, pd.read_parquet(control) if control.is_file() else None
+    return seeds, summary, _read_file(directory, "control.parquet", pd.read_parquet) if control.is_file() else None
 
 
-def _sample(run: Any, label: str | None, index: int):
+def _sample(run: Any, label: str | None, index: int, verify: bool = True):
     """A :class:`acslwl_jax.output.compare.Sample` from a RunResult, a run directory or sweep rows."""
     from acslwl_jax.output.compare import Sample
 
@@ -783,14 +838,14 @@ def _sample(run: Any, label: str | None, index: int):
         return Sample(label or name, run, summary, control)
     if isinstance(run, str | os.PathLike):
         d = pathlib.Path(run)
-        seeds, summary, control = _read_tables(d)
+        seeds, summary, control = _read_tables(d, verify)
         return Sample(label or str(d), seeds, summary, control)
     raise TypeError(f"cannot compare a {type(run).__name__}: give RunResults, run directories or sweep rows "
                     "(a load_sweep DataFrame of one job)")
 
 
 def compare(a: Any, b: Any, *others: Any, labels: Sequence[str] | None = None,
-            epochs: Sequence[int] | None = None) -> pd.DataFrame:
+            epochs: Sequence[int] | None = None, verify: bool = True) -> pd.DataFrame:
     """Compare configurations: every metric of ``b`` (and of each of ``others``) against the baseline ``a``.
 
     Per metric (detection rates, related-set shares, final structures, bumps and reach per epoch,
@@ -806,6 +861,8 @@ def compare(a: Any, b: Any, *others: Any, labels: Sequence[str] | None = None,
       labels: names of the runs in the table (default: the overrides of a RunResult, the directory,
         the job).
       epochs: the epochs whose per-epoch metrics are compared (default: every epoch both have).
+      verify: check a run directory against its ``DONE`` manifest before reading it (a damaged one
+        is a :class:`RunError` naming the file); False reads it unchecked.
 
     Returns:
       one row per (comparison, metric): :data:`acslwl_jax.output.compare.COLUMNS`;
@@ -817,12 +874,12 @@ def compare(a: Any, b: Any, *others: Any, labels: Sequence[str] | None = None,
     labels = list(labels) if labels is not None else [None] * len(runs)
     if len(labels) != len(runs):
         raise ValueError(f"{len(labels)} labels for {len(runs)} runs")
-    samples = [_sample(r, lab, i) for i, (r, lab) in enumerate(zip(runs, labels, strict=True))]
+    samples = [_sample(r, lab, i, verify) for i, (r, lab) in enumerate(zip(runs, labels, strict=True))]
     return compare_lib.compare_samples(samples[0], samples[1:], epochs)
 
 
-def compare_sweep(directory: os.PathLike, baseline: str | None = None, epochs: Sequence[int] | None = None
-                  ) -> pd.DataFrame:
+def compare_sweep(directory: os.PathLike, baseline: str | None = None, epochs: Sequence[int] | None = None,
+                  verify: bool = True) -> pd.DataFrame:
     """Every finished job of a sweep against one of them (:func:`compare`, Holm's correction across all
     the sweep's comparisons).
 
@@ -831,8 +888,9 @@ def compare_sweep(directory: os.PathLike, baseline: str | None = None, epochs: S
       baseline: the job (its directory relative to ``directory``) the others are compared with;
         default the first job in sorted order.
       epochs: as in :func:`compare`.
+      verify: as in :func:`load_sweep`.
     """
-    runs = load_sweep(directory)
+    runs = load_sweep(directory, verify=verify)
     jobs = sorted(runs.job.unique())
     if len(jobs) < 2:
         raise AggregateError(f"{directory} holds {len(jobs)} finished job(s); a comparison needs two")

@@ -55,36 +55,16 @@ def parallel_jobs(n_jobs: Any, cpus: int) -> int:
 def colliding_job_dirs(config) -> dict[str, int]:
     """Job directory names that several jobs of a basic-sweeper sweep would share.
 
-    Only with the default ``hydra.sweep.subdir`` (``${hydra.job.override_dirname}``), whose
-    ``exclude_keys`` (``experiment.seed``, ``output.*`` flags, ...) can map different jobs to one
-    name. Returns ``{name: number of jobs}`` for the names used more than once (empty if none, or
-    when the sweep cannot be expanded here).
+    Only with a ``hydra.sweep.subdir`` from ``hydra.job.override_dirname``
+    (:data:`acslwl_jax.output.aggregate.SUBDIRS`), whose ``exclude_keys`` (``experiment.seed``,
+    ``output.*`` flags, ...) can map different jobs to one name. Returns ``{name: number of jobs}``
+    for the names used more than once (empty if none, or when the sweep cannot be expanded here).
     """
-    from omegaconf import OmegaConf
+    from acslwl_jax.output import aggregate
 
-    try:
-        from hydra._internal.config_loader_impl import get_overrides_dirname
-        from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
-        from hydra.core.override_parser.overrides_parser import OverridesParser
-
-        hydra_cfg = config.hydra
-        subdir = OmegaConf.to_container(hydra_cfg.sweep, resolve=False).get("subdir")
-        if subdir != "${hydra.job.override_dirname}" or \
-                not str(hydra_cfg.sweeper.get("_target_", "")).endswith("BasicSweeper"):
-            return {}
-        params = [f"{k}={v}" for k, v in (hydra_cfg.sweeper.get("params") or {}).items()]
-        params += list(hydra_cfg.overrides.task)
-        parser = OverridesParser.create()
-        jobs = BasicSweeper.split_arguments(parser.parse_overrides(params), None)[0]
-        opts = hydra_cfg.job.config.override_dirname
-        exclude = list(opts.exclude_keys)
-        names: dict[str, int] = {}
-        for job in jobs:
-            name = get_overrides_dirname(parser.parse_overrides(job), exclude, opts.item_sep,
-                                         opts.kv_sep)
-            names[name] = names.get(name, 0) + 1
-    except Exception:  # noqa: BLE001 - a check that cannot run must not block the sweep
-        return {}
+    names: dict[str, int] = {}
+    for name in aggregate.sweep_job_names(config.hydra) or ():
+        names[name] = names.get(name, 0) + 1
     return {k: v for k, v in names.items() if v > 1}
 
 
@@ -161,6 +141,15 @@ class SweepCallback(Callback):
             return
 
     def on_multirun_start(self, config, **kwargs: Any) -> None:
+        from acslwl_jax.config import ConfigError, check_name
+
+        try:  # experiment.name is a component of the sweep's directory (multirun/<name>/<time>)
+            name = (config.get("experiment") or {}).get("name")
+            if name is not None:
+                check_name("experiment.name", name)
+        except ConfigError as err:
+            print(f"acslwl-run: error: {err}", file=sys.stderr, flush=True)
+            raise SystemExit(2) from None
         out_dir = (config.get("output") or {}).get("dir")
         sweep_dir = str(config.hydra.sweep.dir)
         if out_dir is not None and os.path.abspath(str(out_dir)) != os.path.abspath(sweep_dir):
@@ -176,7 +165,7 @@ class SweepCallback(Callback):
                   "of hydra.job.override_dirname, e.g. experiment.seed): the later ones would be "
                   "skipped as finished or overwrite each other. Name the key in the job "
                   "directories, e.g. "
-                  "'hydra.sweep.subdir=${hydra.job.override_dirname}_seed${experiment.seed}'",
+                  "'hydra.sweep.subdir=${acslwl_dirname:${hydra.job.override_dirname}}_seed${experiment.seed}'",
                   file=sys.stderr, flush=True)
             raise SystemExit(2)
         # The sweep directory exists before any job (a sweeper may write there before the launcher).

@@ -10,7 +10,9 @@ from __future__ import annotations
 import logging
 import os
 import pathlib
+import signal
 import sys
+import threading
 
 from acslwl_jax.config import ConfigError, load_config, moved_sweep, register_configs
 
@@ -21,6 +23,89 @@ log = logging.getLogger("acslwl_jax.run")
 def _fail(message: str, code: int = 2):
     print(f"acslwl-run: error: {message}", file=sys.stderr, flush=True)
     sys.exit(code)
+
+
+class RunLogHandler(logging.FileHandler):
+    """Hydra's job log (``<run dir>/acslwl-run.log``, ``hydra.job_logging.handlers.file``), opened
+    in append mode with ``O_NOFOLLOW``: a planted link in place of the log is never written through
+    (the run directory is refused before that: :func:`acslwl_jax.output.store.check_owned`)."""
+
+    def _open(self):
+        fd = os.open(self.baseFilename, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC,
+                     0o666)
+        return open(fd, self.mode, encoding=self.encoding, errors=self.errors)  # noqa: SIM115 - the handler owns it
+
+
+class _Interrupts:
+    """SIGINT / SIGTERM while ``acslwl-run`` runs: stop within moments, whatever the main thread does.
+
+    Python runs a signal handler only between bytecodes of the main thread, so during a long XLA
+    compile (C++) Ctrl-C used to wait for the compile (~30 s), then unwind through JAX and crash at
+    exit. Here CPython's C-level handler writes the signal number to a wakeup pipe (the Python-level
+    handler does nothing); a watcher thread reads it at once, gives up the run directory this process
+    owns (:func:`acslwl_jax.output.store.abort_active`: ``FAILED`` with reason ``interrupted``, no
+    ``DONE``), prints one line and ends the process with ``os._exit(128 + signal)`` (130 for SIGINT,
+    143 for SIGTERM), so no half-finished XLA work is unwound. The next run on the directory recovers
+    it (the lock dies with the process). Only in the main thread; elsewhere nothing changes.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self._installed = False
+
+    def __enter__(self) -> _Interrupts:
+        if threading.current_thread() is not threading.main_thread():
+            return self
+        self._read, self._write = os.pipe()
+        os.set_blocking(self._write, False)
+        self._old_fd = signal.set_wakeup_fd(self._write, warn_on_full_buffer=False)
+        self._old = {s: signal.signal(s, self._ignore) for s in self.SIGNALS}
+        self._installed = True
+        threading.Thread(target=self._watch, name="acslwl-interrupts", daemon=True).start()
+        return self
+
+    @staticmethod
+    def _ignore(signum, frame) -> None:  # the watcher thread acts; the main thread just carries on
+        return None
+
+    def _watch(self) -> None:
+        wanted = {int(s) for s in self.SIGNALS}
+        while True:
+            try:
+                data = os.read(self._read, 1)
+            except OSError:
+                return
+            if not data:
+                return
+            if data[0] in wanted:
+                self._stop(data[0])
+
+    @staticmethod
+    def _stop(signum: int) -> None:
+        from acslwl_jax.output import store
+
+        name = signal.Signals(signum).name
+        try:
+            marked = store.abort_active(f"interrupted by {name}")
+        except Exception:  # noqa: BLE001 - the process ends either way
+            marked = []
+        where = (f"{', '.join(map(str, marked))} marked FAILED (reason: interrupted), nothing committed; "
+                 "run the same command again to start over" if marked else
+                 "no unfinished run directory was being written")
+        try:
+            print(f"acslwl-run: interrupted by {name}: {where}", file=sys.stderr, flush=True)
+        finally:
+            os._exit(128 + signum)
+
+    def __exit__(self, *exc) -> None:
+        if not self._installed:
+            return
+        signal.set_wakeup_fd(self._old_fd)
+        for s, handler in self._old.items():
+            signal.signal(s, handler)
+        os.close(self._write)  # the watcher reads EOF and returns
+        self._installed = False
 
 
 def _hydra_files(dcfg, hydra_cfg) -> dict[str, str]:
@@ -47,17 +132,30 @@ def _hydra_main(dcfg) -> None:
     hydra_cfg = HydraConfig.get()
     runtime_dir = hydra_cfg.runtime.output_dir
     # In a sweep every job has its own directory (output.dir, when set, is the sweep's directory).
-    out_dir = runtime_dir if hydra_cfg.mode == RunMode.MULTIRUN else (cfg.output.dir or runtime_dir)
+    multirun = hydra_cfg.mode == RunMode.MULTIRUN
+    out_dir = runtime_dir if multirun else (cfg.output.dir or runtime_dir)
     overrides = list(hydra_cfg.overrides.task)
     from acslwl_jax import api
 
     out_dir = pathlib.Path(out_dir)
-    printer = _progress(cfg, hydra_cfg if hydra_cfg.mode == RunMode.MULTIRUN else None)
+    edge_files = [f"{hydra_cfg.job.name}.log"]  # Hydra's job log, opened when something is logged
+    if multirun:
+        sweep_dir = os.path.normpath(os.path.abspath(str(hydra_cfg.sweep.dir)))
+        job_dir = os.path.normpath(os.path.abspath(str(out_dir)))
+        if job_dir != sweep_dir and not job_dir.startswith(sweep_dir + os.sep):
+            _fail(f"the job directory {out_dir} (hydra.sweep.subdir={hydra_cfg.sweep.subdir}) is outside the "
+                  f"sweep directory {hydra_cfg.sweep.dir}: refusing to write there; keep '/' and '..' out of "
+                  "hydra.sweep.subdir (the default escapes them: ${acslwl_dirname:...})")
+        if job_dir == sweep_dir:  # a sweep without swept keys runs in the sweep directory itself
+            edge_files.append("multirun.yaml")
+    printer = _progress(cfg, hydra_cfg if multirun else None)
     try:
         done = api.run_directory(cfg, out_dir, overrides=overrides, progress=printer,
-                                 hydra_files=_hydra_files(dcfg, hydra_cfg))
+                                 hydra_files=_hydra_files(dcfg, hydra_cfg), edge_files=edge_files)
     except (ConfigError, store.RunDirError) as err:
         _fail(str(err))
+    except OSError as err:  # anything the run directory protocol did not already turn into one line
+        _fail(str(store.write_error(out_dir, err)))
     if done is None:
         # print, not log: a skipped job must not even open its directory's log file
         print(f"acslwl-run: {out_dir} is finished with this configuration (DONE, same config "
@@ -88,6 +186,19 @@ def _one_line(err: BaseException) -> str:
     return "; ".join(parts) or type(err).__name__
 
 
+def _type_error(err: BaseException):
+    """A value of the wrong type for the schema, as the same ConfigError the Python API raises
+    (:func:`acslwl_jax.config.type_error`), or None for any other error."""
+    from omegaconf.errors import ValidationError
+
+    from acslwl_jax.config import type_error
+
+    for e in (err, err.__cause__):
+        if isinstance(e, ValidationError) and getattr(e, "full_key", None):
+            return type_error(str(e.full_key), getattr(e, "value", None))
+    return None
+
+
 def _is_config_error(err: BaseException) -> bool:
     """An error of the command line or the composed configuration (not of the computation)."""
     from hydra.errors import HydraException
@@ -113,7 +224,8 @@ def _install_error_reporting() -> None:
             if os.environ.get("HYDRA_FULL_ERROR") == "1":
                 raise
             if _is_config_error(err):
-                _fail(_with_suggestions(_one_line(err)))
+                typed = _type_error(err)  # a wrong type: the Python API's ConfigError line
+                _fail(str(typed) if typed is not None else _with_suggestions(_one_line(err)))
             if isinstance(err, OSError) and err.filename is not None:
                 _fail(f"cannot create the run directory {err.filename}: {err.strerror}")
 
@@ -156,7 +268,8 @@ def run() -> None:
         _fail(moved)
     _install_error_reporting()
     main = hydra.main(version_base="1.3", config_path="conf", config_name="config")(_hydra_main)
-    main()
+    with _Interrupts():
+        main()
 
 
 def aggregate(argv: list[str] | None = None) -> None:
@@ -180,9 +293,13 @@ def aggregate(argv: list[str] | None = None) -> None:
                         help="output parquet (default: DIR/aggregate.parquet)")
     parser.add_argument("--no-figures", action="store_true",
                         help="do not draw the detection-rate figures")
+    parser.add_argument("--no-verify", action="store_true",
+                        help="read the jobs without checking them against their DONE manifest (sizes "
+                             "and SHA-256); by default a damaged job is an error naming the file")
     args = parser.parse_args(argv)
     try:
-        table = api.write_aggregate(pathlib.Path(args.directory), out=args.out, figures=not args.no_figures)
+        table = api.write_aggregate(pathlib.Path(args.directory), out=args.out, figures=not args.no_figures,
+                                    verify=not args.no_verify)
     except api.AggregateError as err:
         print(f"acslwl-aggregate: error: {err}", file=sys.stderr)
         sys.exit(2)
@@ -190,6 +307,15 @@ def aggregate(argv: list[str] | None = None) -> None:
     unfinished = table.attrs.get("unfinished") or []
     if unfinished:
         print(f"acslwl-aggregate: warning: {len(unfinished)} unfinished job(s) skipped (no DONE)",
+              file=sys.stderr)
+    stray = table.attrs.get("stray") or []
+    if stray:
+        print(f"acslwl-aggregate: warning: {len(stray)} stray director(ies) not counted (the sweep's "
+              f"multirun.yaml does not list them): {', '.join(stray[:5])}", file=sys.stderr)
+    duplicates = table.attrs.get("duplicates") or []
+    if duplicates:
+        print(f"acslwl-aggregate: warning: {len(duplicates)} job(s) not counted, the configuration of an "
+              "earlier job: " + ", ".join(f"{d['job']} (= {d['same_as']})" for d in duplicates[:5]),
               file=sys.stderr)
 
 
@@ -215,14 +341,17 @@ def compare(argv: list[str] | None = None) -> None:
     parser.add_argument("--significant", action="store_true",
                         help="print only the rows with Holm-corrected p < 0.05 and the changed verdicts")
     parser.add_argument("--csv", default=None, help="also write the table to this CSV file")
+    parser.add_argument("--no-verify", action="store_true",
+                        help="read the runs without checking them against their DONE manifest")
     args = parser.parse_args(argv)
     epochs = [int(e) for e in args.epochs.split(",")] if args.epochs else None
+    verify = not args.no_verify
     try:
         if len(args.runs) == 1:
-            table = api.compare_sweep(args.runs[0], baseline=args.baseline, epochs=epochs)
+            table = api.compare_sweep(args.runs[0], baseline=args.baseline, epochs=epochs, verify=verify)
         else:
             labels = args.labels.split(",") if args.labels else None
-            table = api.compare(*args.runs, labels=labels, epochs=epochs)
+            table = api.compare(*args.runs, labels=labels, epochs=epochs, verify=verify)
     except (api.RunError, api.AggregateError, ValueError) as err:
         print(f"acslwl-compare: error: {err}", file=sys.stderr)
         sys.exit(2)

@@ -157,7 +157,10 @@ ALLOWED: dict[str, Allowed] = {
     "em.tie_steps": Allowed("an integer in [1, 1000]", bad=(0, 1001, 2.5), good=(1, 30, 1000)),
     "em.tie_lr": _interval("(0, 10]", [0.0, -1.0, 11.0], [0.1, 1.0, 10.0]),
     # experiment
-    "experiment.name": Allowed("any string (it names the output directories)", checked="schema"),
+    "experiment.name": Allowed("a plain directory name: 1 to 100 letters, digits and `. _ - + = ,`, not "
+                               "starting with `.` (no `/`, no `..`: it names the output directories)",
+                               bad=("a/../../b", "..", ".hidden", "", "a/b", "x" * 101, 7),
+                               good=("default", "detour_search", "alpha-2026.01", "x" * 100)),
     "experiment.n_seeds": Allowed("an integer >= 1", bad=(0, -1, 2.5), good=(1, 16384)),
     "experiment.seed": Allowed("an integer in [0, 2^31)", bad=(-1, 2**31, 1.5),
                                good=(0, 2**31 - 1)),
@@ -412,9 +415,10 @@ def render() -> str:
         "| `hydra.output_subdir` | `null` | the job writes `.hydra/` itself, with its other files, so a "
         "skipped job's is never rewritten |",
         "| `hydra.job.name` | `acslwl-run` | the job's name (its log file) |",
-        "| `hydra.sweep.subdir` | `${hydra.job.override_dirname}` | one job's directory: its "
-        "overrides, without `experiment.seed`, `experiment.name`, `experiment.chunk_size`, "
-        "`output.*` flags, `hydra.launcher.n_jobs`, `sweep` and `logger` |",
+        "| `hydra.sweep.subdir` | `${acslwl_dirname:${hydra.job.override_dirname}}` | one job's directory: "
+        "its overrides as one path component (`/` in a value written `%2F`, `%` as `%25`), without "
+        "`experiment.seed`, `experiment.name`, `experiment.chunk_size`, `output.*` flags, "
+        "`hydra.launcher.n_jobs`, `sweep` and `logger` |",
         "| `hydra/launcher` | `basic` | `joblib` (parallel jobs on one machine, "
         "`hydra.launcher.n_jobs`), `slurm` (a cluster preset, needs hydra-submitit-launcher) |",
         "| `hydra.callbacks.sweep.aggregate` | `true` | aggregate the sweep directory when the "

@@ -12,7 +12,7 @@ from omegaconf import OmegaConf
 
 from acslwl_jax import cli
 from acslwl_jax.callbacks import SweepCallback, colliding_job_dirs, parallel_jobs
-from acslwl_jax.output import aggregate
+from acslwl_jax.output import aggregate, store
 from acslwl_jax.output.tables import SEED_COLUMNS
 
 Z = 1.959963984540054
@@ -44,15 +44,33 @@ def seeds_frame(n_seeds=10, n_epochs=2, detected=((7,), (3,)), related=None, str
     return pd.DataFrame(rows)
 
 
+def seal(path: pathlib.Path) -> pathlib.Path:
+    """Write DONE as a commit does (store.RunDirectory.commit): the manifest of the job's files and
+    run.json's configuration with its hash."""
+    config = json.loads((path / "run.json").read_text()).get("config") or {}
+    files = {k: v for k, v in store.manifest(path).items() if k not in (store.DONE, store.OWNED, store.LOCK)}
+    (path / store.DONE).write_text(json.dumps({"format": store.DONE_FORMAT, "config": config,
+                                               "config_hash": store.config_hash(config), "files": files}))
+    return path
+
+
 def make_job(path: pathlib.Path, overrides=(), seeds=None, done=True, name="study"):
+    """A job directory; its run.json's configuration holds the overrides' values (as a resolved
+    configuration would), so jobs with different overrides have different configurations."""
     path.mkdir(parents=True, exist_ok=True)
     (seeds if seeds is not None else seeds_frame()).to_parquet(path / "seeds.parquet")
-    run = {"config": {"experiment": {"name": name}}, "overrides": list(overrides),
-           "wall_time_s": 1.5, "seed_steps_per_s": 1000.0}
+    config: dict = {"experiment": {"name": name}}
+    for key, value in aggregate.parse_overrides(overrides).items():
+        *parents, leaf = key.split(".")
+        node = config
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    run = {"config": config, "overrides": list(overrides), "wall_time_s": 1.5, "seed_steps_per_s": 1000.0}
     (path / "run.json").write_text(json.dumps(run))
     (path / ".hydra").mkdir(exist_ok=True)
     if done:
-        (path / "DONE").write_text("{}")
+        seal(path)
     return path
 
 
@@ -169,6 +187,13 @@ def test_errors_are_clear(case, tmp_path):
             (job / "run.json").unlink()
         else:
             pd.DataFrame({"seed": [0], "epoch": [0]}).to_parquet(job / "seeds.parquet")
+        # Changed after DONE: the manifest check names the file first (issue 22) ...
+        name = "run.json" if "json" in case else "seeds.parquet"
+        with pytest.raises(aggregate.AggregateError, match=rf"j is damaged: {name} (has|is missing)"):
+            aggregate.aggregate_directory(root)
+        with pytest.raises(aggregate.AggregateError, match=match):  # ... and unchecked, the reader does
+            aggregate.aggregate_directory(root, verify=False)
+        return
     with pytest.raises(aggregate.AggregateError, match=match):
         aggregate.aggregate_directory(root)
 

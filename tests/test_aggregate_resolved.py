@@ -6,7 +6,7 @@ import pathlib
 import numpy as np
 import pandas as pd
 from omegaconf import OmegaConf
-from test_aggregate import make_job, seeds_frame
+from test_aggregate import make_job, seal, seeds_frame
 
 from acslwl_jax.config import config_to_dict, load_config
 from acslwl_jax.output import aggregate, plots, store
@@ -18,7 +18,7 @@ def resolved_job(path, overrides, **config):
     run = json.loads((path / "run.json").read_text())
     run["config"] = config_to_dict(load_config(overrides={"experiment.name": "alpha", **config}))
     (path / "run.json").write_text(json.dumps(run))
-    return path
+    return seal(path)
 
 
 def alpha_grid(root):
@@ -98,6 +98,7 @@ def test_seed_tables_with_a_dictionary_still_aggregate(tmp_path):
     path = tmp_path / "job"
     make_job(path)
     store.write_parquet(seeds_frame(), path / "seeds.parquet", table="seeds")
+    seal(path)
     df = aggregate.aggregate_directory(tmp_path, figures=False)
     assert np.allclose(df.rate_detected, [0.7, 0.3])
     assert isinstance(pd.read_parquet(path / "seeds.parquet"), pd.DataFrame)

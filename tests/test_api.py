@@ -114,6 +114,28 @@ def test_a_hand_built_invalid_config_gets_the_cli_error():
     assert "experiment.n_seeds" in line and ">= 1" in line
 
 
+def test_wrong_types_get_the_clis_one_line_error():
+    """Issue 22, item 7: run(config={"experiment": {"seed": True}}) was accepted and ran (a bool is an
+    int in Python); now the API and the CLI reject it with the same line, before anything compiles."""
+    with pytest.raises(ax.ConfigError) as err:
+        ax.run(config={"experiment": {"seed": True}})
+    assert str(err.value) == "invalid config value experiment.seed=True: must be an integer (got bool)"
+    proc = _cli("experiment.seed=true", timeout=120)
+    assert proc.returncode == 2 and proc.stderr.strip() == f"acslwl-run: error: {err.value}"
+    for config, key in (({"experiment": {"n_seeds": False}}, "experiment.n_seeds"),
+                        ({"experiment": {"n_seeds": 4.0}}, "experiment.n_seeds"),
+                        ({"surprise": {"alpha": True}}, "surprise.alpha"),
+                        ({"surprise": {"alpha": "0.05"}}, "surprise.alpha"),
+                        ({"output": {"figures": "yes"}}, "output.figures"),
+                        ({"env": {"target": [10.0, True]}}, "env.target[1]"),
+                        ({"world": {"parents": "BT"}}, "world.parents"),
+                        ({"agent": {"cpt_file": 3}}, "agent.cpt_file")):
+        with pytest.raises(ax.ConfigError) as err:
+            api.resolve(config)
+        assert err.value.key == key and "\n" not in str(err.value)
+    assert api.resolve({"surprise": {"alpha": 0.1}, "env": {"target": (9, 7.5)}}).env.target == [9.0, 7.5]
+
+
 def test_bad_override_and_unknown_group_are_config_errors():
     with pytest.raises(ax.ConfigError, match="surprise.alpha"):
         ax.run(overrides=["+sweep=tiny", "surprise.alpha=2"])

@@ -106,8 +106,8 @@ def make_job(path, overrides):
         "seed": [0, 1], "epoch": [0, 0], "steps": [10, 12], "bumps": [1, 2],
         "right_share": [0.5, 0.25], "related_set": ["BT", "none"],
         "structure_set": ["BT", "none"]}).to_parquet(path / "seeds.parquet")
-    (path / "run.json").write_text(json.dumps({"overrides": overrides, "config": {}}))
-    (path / "DONE").write_text("{}")
+    (path / "run.json").write_text(json.dumps({"overrides": overrides, "config": {"x": overrides}}))
+    (path / "DONE").write_text(json.dumps({"files": store.manifest(path)}))
 
 
 def test_aggregate_table_survives_a_crashed_rewrite(tmp_path, monkeypatch):

@@ -272,13 +272,19 @@ def test_resume_runs_only_the_unfinished_job(sweep, tmp_path):
 
 
 def test_failed_aggregation_is_loud_and_exits_2(sweep, tmp_path):
-    """Every job is finished (skipped on the re-launch), but one job's seeds.parquet was damaged
-    after its DONE, so the callback's aggregation fails."""
+    """Every job is finished (skipped on the re-launch), but the aggregate table cannot be written (a
+    directory holds its name), so the callback's aggregation fails. A job damaged after its DONE
+    stops the re-launch itself, with one line naming the file (resume checks DONE's manifest)."""
     src, _ = sweep
     sweep_dir = tmp_path / "damaged-sweep"
     shutil.copytree(src, sweep_dir)
-    (_jobs(sweep_dir)[0] / "seeds.parquet").write_bytes(b"not a parquet file")
+    (sweep_dir / "aggregate.parquet").unlink()
+    (sweep_dir / "aggregate.parquet").mkdir()
     proc = _acslwl_run(["-m", *SWEEP, f"hydra.sweep.dir={sweep_dir}"], cwd=tmp_path, timeout=120)
     assert proc.returncode == 2, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert "acslwl-run: error:" in proc.stderr and "aggregating" in proc.stderr
-    assert "cannot read" in proc.stderr and f"acslwl-aggregate {sweep_dir}" in proc.stderr
+    assert "cannot write" in proc.stderr and f"acslwl-aggregate {sweep_dir}" in proc.stderr
+    (_jobs(sweep_dir)[0] / "seeds.parquet").write_bytes(b"not a parquet file")
+    proc = _acslwl_run(["-m", *SWEEP, f"hydra.sweep.dir={sweep_dir}"], cwd=tmp_path, timeout=120)
+    assert proc.returncode == 2, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert f"acslwl-run: error: {_jobs(sweep_dir)[0]} is damaged: seeds.parquet has 18 bytes" in proc.stderr

@@ -11,7 +11,9 @@ hydra:
     dir: ${acslwl_or:${output.dir},outputs/${experiment.name}/${now:%Y-%m-%d_%H-%M-%S}}
   sweep:
     dir: ${acslwl_or:${output.dir},multirun/${experiment.name}/${now:%Y-%m-%d_%H-%M-%S}}
-    subdir: ${hydra.job.override_dirname}
+    # A job's directory is its overrides as ONE path component: a '/' in a value is written %2F
+    # (and '%' as %25), so no override value can put a job directory outside the sweep's.
+    subdir: ${acslwl_dirname:${hydra.job.override_dirname}}
   # The job writes .hydra/ itself, into its staging directory, so a finished job's .hydra/ is part
   # of its atomic commit and a skipped job's is never rewritten (store.RunDirectory).
   output_subdir: null
@@ -26,6 +28,8 @@ hydra:
       console:
         formatter: plain
       file:
+        # Opened with O_NOFOLLOW: a planted link in place of the log is never written through.
+        class: acslwl_jax.cli.RunLogHandler
         delay: true
     loggers:
       jax:

@@ -6,9 +6,16 @@ study directory holding several timestamps, or one run directory) for *jobs*: di
 error) are failed, directories that Hydra or a job started (``.hydra/``, ``run.json``, a staging
 directory, a temporary file, ...) without either are unfinished; failed and unfinished jobs are
 skipped and reported (``df.attrs["failed"]``, ``df.attrs["unfinished"]``, :func:`format_table`).
-When ``DIR`` holds Hydra's ``multirun.yaml``, the jobs the sweep defines but that have no directory
-at all are reported as ``df.attrs["missing"]``. It returns (and ``aggregate_directory(DIR)`` also
-writes to ``DIR/aggregate.parquet``) one row per (finished job, epoch):
+Where a sweep directory (``DIR`` or one below it) holds Hydra's ``multirun.yaml``, exactly the jobs
+it lists are counted: a finished directory it does not list is *stray*, reported
+(``df.attrs["stray"]``) and not counted, and the jobs the sweep defines but that have no directory
+at all are reported as ``df.attrs["missing"]``. A finished job whose resolved configuration hash
+(:func:`acslwl_jax.output.store.config_hash`) is that of a job before it (in path order) is a
+*duplicate*: the same numbers again, reported (``df.attrs["duplicates"]``) and not counted. Every
+counted job is first checked against its ``DONE`` manifest (sizes, then SHA-256); a damaged job is an
+:class:`AggregateError` naming the file (``verify=False`` reads the files unchecked). It returns (and
+``aggregate_directory(DIR)`` also writes to ``DIR/aggregate.parquet``) one row per (counted job,
+epoch):
 
 * ``job`` (the job's directory relative to ``DIR``), ``study`` (``experiment.name``), and one column
   per configuration key that a job overrode on the command line or that differs between jobs, with
@@ -51,6 +58,7 @@ every job). :func:`aggregate_table` computes the table without writing anything.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -68,7 +76,8 @@ AGGREGATE_FILE = "aggregate.parquet"
 DONE = "DONE"
 # Files whose presence marks a directory as a job (finished or not).
 JOB_MARKERS = (".hydra", "run.json", "seeds.parquet", "steps.parquet", "summary.json", "cpts.npz", "cpts",
-               store.JOURNAL)
+               store.JOURNAL, store.OWNED)
+SWEEP_FILE = "multirun.yaml"
 FAILED = store.FAILED
 # Keys that never become columns: where and how a job wrote its files.
 NOT_COLUMNS = ("output.", "experiment.name")
@@ -89,15 +98,16 @@ class AggregateError(RuntimeError):
 # Finding jobs
 
 
-def find_jobs(root: os.PathLike, failed: list[pathlib.Path] | None = None
-              ) -> tuple[list[pathlib.Path], list[pathlib.Path]]:
+def find_jobs(root: os.PathLike, failed: list[pathlib.Path] | None = None,
+              sweeps: list[pathlib.Path] | None = None) -> tuple[list[pathlib.Path], list[pathlib.Path]]:
     """Finished and unfinished job directories under ``root`` (recursively, sorted).
 
     A directory holding ``DONE`` is a finished job; one holding ``FAILED`` is a failed job (appended
     to ``failed`` when a list is given, else counted as unfinished); one holding any of
     :data:`JOB_MARKERS`, a staging directory or a temporary file of an atomic write but neither marker
     is unfinished. The walk does not descend into a job, nor into hidden directories (``.submitit``,
-    ``.hydra``).
+    ``.hydra``). The directories holding a ``multirun.yaml`` are appended to ``sweeps`` when a list
+    is given.
     """
     root = pathlib.Path(root)
     finished: list[pathlib.Path] = []
@@ -105,6 +115,8 @@ def find_jobs(root: os.PathLike, failed: list[pathlib.Path] | None = None
     for dirpath, dirnames, filenames in os.walk(root):
         here = pathlib.Path(dirpath)
         names = set(filenames) | set(dirnames)
+        if sweeps is not None and SWEEP_FILE in filenames:
+            sweeps.append(here)
         if DONE in filenames:
             finished.append(here)
             dirnames[:] = []
@@ -124,35 +136,109 @@ def find_jobs(root: os.PathLike, failed: list[pathlib.Path] | None = None
     return sorted(finished), sorted(unfinished)
 
 
-def expected_jobs(root: os.PathLike) -> list[str] | None:
-    """The job directory names (relative to ``root``) of the sweep whose ``multirun.yaml`` is in
-    ``root``, or None when they cannot be known here (no ``multirun.yaml``, another sweeper, or a
-    ``hydra.sweep.subdir`` other than the default ``${hydra.job.override_dirname}``)."""
-    path = pathlib.Path(root) / "multirun.yaml"
-    if not path.is_file():
-        return None
+#: ``hydra.sweep.subdir`` values whose job directory names this module can compute from a sweep's
+#: configuration: the default of ``conf/config.yaml`` (the override_dirname as one escaped path
+#: component, :func:`acslwl_jax.output.store.path_component`) and Hydra's own default.
+SUBDIRS = {"${acslwl_dirname:${hydra.job.override_dirname}}": store.path_component,
+           "${hydra.job.override_dirname}": str}
+
+
+def sweep_job_names(hydra_cfg) -> list[str] | None:
+    """The job directory names of a basic-sweeper sweep, one per job (repeats kept), from its
+    ``hydra`` configuration node; None when they cannot be computed here (another sweeper, a
+    ``hydra.sweep.subdir`` not in :data:`SUBDIRS`, or anything unexpected)."""
     try:
         from hydra._internal.config_loader_impl import get_overrides_dirname
         from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
         from hydra.core.override_parser.overrides_parser import OverridesParser
         from omegaconf import OmegaConf
 
-        cfg = OmegaConf.load(path)
-        hydra_cfg = cfg.hydra
         subdir = OmegaConf.to_container(hydra_cfg.sweep, resolve=False).get("subdir")
-        if subdir != "${hydra.job.override_dirname}" or \
-                not str(hydra_cfg.sweeper.get("_target_", "")).endswith("BasicSweeper"):
+        if subdir not in SUBDIRS or not str(hydra_cfg.sweeper.get("_target_", "")).endswith("BasicSweeper"):
             return None
         params = [f"{k}={v}" for k, v in (hydra_cfg.sweeper.get("params") or {}).items()]
         params += list(hydra_cfg.overrides.task)
         parser = OverridesParser.create()
         jobs = BasicSweeper.split_arguments(parser.parse_overrides(params), None)[0]
         opts = hydra_cfg.job.config.override_dirname
-        names = {get_overrides_dirname(parser.parse_overrides(job), list(opts.exclude_keys),
-                                       opts.item_sep, opts.kv_sep) for job in jobs}
-        return sorted(n or "." for n in names)  # "": the job runs in the sweep directory itself
+        return [SUBDIRS[subdir](get_overrides_dirname(parser.parse_overrides(job), list(opts.exclude_keys),
+                                                      opts.item_sep, opts.kv_sep)) for job in jobs]
     except Exception:  # noqa: BLE001 - a report that cannot be computed must not block the table
         return None
+
+
+def expected_jobs(root: os.PathLike) -> list[str] | None:
+    """The job directory names (relative to ``root``) of the sweep whose ``multirun.yaml`` is in
+    ``root``, or None when they cannot be known here (no ``multirun.yaml``, another sweeper, or a
+    ``hydra.sweep.subdir`` not in :data:`SUBDIRS`)."""
+    path = pathlib.Path(root) / SWEEP_FILE
+    if not path.is_file():
+        return None
+    try:
+        from omegaconf import OmegaConf
+
+        names = sweep_job_names(OmegaConf.load(path).hydra)
+    except Exception:  # noqa: BLE001 - a report that cannot be computed must not block the table
+        return None
+    return None if names is None else sorted({n or "." for n in names})  # "": the sweep directory itself
+
+
+@dataclasses.dataclass
+class Jobs:
+    """The jobs under a directory, as the aggregation counts them (:func:`select_jobs`)."""
+
+    counted: list  # [(job directory, seeds table, run.json)] of the finished jobs that count, in path order
+    unfinished: list[pathlib.Path]
+    failed: list[pathlib.Path]
+    stray: list[str]  # finished directories the multirun.yaml of their sweep does not list (relative)
+    duplicates: list[dict]  # {"job", "same_as"}: a finished job with the configuration of an earlier one
+    missing: list[str]  # jobs of a multirun.yaml without any directory (relative)
+    expected: list[str] | None  # the jobs of root's own multirun.yaml
+
+
+def select_jobs(root: os.PathLike, verify: bool = True) -> Jobs:
+    """The jobs under ``root`` that an aggregation counts (module docstring): finished, listed by the
+    ``multirun.yaml`` of their sweep where there is one, one per configuration hash, each checked
+    against its ``DONE`` manifest (``verify``) and read (:func:`_read_job`).
+
+    Raises:
+      AggregateError: a counted job is damaged or unreadable (one line naming the file).
+    """
+    root = pathlib.Path(root)
+    failed: list[pathlib.Path] = []
+    sweep_dirs: list[pathlib.Path] = []
+    finished, unfinished = find_jobs(root, failed=failed, sweeps=sweep_dirs)
+    listed = {d: expected_jobs(d) for d in sweep_dirs}
+
+    def rel(p: pathlib.Path, base: pathlib.Path = root) -> str:
+        return p.relative_to(base).as_posix() or "."
+
+    def is_stray(job: pathlib.Path) -> bool:
+        for sweep in (job, *job.parents):  # the nearest sweep directory above the job
+            if sweep in listed:
+                names = listed[sweep]
+                return names is not None and rel(job, sweep) not in names
+            if sweep == root:
+                return False
+        return False
+
+    seen = {rel(p) for p in finished + unfinished + failed}
+    missing = sorted(rel(d / n) for d, names in listed.items() for n in (names or ()) if rel(d / n) not in seen)
+    stray = [p for p in finished if is_stray(p)]
+    counted, duplicates, first_of = [], [], {}
+    for p in finished:
+        if p in stray:
+            continue
+        seeds, run = _read_job(p, verify=verify)
+        config = run.get("config")
+        key = store.config_hash(config) if isinstance(config, dict) and config else None
+        if key is not None and key in first_of:
+            duplicates.append({"job": rel(p), "same_as": rel(first_of[key])})
+            continue
+        if key is not None:
+            first_of[key] = p
+        counted.append((p, seeds, run))
+    return Jobs(counted, unfinished, failed, [rel(p) for p in stray], duplicates, missing, listed.get(root))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -226,7 +312,14 @@ def _normalise_column(values: list[Any]) -> pd.Series:
 # One job
 
 
-def _read_job(path: pathlib.Path) -> tuple[pd.DataFrame, dict]:
+def _read_job(path: pathlib.Path, verify: bool = True) -> tuple[pd.DataFrame, dict]:
+    """A finished job's seeds table and run.json, first checked against its ``DONE`` manifest
+    (``verify``: :func:`acslwl_jax.output.store.check_done`). Raises AggregateError (one line)."""
+    if verify:
+        try:
+            store.check_done(path)
+        except store.RunDirError as err:
+            raise AggregateError(str(err)) from None
     seeds_file, run_file = path / "seeds.parquet", path / "run.json"
     for f in (seeds_file, run_file):
         if not f.is_file():
@@ -349,11 +442,12 @@ def _shard_groups(jobs, rel) -> list[tuple[list, dict, pd.DataFrame]]:
     return groups
 
 
-def merge_shards(job_dirs: Iterable[os.PathLike]) -> tuple[pd.DataFrame, dict]:
+def merge_shards(job_dirs: Iterable[os.PathLike], verify: bool = True) -> tuple[pd.DataFrame, dict]:
     """One experiment run as seed-range shards -> its seeds table and run summary over all seeds.
 
     Args:
       job_dirs: finished job directories of the shards (any order; disjoint seed ranges).
+      verify: check each against its ``DONE`` manifest first (a damaged one is an error).
 
     Returns:
       ``(seeds, summary)``: the seeds tables concatenated in global seed order (identical to one
@@ -371,7 +465,7 @@ def merge_shards(job_dirs: Iterable[os.PathLike]) -> tuple[pd.DataFrame, dict]:
         d = pathlib.Path(d)
         if not (d / DONE).is_file():
             raise AggregateError(f"{d} is not a finished job (no DONE)")
-        seeds, _ = _read_job(d)
+        seeds, _ = _read_job(d, verify=verify)
         try:
             from acslwl_jax.output import stream
 
@@ -405,38 +499,38 @@ def merge_shards(job_dirs: Iterable[os.PathLike]) -> tuple[pd.DataFrame, dict]:
 # The directory
 
 
-def aggregate_table(path: os.PathLike) -> pd.DataFrame:
-    """Aggregate every finished job under ``path`` into one table (see the module docstring); reads
+def aggregate_table(path: os.PathLike, verify: bool = True) -> pd.DataFrame:
+    """Aggregate every counted job under ``path`` into one table (see the module docstring); reads
     only (:func:`aggregate_directory` also writes it).
 
     Args:
       path: a sweep directory, a directory of sweeps, or one run directory.
+      verify: check every counted job against its ``DONE`` manifest first (sizes, then SHA-256); a
+        damaged job is an error naming the file. False reads the files unchecked.
 
     Returns:
-      the table, one row per (finished job, epoch); ``df.attrs`` holds ``"finished"`` and
-      ``"unfinished"`` (job directories relative to ``path``), ``"failed"``, ``"missing"``,
-      ``"expected"`` and ``"swept"`` (swept override columns).
+      the table, one row per (counted job, epoch); ``df.attrs`` holds ``"finished"`` (the counted
+      jobs) and ``"unfinished"`` (job directories relative to ``path``), ``"failed"``, ``"missing"``,
+      ``"stray"``, ``"duplicates"`` (``{"job", "same_as"}``), ``"expected"`` and ``"swept"`` (swept
+      override columns).
 
     Raises:
-      AggregateError: ``path`` is not a directory, holds no finished job, or a finished job's
-        ``seeds.parquet`` / ``run.json`` is missing or unreadable.
+      AggregateError: ``path`` is not a directory, holds no finished job, or a counted job is
+        damaged or its ``seeds.parquet`` / ``run.json`` is missing or unreadable.
     """
     root = pathlib.Path(path)
     if not root.exists():
         raise AggregateError(f"{root} does not exist")
     if not root.is_dir():
         raise AggregateError(f"{root} is not a directory")
-    failed_dirs: list[pathlib.Path] = []
-    finished, unfinished = find_jobs(root, failed=failed_dirs)
-    expected = expected_jobs(root)
+    selected = select_jobs(root, verify=verify)
+    unfinished, missing, expected = selected.unfinished, selected.missing, selected.expected
 
     def rel(p: pathlib.Path) -> str:
         return p.relative_to(root).as_posix() or "."
 
-    failed = [{"job": rel(p), **(store.read_failed(p) or {})} for p in failed_dirs]
-    seen = {rel(p) for p in finished + unfinished + failed_dirs}
-    missing = [j for j in expected if j not in seen] if expected is not None else []
-    if not finished:
+    failed = [{"job": rel(p), **(store.read_failed(p) or {})} for p in selected.failed]
+    if not selected.counted:
         extra = (f"; {len(unfinished)} unfinished job(s) without DONE: "
                  + ", ".join(rel(p) for p in unfinished[:10])) if unfinished else ""
         if failed:
@@ -444,9 +538,13 @@ def aggregate_table(path: os.PathLike) -> pd.DataFrame:
                 f"{f['job']}: {f.get('error', '?')}: {f.get('message', '')}" for f in failed[:5])
         if missing:
             extra += f"; {len(missing)} job(s) of multirun.yaml never started"
+        if selected.stray:
+            extra += f"; {len(selected.stray)} finished director(ies) that multirun.yaml does not list: " + \
+                ", ".join(selected.stray[:10])
         raise AggregateError(f"no finished job (a directory holding DONE) under {root}{extra}")
 
-    jobs = [(p, *_read_job(p)) for p in finished]
+    jobs = selected.counted
+    finished = [p for p, _, _ in jobs]
     related_sets = sorted({s for _, seeds, _ in jobs for s in seeds.related_set.unique()})
     structure_sets = sorted({s for _, seeds, _ in jobs for s in seeds.structure_set.unique()})
     groups = _shard_groups(jobs, rel)
@@ -481,7 +579,8 @@ def aggregate_table(path: os.PathLike) -> pd.DataFrame:
         else:  # the claims of the experiment over all its shards' seeds
             from acslwl_jax.output import claims as claims_lib
 
-            meta.update(claims_lib.claim_columns(merge_shards([m[0] for m in members])[1]["claims"]))
+            merged = merge_shards([m[0] for m in members], verify=False)  # verified by select_jobs
+            meta.update(claims_lib.claim_columns(merged[1]["claims"]))
         for r in job_rows(seeds, related_sets, structure_sets):
             rows.append({**meta, **r})
             for k in keys:
@@ -496,12 +595,13 @@ def aggregate_table(path: os.PathLike) -> pd.DataFrame:
     df = df.sort_values(["job", "epoch"], kind="stable").reset_index(drop=True)
 
     df.attrs.update(finished=[rel(p) for p in finished], unfinished=[rel(p) for p in unfinished],
-                    failed=failed, missing=missing, expected=expected, swept=swept_columns(df))
+                    failed=failed, missing=missing, expected=expected, stray=selected.stray,
+                    duplicates=selected.duplicates, swept=swept_columns(df))
     return df
 
 
 def aggregate_directory(path: os.PathLike, out: os.PathLike | None = None,
-                        figures: bool = True) -> pd.DataFrame:
+                        figures: bool = True, verify: bool = True) -> pd.DataFrame:
     """:func:`aggregate_table`, written to ``out`` (default ``path/aggregate.parquet``) with the
     sweep's figures in ``figures/`` next to it (:func:`acslwl_jax.output.plots.sweep_figures`).
 
@@ -513,7 +613,7 @@ def aggregate_directory(path: os.PathLike, out: os.PathLike | None = None,
       AggregateError: as :func:`aggregate_table`, or the table or a figure cannot be written.
     """
     root = pathlib.Path(path)
-    df = aggregate_table(root)
+    df = aggregate_table(root, verify=verify)
     out_path = pathlib.Path(out) if out is not None else root / AGGREGATE_FILE
     try:
         store.write_parquet(df, out_path)
@@ -523,6 +623,9 @@ def aggregate_directory(path: os.PathLike, out: os.PathLike | None = None,
     if figures:
         from acslwl_jax.output import plots
 
+        if (out_path.parent / "figures").is_symlink():  # never written through a planted link
+            raise AggregateError(f"{out_path.parent / 'figures'} is a symbolic link: refusing to write the "
+                                 "figures through it; remove it or pass figures=False (--no-figures)")
         try:
             written = [str(f) for f in plots.sweep_figures(df, out_path.parent / "figures")]
         except Exception as err:  # noqa: BLE001
@@ -580,4 +683,14 @@ def format_table(df: pd.DataFrame) -> str:
     if missing:
         lines.append(f"{len(missing)} job(s) of the sweep (multirun.yaml) never started:")
         lines.extend(f"  {m}" for m in missing)
+    stray = attrs.get("stray") or []
+    if stray:
+        lines.append(f"{len(stray)} finished director(ies) not counted: the sweep's multirun.yaml does not "
+                     "list them (stray):")
+        lines.extend(f"  {s}" for s in stray)
+    duplicates = attrs.get("duplicates") or []
+    if duplicates:
+        lines.append(f"{len(duplicates)} job(s) not counted: the same configuration as an earlier job "
+                     "(the same numbers again):")
+        lines.extend(f"  {d['job']} (same configuration as {d['same_as']})" for d in duplicates)
     return "\n".join(lines)

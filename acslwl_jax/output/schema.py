@@ -345,7 +345,11 @@ A run directory (`output.dir`, or one job of a sweep) is written whole or not at
 (`acslwl_jax/output/store.py`): while a job runs, its files are written into `.staging-<pid>/`, and
 moved into place at the end with `DONE` last. A directory holding `DONE` holds exactly one job's
 files; a directory without it is unfinished (or failed, with `FAILED`) and is cleaned and re-run by
-the next job that uses it.
+the next job that uses it. The engine never touches what it did not write: the next job removes only
+its staging directories, its temporary files, its `FAILED` and the entries named in `.owned`; a
+directory holding anything else (a `figures/` of your own, a link named `.lock`) is refused with one
+line naming it, exit status 2, before anything in it is changed. No file is written through a
+symbolic link.
 
 | file | what it holds |
 |---|---|
@@ -360,7 +364,8 @@ the next job that uses it.
 | `figures/*.png` | with `output.figures=true` |
 | `.hydra/` | Hydra's composed `config.yaml`, `hydra.yaml`, `overrides.yaml` of the job |
 | `DONE` | JSON: the manifest (size and SHA-256 of every file), the resolved configuration, its hash, the run id |
-| `FAILED` | JSON, instead of `DONE`, when the job raised: the error type, message and traceback tail |
+| `FAILED` | JSON, instead of `DONE`: the error type, message, traceback tail and `reason` (below) |
+| `.owned` | JSON: the entries the job moved in (written before them, kept), which a later job may remove |
 | `.lock` | the lock file (`fcntl.flock`) of the directory's owner; holds the owner's pid while it runs |
 | `acslwl-run.log` | the job's log (Hydra), the summary included |
 
@@ -372,9 +377,22 @@ measure}` with `verdict` one of `holds`, `fails`, `undetermined` (`acslwl_jax/ou
 
 **Resume.** Running a job again on a directory with `DONE` skips it (nothing is touched) when the
 resolved configuration has the same hash (the keys under `output.*`, `experiment.chunk_size` and
-`experiment.shard` are left out: they change no number); a different configuration exits with
-status 2 and names the differing keys. A second job on a directory in use exits with status 2
-(`output.wait=true` queues it instead).
+`experiment.shard` are left out: they change no number) and every file matches `DONE`'s manifest
+(sizes, then SHA-256); a different configuration exits with status 2 and names the differing keys,
+a damaged directory (a flipped byte, an edited `run.json`, a deleted file) exits with status 2 and
+names the file. A second job on a directory in use exits with status 2 (`output.wait=true` queues
+it instead).
+
+**Verified reads.** `acslwl_jax.load_run`, `load_sweep`, `aggregate_sweep` and `acslwl-aggregate`
+check every finished directory against its manifest first and refuse a damaged one with one line
+naming the file; `verify=False` (`acslwl-aggregate --no-verify`) reads the files unchecked, e.g. the
+directories of an older version whose `DONE` has no manifest.
+
+**Failures.** An operating-system error while the job writes (a full disk: `ENOSPC`) is one line and
+exit status 2; SIGINT / SIGTERM (Ctrl-C, including during compilation) stops the job at once with
+one line and exit status 130 / 143. Either way nothing is committed (no `DONE`), `FAILED` says why
+(when the disk has room for it: `reason` is `io`, `interrupted`, or `error` for a job that raised),
+and the same command run again starts over.
 
 ## Loading results
 
