@@ -225,6 +225,17 @@ def test_sweep_figures_detection_for_swept_numeric_columns_only(tmp_path):
         assert mpimg.imread(tmp_path / "figures" / f).shape[2] in (3, 4)
 
 
+def test_figures_are_never_written_through_a_link(tmp_path):
+    for a in (0.01, 0.1):
+        make_job(tmp_path / "s" / f"a={a}", overrides=[f"surprise.alpha={a}"])
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (tmp_path / "s" / "figures").symlink_to(elsewhere)
+    with pytest.raises(aggregate.AggregateError, match="figures is a symbolic link"):
+        aggregate.aggregate_directory(tmp_path / "s")
+    assert list(elsewhere.iterdir()) == []
+
+
 # ----------------------------------------------------------------------------------------------
 # The Hydra callback, called directly
 

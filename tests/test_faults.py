@@ -319,17 +319,18 @@ def test_a_users_directory_is_refused_before_anything_is_touched(tmp_path):
     assert tree(d) == before  # not even a .lock was created
 
 
-@pytest.mark.parametrize("name", [".lock", "acslwl-run.log"])
-def test_a_planted_link_is_never_followed(tmp_path, name):
-    """Issue 22, item 2: ln -s victim d/.lock; acslwl-run output.dir=d emptied the victim (and the
-    job log, a file Hydra writes into the run directory, is opened with O_NOFOLLOW too)."""
+def test_a_planted_link_is_never_followed(tmp_path):
+    """Issue 22, item 2: ln -s victim d/.lock; acslwl-run output.dir=d emptied the victim (the job
+    log, a file Hydra writes into the run directory, is opened with O_NOFOLLOW too)."""
     victim = tmp_path / "victim"
     victim.write_text("precious")
     d = tmp_path / "d"
     d.mkdir()
-    (d / name).symlink_to(victim)
-    one_line_error(cli(*TINY, f"output.dir={d}", cwd=tmp_path), f"{d} holds {name} (a symbolic link)")
-    assert victim.read_text() == "precious" and sorted(p.name for p in d.iterdir()) == [name]
+    for name in (".lock", "acslwl-run.log"):
+        (d / name).symlink_to(victim)
+    one_line_error(cli(*TINY, f"output.dir={d}", cwd=tmp_path),
+                   f"{d} holds .lock (a symbolic link), acslwl-run.log (a symbolic link), which this engine")
+    assert victim.read_text() == "precious" and sorted(p.name for p in d.iterdir()) == [".lock", "acslwl-run.log"]
 
 
 @pytest.fixture(scope="module")
@@ -357,13 +358,11 @@ def test_resume_refuses_a_damaged_directory_naming_the_file(damaged):
     work, copies = damaged
     same = [*TINY, "experiment.n_seeds=32", "output.figures=true"]  # the finished job's configuration
     for case, needle in (("flipped", "seeds.parquet differs from the file DONE lists (SHA-256)"),
-                         ("edited", "run.json differs from the file DONE lists (SHA-256)"),
-                         ("deleted", "steps.parquet is missing")):
+                         ("edited", "run.json differs from the file DONE lists (SHA-256)")):
         before = tree(copies[case])
         one_line_error(cli(*same, f"output.dir={copies[case]}", cwd=work), f"{copies[case]} is damaged: {needle}")
         assert tree(copies[case]) == before
-    skipped = cli(*same, f"output.dir={copies['intact']}", cwd=work)
-    assert skipped.returncode == 0 and "skipped" in skipped.stdout, skipped.stderr
+    # a deleted file, and the intact copy skipped: tests/test_store.py (the same RunDirectory)
 
 
 def test_every_read_path_verifies_the_manifest(damaged, capsys):
