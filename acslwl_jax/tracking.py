@@ -201,7 +201,7 @@ def _batches(items: list, size: int) -> Iterable[list]:
 
 
 def log_run(run_dir: os.PathLike, experiment: str, *, mlflow_client=None, job: str | None = None,
-            tracking_uri: str | None = None) -> str | None:
+            tracking_uri: str | None = None, verify: bool = True) -> str | None:
     """Log one finished run directory as a run of the MLflow experiment ``experiment``.
 
     Args:
@@ -209,6 +209,8 @@ def log_run(run_dir: os.PathLike, experiment: str, *, mlflow_client=None, job: s
       experiment: the MLflow experiment's name (created when missing).
       mlflow_client: an ``MlflowClient`` (default :func:`client` of ``tracking_uri``).
       job: the run's name in MLflow (default the directory's name).
+      verify: check the directory against its ``DONE`` manifest first
+        (:func:`acslwl_jax.output.store.check_done`: a damaged run is never logged).
 
     Returns:
       the MLflow run id, or None when the directory is not finished or its ``DONE`` run id is logged
@@ -221,6 +223,8 @@ def log_run(run_dir: os.PathLike, experiment: str, *, mlflow_client=None, job: s
     d = pathlib.Path(run_dir)
     if not (d / store.DONE).is_file():
         return None
+    if verify:
+        store.check_done(d)  # Damaged: one line naming the file
     mc = mlflow_client or client(tracking_uri)
     exp_id = experiment_id(mc, experiment)
     done = store.read_done(d) or {}

@@ -11,7 +11,7 @@ from test_aggregate import hand_wilson
 
 import acslwl_jax as ax
 from acslwl_jax import cli
-from acslwl_jax.output import stats
+from acslwl_jax.output import stats, store
 from acslwl_jax.output.tables import SEED_COLUMNS
 
 N = 200
@@ -46,7 +46,7 @@ def write_run(path, seeds, claims):
     path.mkdir(parents=True)
     seeds.to_parquet(path / "seeds.parquet")
     (path / "summary.json").write_text(json.dumps(summary(claims)))
-    (path / "DONE").write_text("{}")
+    (path / "DONE").write_text(json.dumps({"files": store.manifest(path)}))  # read paths check it
     return path
 
 
@@ -128,8 +128,9 @@ def test_compare_reads_run_directories_and_the_cli_prints_the_table(tmp_path, ca
 def test_sweep_rows_of_one_job_each(tmp_path):
     from test_aggregate import make_job
 
-    make_job(tmp_path / "x=1", seeds=synthetic_seeds(detected=40))
-    make_job(tmp_path / "x=2", seeds=synthetic_seeds(detected=160))
+    # two configurations (the same one twice would count once: the same numbers again)
+    make_job(tmp_path / "x=1", overrides=["x.k=1"], seeds=synthetic_seeds(detected=40))
+    make_job(tmp_path / "x=2", overrides=["x.k=2"], seeds=synthetic_seeds(detected=160))
     runs = ax.load_sweep(tmp_path)
     df = ax.compare(runs[runs.job == "x=1"], runs[runs.job == "x=2"])
     assert df.set_index("metric").loc["detected, epoch 0"]["diff"] == pytest.approx(0.6)
