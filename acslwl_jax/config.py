@@ -34,7 +34,7 @@ EM_DATA = ("epoch", "cumulative", "posterior")
 HV_ESTIMATORS = ("map", "mle")
 EM_TYINGS = ("none", "shared", "hierarchical")
 MAX_HORIZON = 100  # agent.horizon: backups per fit (each about 5e5 multiply-adds per seed)
-STOP_RULES = ("visited_tv", "max_change", "policy")
+STOP_RULES = ("stable", "policy", "visited_tv", "max_change")
 CONTROLS = ("none", "no_fence")
 # em.data=cumulative keeps t_max * max_epochs transitions per seed (about 50 bytes each on device).
 CUMULATIVE_MAX_TRANSITIONS = 1_000_000
@@ -162,8 +162,11 @@ class ExperimentConfig:
     seed_start: int = 0  # global index of the first seed: the run holds seeds [seed_start, seed_start + n_seeds)
     t_max: int = 100  # steps per epoch
     max_epochs: int = 10
-    stop: str = "visited_tv"  # visited_tv | max_change | policy (SPEC §6 convergence between epochs)
-    epoch_tol: float = 0.05  # visited_tv / max_change: a seed stops when the metric is below this
+    # SPEC §6 convergence between fits: stable (policy unchanged on the states visited in either of the
+    # last two epochs AND visit-weighted TV over the columns visited in either epoch < epoch_tol) |
+    # policy (the first part alone) | visited_tv (TV over columns visited in both epochs) | max_change
+    stop: str = "stable"  # stable | policy | visited_tv | max_change (SPEC §6 convergence between fits)
+    epoch_tol: float = 0.05  # stable / visited_tv / max_change: converged when the TV (or change) is below this
     control: str | None = None  # none | no_fence (the same seeds, no fence, one epoch); null = no_fence if env.barrier
     chunk_size: int = 0  # seeds per jitted call; 0 = all at once
     precision: str = "float32"  # float32 | float64

@@ -15,12 +15,15 @@ Per seed and epoch e:
 4. while the HV is on, EM re-estimates its CPTs from the prior on the data of ``em.data``
    (``epoch``: this epoch; ``cumulative``: every epoch so far, a buffer of ``t_max * max_epochs``
    transitions per seed; ``posterior``: this epoch, with the previous fits' counts in the prior);
-5. a seed stops (``experiment.stop``, SPEC §6) when, after a fit made with the HV already on,
-   ``visited_tv``: the visit-weighted mean TV distance between the two fits' CPT columns visited in
-   both epochs (``em.visited_tv``) is below ``experiment.epoch_tol``; ``max_change``: the largest
-   CPT entry change is below it; ``policy``: the MEU action of every state visited in this or the
-   previous epoch is the same under both fits. Its later epochs are still simulated in lock-step
-   but marked inactive and change nothing.
+5. a seed **converges** (``experiment.stop``, SPEC §6) when, after a fit made with the HV already
+   on, ``stable`` (default): the MEU action of every state visited in this or the previous epoch is
+   the same under both fits **and** the visit-weighted mean TV distance between the two fits over
+   the columns visited in either epoch (``em.visited_tv(..., either=True)``) is below
+   ``experiment.epoch_tol``; ``policy``: the first condition alone; ``visited_tv``: the TV over the
+   columns visited in both epochs alone (it leaves out an action tried for the first time);
+   ``max_change``: the largest CPT entry change is below ``epoch_tol``. A converged seed's later
+   epochs are still simulated in lock-step with its final model but marked inactive and change
+   nothing; a seed that reaches ``max_epochs`` without converging is *not converged*.
 
 Batched (:func:`make_batched_epoch`), steps 1-3 run for every seed in blocks of :data:`LANES`
 (:func:`blocked`); step 4 runs only for the seeds that fit this epoch, gathered into blocks
@@ -70,7 +73,7 @@ class Static:
     em_learning_rate: float
     env_kind: str = "detour"  # detour | model_world (observations sampled from a known DDN)
     em_hv_estimator: str = "map"  # map | mle (SPEC §5)
-    stop: str = "visited_tv"  # visited_tv | max_change | policy (SPEC §6)
+    stop: str = "stable"  # stable | policy | visited_tv | max_change (SPEC §6)
     em_tying: str = "none"  # none | shared | hierarchical (SPEC §5, em.tying)
     em_tie_steps: int = 30  # L-BFGS iterations of a tied M-step (em.tie_steps)
     horizon: int = 1  # planning horizon H of every policy table (agent.horizon; 1 = MEU)
@@ -147,6 +150,8 @@ class EpochSummary(NamedTuple):
     n_impossible: Array  # int32[5]: executed steps whose outcome had model probability 0 (before floors)
     cs_median: Array  # float[5]: median C_S (|C_U|) over executed steps with a possible outcome
     cs_trimmed: Array  # float[5]: 10 % trimmed mean of the same
+    visited_tv_either: Array  # float: em.visited_tv(either=True) of this epoch's fit against the previous (-1: no fit)
+    surprisal: Array  # float[5]: mean -log p of the observed outcome over executed steps with p > 0 (SPEC §7)
 
 
 #: Integer type of the categories (at most 11) held in the cumulative EM buffer: 18 B instead of 40 B
@@ -238,8 +243,20 @@ def floor_invariant(trace: rollout.Trace, alpha) -> dict:
     return dict(
         reject_share=jnp.sum(rejects & act[:, None], axis=0) / n,
         n_impossible=jnp.sum(act[:, None] & (probs <= 0), axis=0).astype(jnp.int32),
-        cs_median=med, cs_trimmed=trim,
+        cs_median=med, cs_trimmed=trim, surprisal=mean_surprisal(probs, possible),
     )
+
+
+def mean_surprisal(probs: Array, possible: Array) -> Array:
+    """Mean surprisal ``-log p`` of the observed outcomes over the steps the model thought possible
+    (SPEC §7, claim 5). float[T, K] probabilities before any floor, bool[T, K] -> float[K].
+
+    ``surprisal_X = sum_{t possible} -log p_{t,X} / #possible`` (0 without a possible step; the
+    impossible ones, p = 0, are counted apart in ``n_impossible``). Neither floor-dependent (no
+    floor is applied: p > 0) nor quantised (a mean of continuous values, not a median of them).
+    """
+    info = -jnp.log(jnp.where(possible, probs, 1.0))
+    return jnp.sum(jnp.where(possible, info, 0.0), axis=0) / jnp.maximum(jnp.sum(possible, axis=0), 1)
 
 
 def policy_actions(policy: ddn_lib.Policy) -> Array:
@@ -307,6 +324,7 @@ class FitOutcome(NamedTuple):
     policy_change: Array  # float: share of visited states whose MEU action changed (-1 without EM)
     counts: em.Counts | None  # em.data=posterior: the counts with this fit's joined
     em_visits: Array  # float[5, 11, 2, 2]: transitions per state x_t in the data of the last fit
+    visited_tv_either: Array  # float: em.visited_tv(either=True) against the current model (-1 without EM)
 
 
 def observe_epoch(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, static: Static):
@@ -389,6 +407,7 @@ def fit_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, prior: d
         visited_tv=em.visited_tv(fitted, carry.model, carry.visits, pending.visits),
         policy_change=policy_change(policy, carry.policy, visited_states).astype(dtype),
         counts=counts, em_visits=fit_visits,
+        visited_tv_either=em.visited_tv(fitted, carry.model, carry.visits, pending.visits, either=True),
     )
 
 
@@ -397,7 +416,8 @@ def no_fit(carry: SeedCarry) -> FitOutcome:
     dtype = carry.model.hv.dtype
     zero = jnp.zeros((), dtype)
     return FitOutcome(carry.model, carry.policy, jnp.zeros((), jnp.int32), zero, zero, zero,
-                      jnp.full((), -1.0, dtype), jnp.full((), -1.0, dtype), carry.counts, carry.em_visits)
+                      jnp.full((), -1.0, dtype), jnp.full((), -1.0, dtype), carry.counts, carry.em_visits,
+                      jnp.full((), -1.0, dtype))
 
 
 def finish_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, fit: FitOutcome, stats: dict,
@@ -411,14 +431,19 @@ def finish_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, fit: 
       ``(carry, summary)``: the next :class:`SeedCarry` and the :class:`EpochSummary`.
     """
     run_em = pending.run_em
-    if static.stop == "visited_tv":
+    if static.stop == "stable":
+        # SPEC §6: the policy on every state visited in either epoch is unchanged AND the TV over the
+        # columns visited in either epoch is below epoch_tol. The metric reported is the TV part.
+        metric = fit.visited_tv_either
+        converged = (fit.policy_change <= 0.0) & (fit.visited_tv_either < params.epoch_tol)
+    elif static.stop == "visited_tv":
         metric, converged = fit.visited_tv, fit.visited_tv < params.epoch_tol
     elif static.stop == "max_change":
         metric, converged = fit.change, fit.change < params.epoch_tol
     elif static.stop == "policy":
         metric, converged = fit.policy_change, fit.policy_change <= 0.0
     else:
-        raise ValueError(f"experiment.stop must be visited_tv, max_change or policy, got {static.stop!r}")
+        raise ValueError(f"experiment.stop must be stable, policy, visited_tv or max_change, got {static.stop!r}")
     metric = jnp.where(run_em, metric, -1.0)
     # A seed stops after a fit made with the HV already on (the first fit compares with no HV).
     stop_now = pending.learning & carry.hv_on & run_em & converged
@@ -428,7 +453,7 @@ def finish_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, fit: 
         epoch_active=pending.learning, hv_active=carry.hv_on, hv_added=pending.add, em_ran=run_em,
         em_iterations=fit.iterations, em_loglik=fit.loglik, em_marginal_loglik=fit.marginal_loglik,
         cpt_change=fit.change, stopped=stopped, visited_tv=fit.visited_tv, policy_change=fit.policy_change,
-        stop_metric=metric, **stats,
+        stop_metric=metric, visited_tv_either=fit.visited_tv_either, **stats,
     )
     new_carry = SeedCarry(fit.model, fit.policy, pending.hv_on,
                           jnp.where(pending.add, epoch, carry.detect_epoch).astype(jnp.int32), pending.mask,

@@ -841,35 +841,42 @@ def visit_counts(data: Transitions, dtype=float) -> Visits:
     return Visits(hv, tuple(_column_weight(data, w, c, dtype) for c in range(4)))
 
 
-def visited_tv(new: DDN, old: DDN, visits_prev: Visits, visits_now: Visits) -> Array:
-    """Visit-weighted mean total-variation distance between two fits (``experiment.stop=visited_tv``).
+def visited_tv(new: DDN, old: DDN, visits_prev: Visits, visits_now: Visits, either: bool = False) -> Array:
+    """Visit-weighted mean total-variation distance between two fits (``experiment.stop``, SPEC §6).
 
-    Over the columns visited in both epochs (``visits_prev > 0`` and ``visits_now > 0``), each
-    weighted by its visits in the epoch just played (``visits_now``)::
+    ``either=False`` (``experiment.stop=visited_tv``): over the columns visited in **both** epochs
+    (``visits_prev > 0`` and ``visits_now > 0``), each weighted by its visits in the epoch just played
+    (``visits_now``). ``either=True`` (the TV part of ``experiment.stop=stable``): over the columns
+    visited in **either** epoch (``visits_prev > 0`` or ``visits_now > 0``), each weighted by its visits
+    in the two epochs together (``visits_prev + visits_now``), so a column tried for the first time in
+    this epoch, which moves from the prior to its data, counts. Distances::
 
         HV table, state x:        tv_x = |P_new(HV=1 | x) - P_old(HV=1 | x)|
         child c (new.children), column (x_c, sf, sa):
                                   tv = max_h 1/2 sum_{x'} |T_c,new[x', x_c, a, h] - T_c,old[x', x_c, a, h]|
         metric = sum_columns w tv / sum_columns w        (1.0, the largest TV, when no column qualifies)
 
-    A column first visited in this epoch moves from the prior to its data and is left out: that
-    move is exploration, not a change of what was already learned (SPEC §6).
-
     Args:
-      new, old: the DDNs after and before this epoch's fit; visits_prev, visits_now: :class:`Visits`.
+      new, old: the DDNs after and before this epoch's fit; visits_prev, visits_now: :class:`Visits`
+        of the previous epoch and of the epoch just played.
+      either: static; which columns count (see above).
     Returns:
       float scalar in [0, 1].
     """
     dtype = new.hv.dtype
-    both = (visits_prev.hv > 0) & (visits_now.hv > 0)
-    w = jnp.where(both, visits_now.hv, 0.0).astype(dtype)
+
+    def weight(prev, now):
+        if either:
+            return jnp.where((prev > 0) | (now > 0), prev + now, 0.0).astype(dtype)
+        return jnp.where((prev > 0) & (now > 0), now, 0.0).astype(dtype)
+
+    w = weight(visits_prev.hv, visits_now.hv)
     num = jnp.sum(w * jnp.abs(new.hv - old.hv))
     den = jnp.sum(w)
     for c in range(4):
         tv = 0.5 * jnp.sum(jnp.abs(new.cpts[c] - old.cpts[c]), axis=0)  # [K, 5, 11, 2]
         tv = jnp.max(tv, axis=-1)
-        ok = (visits_prev.child[c] > 0) & (visits_now.child[c] > 0) & new.children[c]
-        wc = jnp.where(ok, visits_now.child[c], 0.0).astype(dtype)
+        wc = jnp.where(new.children[c], weight(visits_prev.child[c], visits_now.child[c]), 0.0).astype(dtype)
         num = num + jnp.sum(wc * tv)
         den = den + jnp.sum(wc)
     return jnp.where(den > 0, num / jnp.maximum(den, 1e-30), jnp.ones((), dtype))

@@ -7,7 +7,9 @@ from it (``python3 scripts/gen_output_docs.py``; ``tests/test_output_docs.py`` c
 up to date and that every column the engine writes is described here: an undescribed column fails).
 
 Column names are a public format (DESIGN "Results are tidy tables"): rename or change the meaning of
-a column only with a :data:`SCHEMA_VERSION` bump.
+a column only with a :data:`SCHEMA_VERSION` bump. Version 2: ``surprisal_*`` and
+``visited_tv_either`` added; ``stopped`` / ``stop_epoch`` follow the default ``experiment.stop=stable``
+and mean *converged* (a seed that reaches ``max_epochs`` without converging is never marked).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import pyarrow as pa
 
 from acslwl_jax.vocab import OBS_NAMES
 
-SCHEMA_VERSION = "1"
+SCHEMA_VERSION = "2"
 VERSION_KEY = b"acslwl.schema_version"
 TABLE_KEY = b"acslwl.table"
 
@@ -31,7 +33,7 @@ _VAR = {"D": "D (depth: distance-to-target category, 5 values)",
 SEED_COLUMN_DOCS: dict[str, tuple[str, str]] = {
     "seed": ("global seed index i (the seed's PRNG key is fold_in(PRNGKey(experiment.seed), i))", "index"),
     "epoch": ("epoch index, 0-based (epoch 0 is played with the initial DDN)", "index"),
-    "epoch_active": ("the seed was still learning at the start of this epoch (not stopped)", "bool"),
+    "epoch_active": ("the seed was still learning at the start of this epoch (not yet converged)", "bool"),
     "hv_active": ("the epoch was played with the hidden variable HV in the model", "bool"),
     "steps": ("executed steps of the epoch's episode (<= experiment.t_max)", "count"),
     "reached": ("the target was reached (D <= env.reach_radius) within the epoch", "bool"),
@@ -53,8 +55,10 @@ SEED_COLUMN_DOCS: dict[str, tuple[str, str]] = {
     "em_marginal_loglik": ("weighted marginal log-likelihood with the HV summed out (0 when EM did not "
                            "run)", "nats"),
     "cpt_change": ("largest absolute CPT entry change made at the end of this epoch", "probability"),
-    "stopped": ("the seed stopped learning at the end of this epoch or before (experiment.stop: its metric "
-                "below experiment.epoch_tol, or an unchanged policy)", "bool"),
+    "stopped": ("the seed converged at the end of this epoch or before (experiment.stop, SPEC §6; default "
+                "stable: unchanged policy on the states visited in either of the last two epochs and "
+                "visited_tv_either below experiment.epoch_tol); a seed that reaches experiment.max_epochs "
+                "without converging is never marked", "bool"),
     "detect_epoch": ("per seed (repeated on every row): the epoch whose detection added the HV; -1 "
                      "when it never was", "index"),
     "structure_set": ("per seed (repeated on every row): the final HV parents = children joined by '+'; "
@@ -66,10 +70,16 @@ SEED_COLUMN_DOCS.update({
                    "-1 when EM did not run", "probability"),
     "policy_change": ("share of the states visited in this or the previous epoch whose MEU action differs "
                       "between this epoch's fit and the previous one; -1 when EM did not run", "1"),
-    "stop_metric": ("the experiment.stop rule's metric at the end of this epoch (visited_tv, cpt_change or "
-                    "policy_change); -1 when EM did not run", "1"),
-    "stop_epoch": ("per seed (repeated on every row): the epoch at whose end the seed stopped learning "
-                   "(experiment.stop); -1 when it never stopped", "index"),
+    "visited_tv_either": ("visit-weighted mean total-variation distance between this epoch's fit and the "
+                          "previous one over the HV table and child columns visited in either epoch, each "
+                          "weighted by its visits in both (em.visited_tv(either=True), the TV part of "
+                          "experiment.stop=stable, SPEC §6); -1 when EM did not run", "probability"),
+    "stop_metric": ("the experiment.stop rule's metric at the end of this epoch (stable: visited_tv_either, "
+                    "the policy part is policy_change; visited_tv; cpt_change; policy_change); -1 when EM "
+                    "did not run", "1"),
+    "stop_epoch": ("per seed (repeated on every row): the epoch at whose end the seed converged "
+                   "(experiment.stop, SPEC §6): its final epoch for the claims (SPEC §7); -1 when it never "
+                   "converged (its final epoch is then the last one)", "index"),
     "fence_steps": ("executed steps with the agent centre still left of the fence (x below the spike "
                     "centres' mean x)", "count"),
 })
@@ -86,7 +96,12 @@ for _v, _name in _TARGET.items():
                                            "1")
     SEED_COLUMN_DOCS[f"cs_trimmed_{_v}"] = (f"10 % trimmed mean of C_S of {_name} over the same steps "
                                             "(scipy.stats.trim_mean convention; floor-invariant)", "1")
-del _name, _test
+    _what = "-log P_U(U(x_{t+1})) of the observed utility value" if _v == "CU" else f"-log p of the observed {_v}' outcome"
+    SEED_COLUMN_DOCS[f"surprisal_{_v}"] = (f"mean surprisal {_what} over executed steps whose outcome had "
+                                           "positive model probability (p before any floor: neither "
+                                           "floor-dependent nor quantised; claim 5, SPEC §7); 0 without such a "
+                                           "step (see n_impossible_" + _v + ")", "nats")
+del _name, _test, _what
 for _v in OBS_NAMES:
     SEED_COLUMN_DOCS[f"related_{_v}"] = (f"{_VAR[_v]} was related to the HV at this epoch's latent events",
                                          "bool")

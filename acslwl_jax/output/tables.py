@@ -33,7 +33,7 @@ from acslwl_jax.output.stats import rate
 from acslwl_jax.vocab import OBS_NAMES as OBS
 
 SURPRISE_TARGETS = (*OBS, "CU")  # floor-invariant columns: the four observations and |C_U|
-FLOOR_INVARIANT = ("reject_share", "n_impossible", "cs_median", "cs_trimmed")
+FLOOR_INVARIANT = ("reject_share", "n_impossible", "cs_median", "cs_trimmed", "surprisal")
 
 SEED_COLUMNS = (
     ["seed", "epoch", "epoch_active", "hv_active", "steps", "reached", "bumps", "right_share",
@@ -43,7 +43,7 @@ SEED_COLUMNS = (
     + [f"n_reject_{v}" for v in OBS] + [f"mean_cs_{v}" for v in OBS]
     + ["mean_abs_cu", "mean_cu", "hv_added", "em_ran", "em_iterations", "em_loglik",
        "em_marginal_loglik", "cpt_change", "stopped", "detect_epoch", "structure_set"]
-    + ["visited_tv", "policy_change", "stop_metric", "stop_epoch", "fence_steps"]
+    + ["visited_tv", "visited_tv_either", "policy_change", "stop_metric", "stop_epoch", "fence_steps"]
     + [f"{stat}_{v}" for stat in FLOOR_INVARIANT for v in SURPRISE_TARGETS]
 )
 STEP_COLUMNS = (
@@ -110,7 +110,7 @@ def _rows(s, detect_epoch, structure, stop_epoch, t_max, seed_offset) -> pd.Data
         for i, v in enumerate(OBS):
             cols[prefix + v] = arr[:, i]
     for name in ("mean_abs_cu", "mean_cu", "hv_added", "em_ran", "em_iterations", "em_loglik",
-                 "em_marginal_loglik", "cpt_change", "stopped", "visited_tv", "policy_change",
+                 "em_marginal_loglik", "cpt_change", "stopped", "visited_tv", "visited_tv_either", "policy_change",
                  "stop_metric", "fence_steps"):
         cols[name] = flat(getattr(s, name))
     cols["detect_epoch"] = np.repeat(np.asarray(detect_epoch), n_epochs)
