@@ -422,6 +422,11 @@ def _run(cfg: Config, overrides: list[str], progress: Any, stream_dir: pathlib.P
     control_params = params.control_params(cfg, phase_params)
     n, epochs = cfg.experiment.n_seeds, cfg.experiment.max_epochs
     with_control = " (+ the no-fence control's epoch 0)" if control_params is not None else ""
+    world = None  # a model-world run is scored against its known truth (output/recovery.py)
+    if cfg.env.kind == "model_world":
+        from acslwl_jax.output import recovery
+
+        world = recovery.from_world(phase_params.world, cfg.surprise.alpha)
 
     def phase2(sink=None):
         stage = _stage(progress, "phase 2", n * epochs, "seed-epoch",
@@ -447,11 +452,17 @@ def _run(cfg: Config, overrides: list[str], progress: Any, stream_dir: pathlib.P
                 "seed": np.arange(batch.seed_start, batch.seed_start + len(structure)),
                 "hv_visits": np.asarray(final.em_visits), "stop_epoch": np.asarray(final.stop_epoch)}
         control = tables.control_table(batch) if batch.control is not None else None
-        summary = tables.summarise_run(seeds, cpts["hv"], cpts["cpt_BT"], structure, cpts["hv_visits"], control)
+        hv_error = None
+        if world is not None:
+            from acslwl_jax.output import recovery
+
+            hv_error = recovery.hv_table_error(cpts["hv"], cpts["hv_visits"], world.hv)
+        summary = tables.summarise_run(seeds, cpts["hv"], cpts["cpt_BT"], structure, cpts["hv_visits"], control,
+                                       world=world, hv_error=hv_error)
     else:
         from acslwl_jax.output import stream
 
-        batch, summary = stream.run_streaming(phase2, stream_dir)
+        batch, summary = stream.run_streaming(phase2, stream_dir, world=world)
     wall = time.perf_counter() - t_start
     timings = batch.timings
     info = {

@@ -397,6 +397,36 @@ def _progress_bar(cfg):
     return printer.stage("phase 2", n * epochs, "seed-epoch", f"phase 2: {n:,} seeds x up to {epochs} epochs")
 
 
+def claim_line(c: dict) -> str:
+    """One claim (or recovery) record as a line: id, verdict, statistic with its interval, n, name."""
+    stat = "-" if c["statistic"] is None else f"{c['statistic']:.3g}"
+    if c.get("lo") is not None and c.get("hi") is not None:
+        stat += f" [{c['lo']:.3g}, {c['hi']:.3g}]"
+    return f"claim {c['id']} {c['verdict']:>12}: {stat} (n={c['n']}) {c['name']}"
+
+
+def learning_lines(summary: dict, run_info: dict | None = None) -> list[str]:
+    """The convergence line and the one line of the learning curve (SPEC §6-§7)."""
+    lines = []
+    conv = summary.get("convergence") or {}
+    share = conv.get("converged_share")
+    if share:
+        rule = ((run_info or {}).get("config") or {}).get("experiment", {}).get("stop")
+        lines.append(f"  converged ({'experiment.stop=' + rule if rule else 'experiment.stop'}): "
+                     f"{100 * share['rate']:.1f}% [{100 * share['lo']:.1f}, {100 * share['hi']:.1f}] "
+                     f"({share['k']}/{share['n']}); not converged by epoch {conv['max_epochs']}: "
+                     f"{100 * conv['not_converged_share']['rate']:.1f}%; median epochs {conv['median_epochs']:g}")
+    curve = summary.get("learning_curve") or {}
+    if curve.get("epochs"):
+        per = ", ".join(f"{e['epoch']}: {e['bumps']['mean']:.2f}/{100 * e['reached']['rate']:.0f}%"
+                        for e in curve["epochs"])
+        imp = curve.get("improved_share")
+        tail = (f"; improved (bumps below epoch 0 in each of epochs {imp['window'][0]}-{imp['window'][-1]}): "
+                f"{100 * imp['rate']:.1f}% [{100 * imp['lo']:.1f}, {100 * imp['hi']:.1f}]") if imp else ""
+        lines.append(f"  learning curve (epoch: mean bumps/reach): {per}{tail}")
+    return lines
+
+
 def format_summary(summary: dict, run_info: dict, out_dir: pathlib.Path) -> str:
     """A short human-readable summary of a job."""
     def pct(r):
@@ -414,20 +444,21 @@ def format_summary(summary: dict, run_info: dict, out_dir: pathlib.Path) -> str:
     lines.append(f"  epoch 0: bumps {b['bumps']['mean']:.2f}, steps {b['steps']['mean']:.1f}, "
                  f"reached {100 * b['reached']['rate']:.1f}%")
     if a:
-        lines.append(f"  last epoch with HV ({summary['after_n_seeds']} seeds): bumps "
+        lines.append(f"  final epoch with HV ({summary['after_n_seeds']} seeds): bumps "
                      f"{a['bumps']['mean']:.2f}, steps {a['steps']['mean']:.1f}, reached "
                      f"{100 * a['reached']['rate']:.1f}%")
-    per_epoch = summary.get("per_epoch") or {}
-    if per_epoch:
-        lines.append("  bumps per epoch: " + ", ".join(
-            f"{e}: {v['bumps']['mean']:.2f}" for e, v in sorted(per_epoch.items(), key=lambda kv: int(kv[0]))))
-    conv = summary.get("convergence")
-    if conv:
-        lines.append(f"  stopped (converged): {100 * conv['stopped_share']:.1f}% [{100 * conv['lo']:.1f}, "
-                     f"{100 * conv['hi']:.1f}], median epochs {conv['median_epochs']:g}")
-    for c in summary.get("claims") or []:
-        stat = "-" if c["statistic"] is None else f"{c['statistic']:.3g}"
-        lines.append(f"  claim {c['id']} {c['verdict']:>12}: {stat} (n={c['n']}) {c['name']}")
+    lines.extend(learning_lines(summary, run_info))
+    if summary.get("recovery"):
+        truth = summary.get("world_truth") or {}
+        lines.append(f"  model world (truth: {truth.get('related_set', '?')}): recovery of the known truth")
+        for c in summary["recovery"]:
+            lines.append("  " + claim_line(c))
+        return "\n".join(lines)
+    for key, title in (("claims", "claims (after = final model: each seed's convergence epoch, or its last)"),
+                       ("claims_first", "claims_first (after = first epoch with the HV, a transient)")):
+        if summary.get(key):
+            lines.append(f"  {title}:")
+            lines.extend("    " + claim_line(c) for c in summary[key])
     return "\n".join(lines)
 
 

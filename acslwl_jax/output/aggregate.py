@@ -34,10 +34,13 @@ epoch):
   ``structure_none``: no HV); the SET columns are the union over all jobs, so every row has all;
 * behaviour means over the epoch's seeds ``bumps_mean``, ``steps_mean``, ``right_share_mean`` (with
   ``_sem``, the standard error) and the same before learning, ``*_mean_before`` (epoch 0);
-* the job's claim verdicts (SPEC §7, ``summary.json["claims"]``, :mod:`acslwl_jax.output.claims`),
-  the same on every row of the job: ``claim<id>_verdict`` (holds | fails | undetermined),
-  ``claim<id>_stat``, ``claim<id>_lo``, ``claim<id>_hi`` for id 0-7 (missing for runs written
-  before claims), so a sweep can be ranked by them;
+* the job's claim verdicts on the final model (SPEC §7, ``summary.json["claims"]``,
+  :mod:`acslwl_jax.output.claims`), the same on every row of the job: ``claim<id>_verdict`` (holds |
+  fails | undetermined), ``claim<id>_stat``, ``claim<id>_lo``, ``claim<id>_hi`` for id 0-7, and
+  ``claim<id>_first_verdict`` (``summary.json["claims_first"]``: the first epoch with the HV, a
+  transient) beside them (missing for runs written before claims), so a sweep can be ranked by them;
+  a model-world job (``env.kind=model_world``) has ``recovery_<id>_verdict/_stat/_lo/_hi`` instead
+  (:mod:`acslwl_jax.output.recovery`);
 * ``wall_time_s`` and ``seed_steps_per_s`` of the job (``run.json``).
 
 **Seed-range shards** (``experiment.seed_start``, e.g. ``+sweep=shards``): finished jobs whose
@@ -389,17 +392,29 @@ def job_rows(seeds: pd.DataFrame, related_sets: Sequence[str],
     return rows
 
 
-def _claim_columns(path: pathlib.Path) -> dict:
-    """``claim<id>_*`` columns of one job from its summary.json (all 8 ids; missing: None / nan)."""
+def _claim_columns(path: pathlib.Path | None, summary: dict | None = None) -> dict:
+    """``claim<id>_*`` (final) and ``claim<id>_first_verdict`` columns of one job from its summary.json
+    (all 8 ids; missing: None / nan), or ``recovery_<id>_*`` for a model-world job."""
     from acslwl_jax.output import claims as claims_lib
+    from acslwl_jax.output import recovery
 
-    empty = {"id": None}
-    try:
-        found = {c["id"]: c for c in claims_lib.from_summary(path)}
-    except (OSError, ValueError, KeyError, TypeError):
-        found = {}
-    rows = [found.get(i, {**empty, "id": i, "verdict": None}) for i in sorted(claims_lib.NAMES)]
-    return claims_lib.claim_columns(rows)
+    if summary is None:
+        try:
+            summary = json.loads((pathlib.Path(path) / "summary.json").read_text())
+        except (OSError, ValueError):
+            summary = {}
+    if summary.get("recovery"):
+        return recovery.recovery_columns(summary["recovery"])
+
+    def by_id(key):
+        try:
+            return {c["id"]: c for c in summary.get(key) or []}
+        except (KeyError, TypeError):
+            return {}
+
+    found, first = by_id("claims"), by_id("claims_first")
+    rows = [found.get(i, {"id": i, "verdict": None}) for i in sorted(claims_lib.NAMES)]
+    return claims_lib.claim_columns(rows, [first.get(i, {"id": i, "verdict": None}) for i in sorted(claims_lib.NAMES)])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -490,8 +505,19 @@ def merge_shards(job_dirs: Iterable[os.PathLike], verify: bool = True) -> tuple[
     controls = [p[3] for p in parts]
     control = (pd.concat(controls, ignore_index=True).sort_values("seed", kind="stable").reset_index(drop=True)
                if all(c is not None for c in controls) else None)
+    world = hv_error = None
+    try:  # a model-world experiment: scored against the truth its shards recorded
+        record = json.loads((parts[0][2] / "summary.json").read_text()).get("world_truth")
+    except (OSError, ValueError):
+        record = None
+    if record and "hv" in record:
+        from acslwl_jax.output import recovery
+
+        world = recovery.from_record(record)
+        if "hv_visits" in cat:
+            hv_error = recovery.hv_table_error(cat["hv"], cat["hv_visits"], world.hv)
     summary = tables.summarise_run(seeds, cat["hv"], cat["cpt_BT"], cat["structure"].astype(bool),
-                                   cat.get("hv_visits"), control)
+                                   cat.get("hv_visits"), control, world=world, hv_error=hv_error)
     return seeds, summary
 
 
@@ -577,10 +603,7 @@ def aggregate_table(path: os.PathLike, verify: bool = True) -> pd.DataFrame:
         if len(members) == 1:
             meta.update(_claim_columns(members[0][0]))
         else:  # the claims of the experiment over all its shards' seeds
-            from acslwl_jax.output import claims as claims_lib
-
-            merged = merge_shards([m[0] for m in members], verify=False)  # verified by select_jobs
-            meta.update(claims_lib.claim_columns(merged[1]["claims"]))
+            meta.update(_claim_columns(None, merge_shards([m[0] for m in members], verify=False)[1]))  # verified by select_jobs
         for r in job_rows(seeds, related_sets, structure_sets):
             rows.append({**meta, **r})
             for k in keys:
@@ -590,7 +613,7 @@ def aggregate_table(path: os.PathLike, verify: bool = True) -> pd.DataFrame:
         df.insert(2 + i, k, _normalise_column(override_values[k]).to_numpy())
     if "n_shards" in df.columns:
         df["n_shards"] = df["n_shards"].fillna(1).astype("int64")
-    tail = [c for c in df.columns if c.startswith("claim")] + ["wall_time_s", "seed_steps_per_s"]
+    tail = [c for c in df.columns if c.startswith(("claim", "recovery_"))] + ["wall_time_s", "seed_steps_per_s"]
     df = df[[c for c in df.columns if c not in tail] + tail]
     df = df.sort_values(["job", "epoch"], kind="stable").reset_index(drop=True)
 

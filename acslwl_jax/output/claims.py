@@ -1,38 +1,53 @@
-"""The paper's claims as verdicts of any run (SPEC §7; thresholds of docs/reproduction.md).
+"""The paper's claims as verdicts of any run (SPEC §7, revised; thresholds below).
 
 Every run scores the eight claims of SPEC §7 from its own tables. :func:`evaluate` returns one
-:class:`Claim` per claim, ``{id, name, verdict, statistic, lo, hi, n, measure}``, with ``verdict``
-one of ``holds | fails | undetermined`` (undetermined: the run has no data for the claim, e.g. no
-control run for claim 0 or no seed with a hidden variable for claims 3-7). ``summary.json["claims"]``
-is this list, the aggregate table has ``claim<id>_verdict/_stat/_lo/_hi`` columns, and
-``scripts/reproduction.py`` and the notebooks print it; none of them keeps verdict logic of its own.
+:class:`Claim` per claim, ``{id, name, verdict, statistic, lo, hi, n, measure, after}``, with ``verdict``
+one of ``holds | fails | undetermined``. ``summary.json["claims"]`` is this list scored on the
+**final** model (``after = "final"``), ``summary.json["claims_first"]`` the same list scored at the
+first epoch with the hidden variable (``after = "first"``, a transient, reported apart); the
+aggregate table has ``claim<id>_verdict/_stat/_lo/_hi`` (final) and ``claim<id>_first_verdict``
+columns; ``scripts/`` and the notebooks print them; none of them keeps verdict logic of its own.
 
-*Before* is epoch 0 (the initial DDN, no hidden variable); *after* is each seed's first epoch played
-with the hidden variable (``detect_epoch + 1``, the paper's "after learning"); claims 5-7 pair
-the two over the seeds that have both. Rates carry Wilson 95 % intervals (``stats.rate``).
+*Before* is epoch 0 (the initial DDN, no hidden variable). *After* (:func:`after_epochs`) is, with
+``after="final"``, each seed's final epoch: its convergence epoch ``stop_epoch`` (``experiment.stop``),
+or the last epoch when it never converged; with ``after="first"``, ``detect_epoch + 1``. Claims 5-7
+pair the two over the seeds that have both (a hidden variable in the after epoch). Claims 0-4 do not
+depend on *after*: 0 and 1 read epoch 0, 2-4 the final structure and CPTs (only the final model's
+CPTs are kept, so ``claims_first`` repeats them). Rates carry Wilson 95 % intervals
+(``stats.rate``), means Student-t 95 % intervals, medians order-statistic 95 % intervals; a paired
+difference below :data:`ROUND_OFF` in absolute value is float round-off and counts as 0.
 
 0. specificity: the no-fence control (``experiment.control=no_fence``: same seeds, no fence, one
-   epoch) detects a latent variable in fewer than half of the seeds: Wilson upper bound of the
-   control's detection rate < 0.5 (the ideal rate is alpha). Statistic: that rate.
+   epoch) detects a latent variable in at most 10 % of the seeds: Wilson upper bound of the
+   control's detection rate <= :data:`SPECIFICITY_MAX` (the ideal rate is alpha). Statistic: that rate.
 1. detection in epoch 0: Wilson lower bound of the epoch-0 detection rate > 0.5.
 2. related variables exactly {BT, D}: Wilson lower bound of the share of seeds whose final
    structure (HV parents = children) is exactly {D, BT} > 0.5.
 3. learned P(HV=1 | BT=1, D=d) > 0.5 for d = 1 and d = 2 in more than half of the {D, BT} seeds
-   (Wilson lower bound of each share > 0.5), and every (BT, D) cell that the last fit's data never
-   visited is exactly 0.5 in every such seed. Statistic: the smaller of the two shares.
-4. the action-marginalised (uniform over the 55 actions) P(BT'=1 | HV=1, BT=b) exceeds
-   P(BT'=1 | HV=0, BT=b) for b = 0 and b = 1 in more than half of the seeds with BT in the structure
-   (Wilson lower bound of each share > 0.5). Statistic: the smaller share.
-5. the BT, D and utility surprises drop after learning, judged by floor-invariant statistics: for
-   each of ``cs_median_BT``, ``cs_median_D`` and ``cs_median_CU`` (median C_S over the executed steps
-   whose outcome the model thought possible) the one-sided Wilcoxon signed-rank test of
-   "after < before" has p < 0.05. Statistic: the median paired difference of the least convincing
-   of the three (largest p), with its order-statistic 95 % interval.
+   (Wilson lower bound of each share > 0.5); *undetermined* when fewer than :data:`MIN_SUBPOPULATION`
+   seeds, or fewer than :data:`MIN_SUBPOPULATION_SHARE` of the seeds, have that structure. Cells the
+   last fit's data never visited must be exactly 0.5: an implementation check
+   (:func:`check_unvisited_cells`) that raises :class:`ImplementationCheckError`, not part of the
+   verdict. Statistic: the smaller of the two shares.
+4. the action-marginalised (uniform over the 55 actions) difference
+   ``P(BT'=1 | HV=1, BT=b) - P(BT'=1 | HV=0, BT=b)`` per seed with BT in the structure: for b = 0 and
+   b = 1 the 95 % interval of the median difference lies above :data:`BT_EFFECT` (the paper's
+   differences are 0.09 and 0.38). Statistic: the median of the b with the smaller lower bound.
+5. the BT, D and utility surprises drop after learning, judged by ``surprisal_<X>`` (mean ``-log p``
+   of the observed outcome over the steps the model thought possible: neither floor-dependent nor
+   quantised) with ``n_impossible_<X>`` apart: for each of BT, D and CU the paired mean difference
+   (after - before) has a 95 % upper bound below 0, the mean drop is at least :data:`RELATIVE_DROP`
+   of the before mean, and the count of impossible outcomes does not rise (upper bound of its paired
+   mean difference <= 0). Pairs where an epoch has no possible step (no surprisal) are left out.
+   Statistic: the mean difference of the variable with the smallest relative drop.
 6. fewer bumps and the fence passed sooner: the paired mean differences (after - before) of
    ``bumps`` and of ``fence_steps`` (steps spent left of the fence) both have a 95 % upper bound
    below 0. Statistic: the mean difference of the bumps.
 7. the target is reached before and after: Wilson lower bounds of the reach rate in epoch 0 and in
    the after epoch both > 0.5. Statistic: the smaller rate.
+
+Every verdict with n = 0, without a finite interval, or with a degenerate interval (lo = hi) while
+n > 1, is *undetermined* (:func:`decide`).
 """
 
 from __future__ import annotations
@@ -49,25 +64,38 @@ from acslwl_jax.output import stats
 
 HOLDS, FAILS, UNDETERMINED = "holds", "fails", "undetermined"
 VERDICTS = (HOLDS, FAILS, UNDETERMINED)
-ALPHA = 0.05  # level of the paired tests of claim 5
+FINAL, FIRST = "final", "first"  # which epoch is "after" (summary.json["claims"], ["claims_first"])
+AFTER = (FINAL, FIRST)
 HALF_TOL = 1e-6  # |P - 0.5| below this counts as exactly 0.5 (float32 round-off)
+ROUND_OFF = 1e-5  # |paired difference| below this is float round-off: a tie (SPEC §7)
+SPECIFICITY_MAX = 0.10  # claim 0: Wilson upper bound of the no-fence detection rate
+MIN_SUBPOPULATION = 100  # claim 3: fewer {BT, D} seeds than this: undetermined
+MIN_SUBPOPULATION_SHARE = 0.10  # claim 3: a smaller share of the seeds with {BT, D}: undetermined
+BT_EFFECT = 0.05  # claim 4: the median difference's interval must lie above this
+RELATIVE_DROP = 0.10  # claim 5: the mean surprisal drop must be at least this share of the before mean
 
 NAMES = {
     0: "specificity: no latent variable detected without the fence",
     1: "a latent variable is detected in epoch 0",
     2: "the related variables are exactly {BT, D}",
-    3: "P(HV=1 | BT=1, D=d) > 0.5 for d = 1, 2, and 0.5 in unvisited cells",
-    4: "marginal P(BT'=1 | HV=1, BT=b) > P(BT'=1 | HV=0, BT=b) for b = 0, 1",
-    5: "BT, D and utility surprises drop after learning (floor-invariant, paired)",
+    3: "P(HV=1 | BT=1, D=d) > 0.5 for d = 1, 2 among the {BT, D} seeds",
+    4: "marginal P(BT'=1 | HV=1, BT=b) - P(BT'=1 | HV=0, BT=b) > 0.05 for b = 0, 1",
+    5: "BT, D and utility surprisals drop after learning (paired, not quantised)",
     6: "fewer bumps and the fence passed sooner after learning",
     7: "the target is reached before and after learning",
 }
-CLAIM5_COLUMNS = ("cs_median_BT", "cs_median_D", "cs_median_CU")
+CLAIM5_TARGETS = ("BT", "D", "CU")
+CLAIM5_COLUMNS = tuple(f"surprisal_{v}" for v in CLAIM5_TARGETS)
+
+
+class ImplementationCheckError(RuntimeError):
+    """A fact that holds by construction does not: the engine is wrong (not a verdict)."""
 
 
 @dataclasses.dataclass(frozen=True)
 class Claim:
-    """One claim's verdict: the statistic it rests on, its 95 % interval and the seeds behind it."""
+    """One claim's verdict: the statistic it rests on, its 95 % interval, the seeds behind it and
+    which epoch was *after* (``"final"`` or ``"first"``)."""
 
     id: int
     name: str
@@ -77,6 +105,7 @@ class Claim:
     hi: float | None
     n: int
     measure: str  # what the statistic is
+    after: str = FINAL  # final | first
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -89,15 +118,35 @@ def _num(x) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def _claim(cid: int, verdict: str, statistic=None, lo=None, hi=None, n: int = 0, measure: str = "") -> Claim:
-    return Claim(cid, NAMES[cid], verdict, _num(statistic), _num(lo), _num(hi), int(n), measure)
+def decide(ok: bool | None, lo, hi, n: int) -> tuple[str, str]:
+    """The verdict of a test result ``ok`` on a statistic with interval ``[lo, hi]`` over ``n`` seeds:
+    ``(verdict, why)``. Undetermined (SPEC §7) when ``ok`` is None, ``n == 0``, the interval is not
+    finite, or it is degenerate (``lo == hi``) while ``n > 1``; ``why`` says which (else "")."""
+    lo, hi = _num(lo), _num(hi)
+    if ok is None:
+        return UNDETERMINED, ""
+    if n == 0:
+        return UNDETERMINED, "no data"
+    if lo is None or hi is None:
+        return UNDETERMINED, "no finite interval"
+    if n > 1 and lo == hi:
+        return UNDETERMINED, "degenerate interval (lo = hi)"
+    return (HOLDS if ok else FAILS), ""
 
 
-def _rate_claim(cid: int, mask, test, measure: str) -> Claim:
+def _claim(cid: int, ok: bool | None, statistic=None, lo=None, hi=None, n: int = 0, measure: str = "",
+           after: str = FINAL) -> Claim:
+    verdict, why = decide(ok, lo, hi, int(n))
+    if why:
+        measure = f"{measure}; undetermined: {why}" if measure else f"undetermined: {why}"
+    return Claim(cid, NAMES[cid], verdict, _num(statistic), _num(lo), _num(hi), int(n), measure, after)
+
+
+def _rate_claim(cid: int, mask, test, measure: str, after: str = FINAL) -> Claim:
     r = stats.rate(mask)
     if r["n"] == 0:
-        return _claim(cid, UNDETERMINED, n=0, measure=measure)
-    return _claim(cid, HOLDS if test(r) else FAILS, r["rate"], r["lo"], r["hi"], r["n"], measure)
+        return _claim(cid, None, n=0, measure=measure + "; no data", after=after)
+    return _claim(cid, bool(test(r)), r["rate"], r["lo"], r["hi"], r["n"], measure, after)
 
 
 def seed_epoch_grid(seeds: pd.DataFrame) -> tuple[int, int] | None:
@@ -122,73 +171,143 @@ def seed_epoch_grid(seeds: pd.DataFrame) -> tuple[int, int] | None:
     return n_seeds, n_epochs
 
 
-def before_after(seeds: pd.DataFrame, column: str) -> tuple[np.ndarray, np.ndarray]:
-    """Per seed: ``column`` in epoch 0 and in the first epoch with the HV (nan where there is none).
+def _per_seed(seeds: pd.DataFrame, column: str, default: int = -1) -> np.ndarray:
+    """A per-seed column (repeated on every row) at the seeds' epoch-0 rows, ordered by seed."""
+    if column not in seeds.columns:
+        n = int(np.count_nonzero(seeds["epoch"].to_numpy() == 0))
+        return np.full(n, default)
+    grid = seed_epoch_grid(seeds)
+    if grid is not None:
+        return seeds[column].to_numpy()[::grid[1]]
+    first = seeds[["seed", "epoch", column]]
+    first = first[first["epoch"].to_numpy() == 0].sort_values("seed")
+    return first[column].to_numpy()
+
+
+def after_epochs(seeds: pd.DataFrame, after: str = FINAL) -> tuple[np.ndarray, np.ndarray]:
+    """Per seed (ordered by seed): the *after* epoch and whether the seed has one.
+
+    ``after="final"``: the seed's final epoch, ``stop_epoch`` when it converged, else the last epoch;
+    ``after="first"``: the first epoch played with the hidden variable, ``detect_epoch + 1``. A seed has
+    an after epoch when the hidden variable was added (``detect_epoch >= 0``) and the after epoch lies
+    past ``detect_epoch`` and inside the run. Returns ``(epoch int[n_seeds], has bool[n_seeds])``.
+    """
+    if after not in AFTER:
+        raise ValueError(f"after must be one of {AFTER}, got {after!r}")
+    n_epochs = int(seeds["epoch"].max()) + 1
+    detect = _per_seed(seeds, "detect_epoch").astype(np.int64)
+    if after == FIRST:
+        epoch = detect + 1
+    else:
+        stop = _per_seed(seeds, "stop_epoch").astype(np.int64)
+        epoch = np.where(stop >= 0, stop, n_epochs - 1)
+    has = (detect >= 0) & (epoch > detect) & (epoch < n_epochs)
+    return np.clip(epoch, 0, n_epochs - 1), has
+
+
+def after_rows(seeds: pd.DataFrame, after: str = FINAL) -> np.ndarray:
+    """bool[rows]: the rows of the seeds' *after* epochs (:func:`after_epochs`), in table order."""
+    idx, has = after_epochs(seeds, after)
+    grid = seed_epoch_grid(seeds)
+    if grid is not None:
+        mask = np.zeros(grid, bool)
+        mask[np.arange(grid[0]), idx] = has
+        return mask.ravel()
+    first = seeds["epoch"].to_numpy() == 0
+    ids = np.sort(seeds["seed"].to_numpy()[first])
+    pos = np.clip(np.searchsorted(ids, seeds["seed"].to_numpy()), 0, len(ids) - 1)
+    return has[pos] & (seeds["epoch"].to_numpy() == idx[pos]) & (ids[pos] == seeds["seed"].to_numpy())
+
+
+def before_after(seeds: pd.DataFrame, column: str, after: str = FINAL) -> tuple[np.ndarray, np.ndarray]:
+    """Per seed: ``column`` in epoch 0 and in the seed's *after* epoch (:func:`after_epochs`; nan where
+    there is none).
 
     Returns two float arrays [n_seeds] ordered by seed. Reads only ``seed``, ``epoch``,
-    ``detect_epoch`` and ``column``: a table already in (seed, epoch) order with every epoch
-    (:func:`seed_epoch_grid`) is reshaped as it is; any other is pivoted from those four columns, sorted
+    ``detect_epoch``, ``stop_epoch`` and ``column``: a table already in (seed, epoch) order with every
+    epoch (:func:`seed_epoch_grid`) is reshaped as it is; any other is pivoted from those columns, sorted
     (never a sorted copy of the whole table: the summary of a million seeds reads ten million rows).
     """
+    idx, has = after_epochs(seeds, after)
     grid = seed_epoch_grid(seeds)
     if grid is not None:  # the pivot of the sorted table, without sorting or pivoting
         n_seeds, n_epochs = grid
         wide = seeds[column].to_numpy(np.float64).reshape(n_seeds, n_epochs)
-        detect = seeds["detect_epoch"].to_numpy()[::n_epochs]  # the epoch-0 rows, by seed
-        after_epoch = detect + 1
-        has = (detect >= 0) & (after_epoch < n_epochs)
-        idx = np.clip(after_epoch, 0, n_epochs - 1)
-        after = np.where(has, wide[np.arange(n_seeds), idx], np.nan)
-        return wide[:, 0].copy(), after
-    s = seeds[list(dict.fromkeys(["seed", "epoch", "detect_epoch", column]))].sort_values(["seed", "epoch"])
-    n_epochs = int(s.epoch.max()) + 1
-    first = s[s.epoch == 0]
-    after_epoch = first.detect_epoch.to_numpy() + 1
-    has = (first.detect_epoch.to_numpy() >= 0) & (after_epoch < n_epochs)
-    wide = s.pivot(index="seed", columns="epoch", values=column).to_numpy(np.float64)
-    idx = np.clip(after_epoch, 0, n_epochs - 1)
-    after = np.where(has, wide[np.arange(len(wide)), idx], np.nan)
-    return wide[:, 0], after
+    else:
+        s = seeds[["seed", "epoch", column]]
+        wide = s.pivot(index="seed", columns="epoch", values=column).sort_index().to_numpy(np.float64)
+    return wide[:, 0].copy(), np.where(has, wide[np.arange(len(wide)), idx], np.nan)
 
 
-def claim0(control: pd.DataFrame | None) -> Claim:
-    measure = "no-fence control: share of seeds with a latent event (Wilson 95 %)"
+def claim0(control: pd.DataFrame | None, after: str = FINAL) -> Claim:
+    measure = (f"no-fence control: share of seeds with a latent event (Wilson 95 %); holds when the upper "
+               f"bound is <= {SPECIFICITY_MAX:g}")
     if control is None or len(control) == 0:
-        return _claim(0, UNDETERMINED, measure=measure + "; no control run (experiment.control=none)")
-    return _rate_claim(0, control[control.epoch == 0].detected.to_numpy(), lambda r: r["hi"] < 0.5, measure)
+        return _claim(0, None, measure=measure + "; no control run (experiment.control=none)", after=after)
+    return _rate_claim(0, control[control.epoch == 0].detected.to_numpy(), lambda r: r["hi"] <= SPECIFICITY_MAX,
+                       measure, after)
 
 
-def claim1(seeds: pd.DataFrame) -> Claim:
+def claim1(seeds: pd.DataFrame, after: str = FINAL) -> Claim:
     first = seeds["detected"].to_numpy()[seeds["epoch"].to_numpy() == 0]  # the column, not the rows
     return _rate_claim(1, first, lambda r: r["lo"] > 0.5,
-                       "share of seeds with a latent event in epoch 0 (Wilson 95 %)")
+                       "share of seeds with a latent event in epoch 0 (Wilson 95 %)", after)
 
 
-def claim2(structure: np.ndarray) -> Claim:
+def _exact_bt_d(structure) -> np.ndarray:
     s = np.asarray(structure, bool)
-    exact = s[:, 0] & s[:, 2] & ~s[:, 1] & ~s[:, 3]
-    return _rate_claim(2, exact, lambda r: r["lo"] > 0.5,
-                       "share of seeds whose final structure is exactly {D, BT} (Wilson 95 %)")
+    return s[:, 0] & s[:, 2] & ~s[:, 1] & ~s[:, 3]
 
 
-def claim3(hv: np.ndarray, structure: np.ndarray, hv_visits: np.ndarray | None = None) -> Claim:
-    s = np.asarray(structure, bool)
-    exact = s[:, 0] & s[:, 2] & ~s[:, 1] & ~s[:, 3]
+def claim2(structure: np.ndarray, after: str = FINAL) -> Claim:
+    return _rate_claim(2, _exact_bt_d(structure), lambda r: r["lo"] > 0.5,
+                       "share of seeds whose final structure is exactly {D, BT} (Wilson 95 %)", after)
+
+
+def check_unvisited_cells(hv: np.ndarray, structure: np.ndarray, hv_visits: np.ndarray | None) -> None:
+    """SPEC §7: in the {D, BT} seeds' learned ``P(HV=1 | BT_t, D_t)``, every (BT, D) cell that the last
+    fit's data never visited is exactly 0.5 (the uniform prior of the MAP blend, or the MLE's
+    fallback). True by construction, so a violation is an engine bug.
+
+    Args:
+      hv: float[n, 5, 11 (or 1), 2, 2 (or 1)]; structure: bool[n, 4]; hv_visits: float[n, 5, *, 2, *]
+        (summed over HA_t and TVF_t) or None (nothing to check).
+    Raises:
+      ImplementationCheckError: naming how many seeds and cells break it.
+    """
+    exact = _exact_bt_d(structure)
+    if hv_visits is None or not exact.any():
+        return
+    table = np.asarray(hv, np.float64)[exact][:, :, 0, :, 0]  # [k, d, bt]
+    visits = np.asarray(hv_visits, np.float64)[exact].sum(axis=(2, 4))  # [k, d, bt]
+    bad = (visits <= 0) & (np.abs(table - 0.5) >= HALF_TOL)
+    if bad.any():
+        worst = float(np.max(np.abs(table[bad] - 0.5)))
+        raise ImplementationCheckError(
+            f"claim 3 check: {int(bad.any(axis=(1, 2)).sum())} of {int(exact.sum())} {{D, BT}} seeds have "
+            f"{int(bad.sum())} never-visited (BT, D) cells of P(HV=1 | BT, D) that are not 0.5 (largest "
+            f"|P - 0.5| = {worst:.3g}); the EM fallback for cells without data is broken")
+
+
+def claim3(hv: np.ndarray, structure: np.ndarray, hv_visits: np.ndarray | None = None,
+           after: str = FINAL) -> Claim:
+    exact = _exact_bt_d(structure)
+    n_seeds, k = len(exact), int(exact.sum())
     measure = "share of {D, BT} seeds with P(HV=1|BT=1,D=d) > 0.5, the smaller of d = 1, 2 (Wilson 95 %)"
-    if not exact.any():
-        return _claim(3, UNDETERMINED, measure=measure + "; no seed with structure {D, BT}")
+    if after == FIRST:
+        measure += "; final CPTs (only the final model's are kept)"
+    check_unvisited_cells(hv, structure, hv_visits)
+    if k == 0:
+        return _claim(3, None, measure=measure + "; no seed with structure {D, BT}", after=after)
     table = np.asarray(hv, np.float64)[exact][:, :, 0, :, 0]  # [k, d, bt]
     rates = [stats.rate(table[:, d, 1] > 0.5 + HALF_TOL) for d in (1, 2)]
     worst = min(rates, key=lambda r: r["lo"])
-    half_ok = True
-    if hv_visits is not None:
-        visits = np.asarray(hv_visits, np.float64)[exact].sum(axis=(2, 4))  # [k, d, bt]
-        unvisited = visits <= 0
-        half_ok = bool(np.all(np.abs(table[unvisited] - 0.5) < HALF_TOL))
-        if not half_ok:
-            measure += "; an unvisited cell is not 0.5"
-    ok = all(r["lo"] > 0.5 for r in rates) and half_ok
-    return _claim(3, HOLDS if ok else FAILS, worst["rate"], worst["lo"], worst["hi"], worst["n"], measure)
+    ok: bool | None = all(r["lo"] > 0.5 for r in rates)
+    if k < MIN_SUBPOPULATION or k < MIN_SUBPOPULATION_SHARE * n_seeds:
+        ok = None
+        measure += (f"; undetermined: {k} of {n_seeds} seeds have {{D, BT}} (needs >= {MIN_SUBPOPULATION} "
+                    f"and >= {100 * MIN_SUBPOPULATION_SHARE:g} % of the seeds)")
+    return _claim(3, ok, worst["rate"], worst["lo"], worst["hi"], worst["n"], measure, after)
 
 
 def marginal_bt_table(cpt_bt: np.ndarray) -> np.ndarray:
@@ -198,70 +317,98 @@ def marginal_bt_table(cpt_bt: np.ndarray) -> np.ndarray:
     return np.moveaxis(m, (-1, -2, -3), (-3, -2, -1))
 
 
-def claim4(cpt_bt: np.ndarray, structure: np.ndarray) -> Claim:
-
+def claim4(cpt_bt: np.ndarray, structure: np.ndarray, after: str = FINAL) -> Claim:
     with_bt = np.asarray(structure, bool)[:, 2]
-    measure = ("share of seeds with BT in the structure whose uniform-marginal P(BT'=1|HV=1,BT=b) > "
-               "P(BT'=1|HV=0,BT=b), the smaller of b = 0, 1 (Wilson 95 %)")
+    measure = (f"median over the seeds with BT in the structure of the uniform-marginal P(BT'=1|HV=1,BT=b) - "
+               f"P(BT'=1|HV=0,BT=b) (order-statistic 95 %), the b with the smaller lower bound; holds when "
+               f"both lower bounds are > {BT_EFFECT:g}")
+    if after == FIRST:
+        measure += "; final CPTs (only the final model's are kept)"
     if not with_bt.any():
-        return _claim(4, UNDETERMINED, measure=measure + "; no seed with BT in the structure")
+        return _claim(4, None, measure=measure + "; no seed with BT in the structure", after=after)
     uni = marginal_bt_table(np.asarray(cpt_bt, np.float64)[with_bt])  # [k, h, bt, bt']
-    rates = [stats.rate(uni[:, 1, b, 1] > uni[:, 0, b, 1] + HALF_TOL) for b in (0, 1)]
-    worst = min(rates, key=lambda r: r["lo"])
-    ok = all(r["lo"] > 0.5 for r in rates)
-    return _claim(4, HOLDS if ok else FAILS, worst["rate"], worst["lo"], worst["hi"], worst["n"], measure)
+    res = {}
+    for b in (0, 1):
+        d = stats.paired_differences(uni[:, 0, b, 1], uni[:, 1, b, 1], ROUND_OFF)
+        res[b] = stats.median_interval(d)
+    worst = min(res, key=lambda b: res[b][1])
+    med, lo, hi = res[worst]
+    ok = all(r[1] > BT_EFFECT for r in res.values())
+    measure += "; " + ", ".join(f"b={b}: {r[0]:+.3g} [{r[1]:+.3g}, {r[2]:+.3g}]" for b, r in res.items())
+    return _claim(4, ok, med, lo, hi, int(with_bt.sum()), measure, after)
 
 
-def claim5(seeds: pd.DataFrame) -> Claim:
-    tests = {}
-    for col in CLAIM5_COLUMNS:
-        if col not in seeds.columns:
-            return _claim(5, UNDETERMINED, measure=f"the seeds table has no {col}")
-        tests[col] = stats.paired_test(*before_after(seeds, col))
-    n = min(t["n"] for t in tests.values())
-    if n == 0:
-        return _claim(5, UNDETERMINED, measure="no seed with an epoch after learning")
-    worst_col = max(tests, key=lambda c: tests[c]["p_less"])
-    w = tests[worst_col]
-    ok = all(t["p_less"] < ALPHA for t in tests.values())
-    ps = ", ".join(f"{c.removeprefix('cs_median_')} p={t['p_less']:.2g}" for c, t in tests.items())
-    measure = (f"median paired difference (after - before) of {worst_col}, the least convincing; "
-               f"one-sided Wilcoxon: {ps}")
-    return _claim(5, HOLDS if ok else FAILS, w["median_diff"], w["lo"], w["hi"], w["n"], measure)
+def claim5(seeds: pd.DataFrame, after: str = FINAL) -> Claim:
+    needed = [*CLAIM5_COLUMNS, *(f"n_impossible_{v}" for v in CLAIM5_TARGETS), "steps"]
+    missing = [c for c in needed if c not in seeds.columns]
+    if missing:
+        return _claim(5, None, measure=f"the seeds table has no {', '.join(missing)}", after=after)
+    steps_b, steps_a = before_after(seeds, "steps", after)
+    per = {}
+    for v in CLAIM5_TARGETS:
+        imp_b, imp_a = before_after(seeds, f"n_impossible_{v}", after)
+        b, a = before_after(seeds, f"surprisal_{v}", after)
+        possible = (steps_b - imp_b > 0) & (steps_a - imp_a > 0)  # a surprisal in both epochs
+        t = stats.paired_test(np.where(possible, b, np.nan), np.where(possible, a, np.nan), tie_tol=ROUND_OFF)
+        imp = stats.mean_interval(stats.paired_differences(imp_b, imp_a, ROUND_OFF))
+        drop = -t["mean_diff"] / t["before_mean"] if t["n"] and t["before_mean"] > 0 else math.nan
+        ok = (t["n"] > 0 and t["mean_hi"] < 0 and t["mean_diff"] <= -RELATIVE_DROP * t["before_mean"]
+              and imp["n"] > 0 and imp["hi"] <= 0)
+        per[v] = dict(test=t, imp=imp, drop=drop, ok=bool(ok))
+    if all(p["test"]["n"] == 0 for p in per.values()):
+        return _claim(5, None, measure="no seed with an epoch after learning", after=after)
+    worst = min(per, key=lambda v: per[v]["drop"] if math.isfinite(per[v]["drop"]) else -math.inf)
+    w = per[worst]["test"]
+    parts = []
+    for v, p in per.items():
+        t, imp = p["test"], p["imp"]
+        parts.append(f"{v} {t['mean_diff']:+.3g} [{t['mean_lo']:+.3g}, {t['mean_hi']:+.3g}] "
+                     f"({100 * p['drop']:.1f} % of {t['before_mean']:.3g}; {t['n_ties']} ties; n={t['n']}), "
+                     f"impossible {imp['value']:+.3g} [hi {imp['hi']:+.3g}]")
+    measure = (f"mean paired difference (after - before) of surprisal_{worst} (nats, Student-t 95 %), the "
+               f"smallest relative drop; holds when for BT, D and CU hi < 0, drop >= {100 * RELATIVE_DROP:g} % "
+               f"of the before mean and the impossible count's hi <= 0: " + "; ".join(parts))
+    return _claim(5, all(p["ok"] for p in per.values()), w["mean_diff"], w["mean_lo"], w["mean_hi"], w["n"],
+                  measure, after)
 
 
-def claim6(seeds: pd.DataFrame) -> Claim:
+def claim6(seeds: pd.DataFrame, after: str = FINAL) -> Claim:
     diffs = {}
     for col in ("bumps", "fence_steps"):
         if col not in seeds.columns:
-            return _claim(6, UNDETERMINED, measure=f"the seeds table has no {col}")
-        b, a = before_after(seeds, col)
-        diffs[col] = stats.mean_interval(a - b)
+            return _claim(6, None, measure=f"the seeds table has no {col}", after=after)
+        diffs[col] = stats.mean_interval(stats.paired_differences(*before_after(seeds, col, after), ROUND_OFF))
     bumps, fence = diffs["bumps"], diffs["fence_steps"]
-    measure = (f"mean paired difference of the bumps (after - before, 95 %); fence steps "
-               f"{fence['value']:+.3g} [{fence['lo']:+.3g}, {fence['hi']:+.3g}]" if fence["n"] else
-               "mean paired difference of the bumps (after - before, 95 %)")
+    measure = "mean paired difference of the bumps (after - before, Student-t 95 %)"
+    if fence["n"]:
+        measure += f"; fence steps {fence['value']:+.3g} [{fence['lo']:+.3g}, {fence['hi']:+.3g}]"
     if bumps["n"] == 0:
-        return _claim(6, UNDETERMINED, measure="no seed with an epoch after learning")
+        return _claim(6, None, measure="no seed with an epoch after learning", after=after)
     ok = bumps["hi"] < 0 and fence["hi"] < 0
-    return _claim(6, HOLDS if ok else FAILS, bumps["value"], bumps["lo"], bumps["hi"], bumps["n"], measure)
+    verdict_fence, why = decide(True, fence["lo"], fence["hi"], fence["n"])
+    if verdict_fence == UNDETERMINED:  # the fence part cannot be judged: neither can the claim
+        ok = None
+        measure += f"; undetermined: fence steps {why}"
+    return _claim(6, ok, bumps["value"], bumps["lo"], bumps["hi"], bumps["n"], measure, after)
 
 
-def claim7(seeds: pd.DataFrame) -> Claim:
-    b, a = before_after(seeds, "reached")
+def claim7(seeds: pd.DataFrame, after: str = FINAL) -> Claim:
+    b, a = before_after(seeds, "reached", after)
     has = np.isfinite(a)
-    measure = "reach rate, the smaller of epoch 0 and the first epoch with the HV (Wilson 95 %)"
+    which = "the final epoch" if after == FINAL else "the first epoch with the HV"
+    measure = f"reach rate, the smaller of epoch 0 and {which} (Wilson 95 %)"
     if not has.any():
-        return _claim(7, UNDETERMINED, measure="no seed with an epoch after learning")
+        return _claim(7, None, measure="no seed with an epoch after learning", after=after)
     rb, ra = stats.rate(b[has] > 0.5), stats.rate(a[has] > 0.5)
     worst = min((rb, ra), key=lambda r: r["lo"])
     measure += f"; before {100 * rb['rate']:.1f} %, after {100 * ra['rate']:.1f} %"
     ok = rb["lo"] > 0.5 and ra["lo"] > 0.5
-    return _claim(7, HOLDS if ok else FAILS, worst["rate"], worst["lo"], worst["hi"], worst["n"], measure)
+    return _claim(7, ok, worst["rate"], worst["lo"], worst["hi"], worst["n"], measure, after)
 
 
 def evaluate(seeds: pd.DataFrame, hv: np.ndarray, cpt_bt: np.ndarray, structure: np.ndarray,
-             hv_visits: np.ndarray | None = None, control: pd.DataFrame | None = None) -> list[Claim]:
+             hv_visits: np.ndarray | None = None, control: pd.DataFrame | None = None,
+             after: str = FINAL) -> list[Claim]:
     """Score claims 0-7 of SPEC §7 for one run.
 
     Args:
@@ -270,67 +417,138 @@ def evaluate(seeds: pd.DataFrame, hv: np.ndarray, cpt_bt: np.ndarray, structure:
       cpt_bt: float[n_seeds, 2, 2, 5, 11, 2], final BT CPT per seed (``cpts.npz["cpt_BT"]``).
       structure: bool[n_seeds, 4], final HV parents (= children), all False without HV.
       hv_visits: optional float[n_seeds, 5, 11, 2, 2], transitions per state in the last fit's data
-        (``cpts.npz["hv_visits"]``); without it claim 3 does not check the unvisited cells.
+        (``cpts.npz["hv_visits"]``); without it claim 3's implementation check is skipped.
       control: the no-fence control's rows (``control.parquet``) or None.
+      after: ``"final"`` (the run's claims) or ``"first"`` (:func:`after_epochs`).
 
     Returns:
-      eight :class:`Claim`, ids 0-7.
+      eight :class:`Claim`, ids 0-7, each with ``after``.
+
+    Raises:
+      ImplementationCheckError: claim 3's check (:func:`check_unvisited_cells`) fails.
     """
-    return [claim0(control), claim1(seeds), claim2(structure), claim3(hv, structure, hv_visits),
-            claim4(cpt_bt, structure), claim5(seeds), claim6(seeds), claim7(seeds)]
+    return [claim0(control, after), claim1(seeds, after), claim2(structure, after),
+            claim3(hv, structure, hv_visits, after), claim4(cpt_bt, structure, after), claim5(seeds, after),
+            claim6(seeds, after), claim7(seeds, after)]
 
 
-def evaluate_run(path) -> list[Claim]:
-    """:func:`evaluate` from a run directory's files (``seeds.parquet``, ``cpts.npz``, ``control.parquet``)."""
+def evaluate_run(path, after: str = FINAL) -> list[Claim]:
+    """:func:`evaluate` from a run directory's files (``seeds.parquet``, ``cpts.npz`` or ``cpts/``,
+    ``control.parquet``)."""
+    from acslwl_jax.output import stream
+
     path = pathlib.Path(path)
     seeds = pd.read_parquet(path / "seeds.parquet")
-    cpts = np.load(path / "cpts.npz")
+    cpts = stream.read_cpts(path, keys=["hv", "cpt_BT", "structure", "hv_visits"])
     control = pd.read_parquet(path / "control.parquet") if (path / "control.parquet").exists() else None
-    visits = cpts["hv_visits"] if "hv_visits" in cpts else None
-    return evaluate(seeds, cpts["hv"], cpts["cpt_BT"], cpts["structure"], visits, control)
+    return evaluate(seeds, cpts["hv"], cpts["cpt_BT"], cpts["structure"], cpts.get("hv_visits"), control, after)
 
 
 def as_records(claims: list[Claim]) -> list[dict]:
-    """The claims as JSON-able dicts (``summary.json["claims"]``)."""
+    """The claims as JSON-able dicts (``summary.json["claims"]`` / ``["claims_first"]``)."""
     return [c.as_dict() for c in claims]
 
 
-def from_summary(path) -> list[dict]:
-    """``summary.json["claims"]`` of a run directory (``[]`` for runs written before claims)."""
+def from_summary(path, after: str = FINAL) -> list[dict]:
+    """``summary.json["claims"]`` (``after="final"``) or ``["claims_first"]`` of a run directory (``[]``
+    when the run has none, e.g. written before them)."""
     summary = json.loads((pathlib.Path(path) / "summary.json").read_text())
-    return summary.get("claims") or []
+    return summary.get("claims" if after == FINAL else "claims_first") or []
 
 
-def claim_columns(claims: list[dict]) -> dict:
-    """Flat ``claim<id>_verdict``, ``_stat``, ``_lo``, ``_hi`` columns of one run (aggregate table)."""
+def claim_columns(claims: list[dict], first: list[dict] | None = None) -> dict:
+    """Flat columns of one run (aggregate table): ``claim<id>_verdict``, ``_stat``, ``_lo``, ``_hi`` of the
+    final claims and, from ``first``, ``claim<id>_first_verdict``."""
     out: dict = {}
+    first_by_id = {c["id"]: c for c in (first or [])}
     for c in claims:
         i = c["id"]
         out[f"claim{i}_verdict"] = c["verdict"]
         for key, name in (("statistic", "stat"), ("lo", "lo"), ("hi", "hi")):
             v = c.get(key)
             out[f"claim{i}_{name}"] = math.nan if v is None else float(v)
+        if first is not None:
+            out[f"claim{i}_first_verdict"] = first_by_id.get(i, {}).get("verdict")
     return out
 
 
 def table(claims: list[Claim] | list[dict]) -> pd.DataFrame:
-    """The claims as a DataFrame (one row per claim)."""
+    """The claims as a DataFrame (one row per claim; ``after`` says which epoch was *after*)."""
     rows = [c.as_dict() if isinstance(c, Claim) else dict(c) for c in claims]
-    return pd.DataFrame(rows, columns=["id", "name", "verdict", "statistic", "lo", "hi", "n", "measure"])
+    return pd.DataFrame(rows, columns=["id", "name", "verdict", "statistic", "lo", "hi", "n", "after", "measure"])
+
+
+def side_by_side(final: list[dict], first: list[dict]) -> pd.DataFrame:
+    """Final and first verdicts of one run in one table: ``id, name, final, first`` with each cell
+    ``verdict: statistic [lo, hi] (n=...)``."""
+    def cell(c):
+        if c is None:
+            return "-"
+        stat = "-" if c["statistic"] is None else f"{c['statistic']:.3g}"
+        ci = "" if c["lo"] is None or c["hi"] is None else f" [{c['lo']:.3g}, {c['hi']:.3g}]"
+        return f"{c['verdict']}: {stat}{ci} (n={c['n']})"
+
+    by_first = {c["id"]: c for c in first}
+    return pd.DataFrame([{"id": c["id"], "name": c["name"], "final": cell(c), "first": cell(by_first.get(c["id"]))}
+                         for c in final])
 
 
 def convergence(seeds: pd.DataFrame) -> dict:
-    """``summary.json["convergence"]``: share of seeds that stopped (Wilson 95 %) and the median
-    number of epochs played while learning (``stop_epoch + 1``; ``max_epochs`` for a seed that never
-    stopped), over all seeds."""
-    first = seeds["epoch"].to_numpy() == 0
+    """``summary.json["convergence"]`` (SPEC §6): ``converged_share`` (seeds with ``stop_epoch >= 0``:
+    they converged under ``experiment.stop``) and ``not_converged_share`` (seeds that reached
+    ``max_epochs`` without converging), each ``{rate, lo, hi, k, n}`` with its Wilson 95 % interval; the
+    median number of epochs played while learning (``stop_epoch + 1``, ``max_epochs`` for a seed that
+    never converged) over all seeds and over the converged ones."""
+    stop = _per_seed(seeds, "stop_epoch")
     n_epochs = int(seeds.epoch.max()) + 1
-    stop = (seeds["stop_epoch"].to_numpy()[first] if "stop_epoch" in seeds.columns
-            else np.full(int(np.count_nonzero(first)), -1))
-    r = stats.rate(stop >= 0)
-    epochs = np.where(stop >= 0, stop + 1, n_epochs)
-    stopped_epochs = epochs[stop >= 0]
-    return {"stopped_share": r["rate"], "lo": r["lo"], "hi": r["hi"], "k": r["k"], "n": r["n"],
+    converged = stop >= 0
+    epochs = np.where(converged, stop + 1, n_epochs)
+    conv_epochs = epochs[converged]
+    return {"converged_share": stats.rate(converged), "not_converged_share": stats.rate(~converged),
             "median_epochs": float(np.median(epochs)) if len(epochs) else math.nan,
-            "median_epochs_stopped": float(np.median(stopped_epochs)) if len(stopped_epochs) else None,
+            "median_epochs_converged": float(np.median(conv_epochs)) if len(conv_epochs) else None,
             "max_epochs": n_epochs}
+
+
+IMPROVED_WINDOW = 3  # improved_share: the run's last 3 epochs
+
+
+def learning_curve(seeds: pd.DataFrame) -> dict:
+    """``summary.json["learning_curve"]`` (SPEC §7): the population's learning curve and who improved.
+
+    ``epochs``: per epoch e, ``{epoch, n, bumps: {mean, lo, hi} (Student-t 95 %), reached: {rate, lo, hi,
+    k, n} (Wilson 95 %), still_learning: {rate, lo, hi, k, n}}``; a seed is still learning in epoch e
+    when it had not converged before it (``stop_epoch < 0`` or ``stop_epoch >= e``). A converged seed's
+    later epochs are played with its final model, so every epoch averages over all seeds.
+
+    ``improved_share``: the share of seeds (Wilson 95 %) whose bumps in **each** of the run's last
+    ``min(3, max_epochs - 1)`` epochs (``window``: epochs ``max_epochs - 3 .. max_epochs - 1``, whatever the
+    seed's convergence epoch) are below their epoch-0 bumps. For a seed that converged early these are
+    three independent episodes of the model the loop ended with; for the others its last three
+    learning epochs. A seed without a bump in epoch 0 cannot improve. None with one epoch.
+    """
+    epoch = seeds["epoch"].to_numpy()
+    n_epochs = int(epoch.max()) + 1
+    stop = _per_seed(seeds, "stop_epoch")
+    grid = seed_epoch_grid(seeds)
+    if grid is not None:
+        bumps = seeds["bumps"].to_numpy(np.float64).reshape(grid)
+        reached = seeds["reached"].to_numpy().astype(bool).reshape(grid)
+    else:
+        s = seeds[["seed", "epoch", "bumps", "reached"]]
+        bumps = s.pivot(index="seed", columns="epoch", values="bumps").sort_index().to_numpy(np.float64)
+        reached = s.pivot(index="seed", columns="epoch", values="reached").sort_index().to_numpy() == 1
+    rows = []
+    for e in range(n_epochs):
+        ok = np.isfinite(bumps[:, e])
+        m = stats.mean_interval(bumps[ok, e])
+        rows.append({"epoch": e, "n": int(ok.sum()),
+                     "bumps": {"mean": m["value"], "lo": m["lo"], "hi": m["hi"]},
+                     "reached": stats.rate(reached[ok, e]),
+                     "still_learning": stats.rate(((stop < 0) | (stop >= e))[ok])})
+    improved = None
+    window = list(range(max(1, n_epochs - IMPROVED_WINDOW), n_epochs))
+    if window:
+        better = np.all(bumps[:, window] < bumps[:, :1], axis=1)
+        improved = {**stats.rate(better), "window": window}
+    return {"epochs": rows, "improved_share": improved}

@@ -96,7 +96,8 @@ for _v, _name in _TARGET.items():
                                            "1")
     SEED_COLUMN_DOCS[f"cs_trimmed_{_v}"] = (f"10 % trimmed mean of C_S of {_name} over the same steps "
                                             "(scipy.stats.trim_mean convention; floor-invariant)", "1")
-    _what = "-log P_U(U(x_{t+1})) of the observed utility value" if _v == "CU" else f"-log p of the observed {_v}' outcome"
+    _what = ("-log P_U(U(x_{t+1})) of the observed utility value" if _v == "CU"
+             else f"-log p of the observed {_v}' outcome")
     SEED_COLUMN_DOCS[f"surprisal_{_v}"] = (f"mean surprisal {_what} over executed steps whose outcome had "
                                            "positive model probability (p before any floor: neither "
                                            "floor-dependent nor quantised; claim 5, SPEC §7); 0 without such a "

@@ -3,8 +3,9 @@ and the two-sample comparisons of :mod:`acslwl_jax.output.compare`.
 
 One module for every interval and test the engine reports, built on ``scipy.stats`` and
 ``statsmodels`` (no hand-written interval formulas): Wilson score intervals from
-``binomtest(k, n).proportion_ci(method="wilson")``, paired tests from ``scipy.stats.wilcoxon``, the
-difference of two proportions with Newcombe's hybrid score interval
+``binomtest(k, n).proportion_ci(method="wilson")``, mean intervals from ``scipy.stats.t.interval``,
+median intervals from binomial order statistics (``scipy.stats.binom``), paired tests from
+``scipy.stats.wilcoxon``, the difference of two proportions with Newcombe's hybrid score interval
 (``statsmodels.stats.proportion.confint_proportions_2indep(method="newcomb")``) and Fisher's exact
 test (``scipy.stats.fisher_exact``), the difference of two means with Welch's interval and test
 (``statsmodels.stats.weightstats.CompareMeans``, ``usevar="unequal"``), and Holm's step-down
@@ -53,15 +54,24 @@ def mean_sem(values) -> tuple[float, float]:
 
 
 def mean_interval(values, confidence: float = CONFIDENCE) -> dict:
-    """Mean with the normal-approximation interval ``mean -+ z sem``: ``{value, lo, hi, sem, n}``.
+    """Mean with its Student-t interval ``mean -+ t_{n-1} sem``: ``{value, lo, hi, sem, n}``.
 
-    Non-finite values are dropped; nan everywhere for no values.
+    The interval is ``scipy.stats.t.interval(confidence, n - 1, loc=mean, scale=sem)``. Non-finite
+    values are dropped; nan everywhere for no values; one value has no interval (``lo = hi = nan``);
+    values that are all equal give the degenerate ``lo = hi = mean`` (a verdict on it is undetermined,
+    SPEC §7).
     """
     v = np.asarray(values, dtype=np.float64)
     v = v[np.isfinite(v)]
     m, sem = mean_sem(v)
-    z = float(_st.norm.ppf(0.5 + confidence / 2))
-    return {"value": m, "lo": m - z * sem, "hi": m + z * sem, "sem": sem, "n": int(v.size)}
+    n = int(v.size)
+    if n < 2:
+        lo = hi = math.nan
+    elif sem == 0.0:
+        lo = hi = m
+    else:
+        lo, hi = (float(x) for x in _st.t.interval(confidence, n - 1, loc=m, scale=sem))
+    return {"value": m, "lo": lo, "hi": hi, "sem": sem, "n": n}
 
 
 def median_interval(values, confidence: float = CONFIDENCE) -> tuple[float, float, float]:
@@ -80,22 +90,35 @@ def median_interval(values, confidence: float = CONFIDENCE) -> tuple[float, floa
     return float(np.median(v)), float(v[k - 1]), float(v[n - k])
 
 
-def paired_test(before, after, confidence: float = CONFIDENCE) -> dict:
+def paired_differences(before, after, tie_tol: float = 0.0) -> np.ndarray:
+    """``after - before`` over the pairs where both are finite, with ``|difference| < tie_tol`` set to 0
+    (float round-off counts as a tie, SPEC §7). float[n]."""
+    b = np.asarray(before, dtype=np.float64)
+    a = np.asarray(after, dtype=np.float64)
+    ok = np.isfinite(a) & np.isfinite(b)
+    d = a[ok] - b[ok]
+    return np.where(np.abs(d) < tie_tol, 0.0, d)
+
+
+def paired_test(before, after, confidence: float = CONFIDENCE, tie_tol: float = 0.0) -> dict:
     """Paired before/after comparison of one per-seed statistic (SPEC §7).
 
-    Pairs where either value is not finite are dropped. Returns ``{n, median_diff, lo, hi,
-    mean_diff, mean_lo, mean_hi, median_degenerate, headline, diff, diff_lo, diff_hi, p_less,
-    p_greater}``:
+    Pairs where either value is not finite are dropped; differences ``|after - before| < tie_tol``
+    are ties (0: float round-off, :func:`paired_differences`). Returns ``{n, n_ties, median_diff, lo,
+    hi, mean_diff, mean_lo, mean_hi, median_degenerate, headline, diff, diff_lo, diff_hi, before_mean,
+    after_mean, p_less, p_greater}``:
 
     * ``median_diff`` with its order-statistic interval ``[lo, hi]`` (:func:`median_interval`) of
       ``after - before``;
-    * ``mean_diff`` with its t interval ``[mean_lo, mean_hi]``
-      (``statsmodels DescrStatsW.tconfint_mean``; the point itself when every difference is equal);
+    * ``mean_diff`` with its Student-t interval ``[mean_lo, mean_hi]`` (:func:`mean_interval`: the
+      point itself when every difference is equal, nan for one pair);
     * ``median_degenerate``: the median's interval has no width (``lo == hi``) although the
       differences are not all equal, as when most seeds do not change (a median of 0 [0, 0] next to a
       mean of 15.4 says only that more than half the seeds tie);
     * the headline a reader needs: ``headline`` is ``"mean"`` when the median is degenerate, else
       ``"median"``, and ``diff``, ``diff_lo``, ``diff_hi`` are that statistic and its interval;
+    * ``n_ties`` (differences that are 0 after ``tie_tol``), ``before_mean`` and ``after_mean`` over the
+      pairs;
     * the one-sided p-values of the Wilcoxon signed-rank test (``scipy.stats.wilcoxon``, zero
       differences dropped: ``zero_method="wilcox"``) for "after < before" and "after > before". With
       no non-zero difference both p-values are 1 (no evidence either way).
@@ -105,15 +128,18 @@ def paired_test(before, after, confidence: float = CONFIDENCE) -> dict:
     b = np.asarray(before, dtype=np.float64)
     a = np.asarray(after, dtype=np.float64)
     ok = np.isfinite(a) & np.isfinite(b)
-    d = a[ok] - b[ok]
+    d = paired_differences(b, a, tie_tol)
     n = int(d.size)
     med, lo, hi = median_interval(d, confidence)
-    mean, mean_lo, mean_hi = _mean_t_interval(d, confidence)
+    mean = mean_interval(d, confidence)
+    mean_lo, mean_hi = mean["lo"], mean["hi"]
     degenerate = bool(n > 1 and lo == hi and np.ptp(d) > 0)
-    head = ("mean", mean, mean_lo, mean_hi) if degenerate else ("median", med, lo, hi)
-    out = {"n": n, "median_diff": med, "lo": lo, "hi": hi, "mean_diff": mean, "mean_lo": mean_lo,
-           "mean_hi": mean_hi, "median_degenerate": degenerate, "headline": head[0], "diff": head[1],
-           "diff_lo": head[2], "diff_hi": head[3], "p_less": math.nan, "p_greater": math.nan}
+    head = ("mean", mean["value"], mean_lo, mean_hi) if degenerate else ("median", med, lo, hi)
+    out = {"n": n, "n_ties": int(np.count_nonzero(d == 0)), "median_diff": med, "lo": lo, "hi": hi,
+           "mean_diff": mean["value"], "mean_lo": mean_lo, "mean_hi": mean_hi, "median_degenerate": degenerate,
+           "headline": head[0], "diff": head[1], "diff_lo": head[2], "diff_hi": head[3],
+           "before_mean": float(b[ok].mean()) if n else math.nan,
+           "after_mean": float(a[ok].mean()) if n else math.nan, "p_less": math.nan, "p_greater": math.nan}
     if n == 0:
         return out
     if not np.any(d != 0):
@@ -122,21 +148,6 @@ def paired_test(before, after, confidence: float = CONFIDENCE) -> dict:
     out["p_less"] = float(_st.wilcoxon(d, zero_method="wilcox", alternative="less").pvalue)
     out["p_greater"] = float(_st.wilcoxon(d, zero_method="wilcox", alternative="greater").pvalue)
     return out
-
-
-def _mean_t_interval(values: np.ndarray, confidence: float) -> tuple[float, float, float]:
-    """Mean and its Student t interval (statsmodels); the point when the values do not vary; nan for
-    none."""
-    v = np.asarray(values, np.float64)
-    if v.size == 0:
-        return math.nan, math.nan, math.nan
-    m = float(v.mean())
-    if v.size < 2 or np.ptp(v) == 0:
-        return m, m, m
-    from statsmodels.stats.weightstats import DescrStatsW
-
-    lo, hi = DescrStatsW(v).tconfint_mean(alpha=1 - confidence)
-    return m, float(lo), float(hi)
 
 
 # ----------------------------------------------------------------------------------------------

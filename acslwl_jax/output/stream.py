@@ -154,9 +154,11 @@ class StreamWriter:
 
     Args:
       directory: where ``seeds.parquet``, ``steps.parquet`` and ``cpts/`` are written.
+      world: a model-world run's :class:`~acslwl_jax.output.recovery.WorldTruth` (None: the detour
+        world); each chunk's per-seed HV-table errors are then kept (16 bytes per seed).
     """
 
-    def __init__(self, directory: os.PathLike):
+    def __init__(self, directory: os.PathLike, world=None):
         self.dir = pathlib.Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
         self._writers: dict = {}
@@ -167,6 +169,8 @@ class StreamWriter:
         self._bt: list[np.ndarray] = []
         self._structure: list[np.ndarray] = []
         self._visits: list[np.ndarray] = []
+        self.world = world
+        self._hv_error: list[tuple[np.ndarray, np.ndarray]] = []
         self.n_seeds = 0
         self.closed = False
 
@@ -198,6 +202,10 @@ class StreamWriter:
         if getattr(chunk, "control", None) is not None:  # the no-fence control: seeds-table columns
             self._append("control", tables.control_table(chunk), "seeds")
         self._visits.append(visits_input(cpts))
+        if self.world is not None:
+            from acslwl_jax.output import recovery
+
+            self._hv_error.append(recovery.hv_table_error(cpts["hv"], cpts["hv_visits"], self.world.hv))
         hv, bt, structure = summary_arrays(cpts)
         self._hv.append(hv)
         self._bt.append(bt)
@@ -222,7 +230,10 @@ class StreamWriter:
         self._hv, self._bt, self._structure, self._visits = [hv], [bt], [structure], [visits]
         seeds = read_summary_columns(self.dir / "seeds.parquet")
         control = read_summary_columns(self.dir / "control.parquet") if "control" in self._writers else None
-        return tables.summarise_run(seeds, hv, bt, structure, visits, control)
+        hv_error = None
+        if self.world is not None:
+            hv_error = tuple(np.concatenate([e[i] for e in self._hv_error]) for i in (0, 1))
+        return tables.summarise_run(seeds, hv, bt, structure, visits, control, world=self.world, hv_error=hv_error)
 
     def abort(self) -> None:
         """Close the open files after a failure (the caller discards the directory)."""
@@ -234,17 +245,18 @@ class StreamWriter:
         self.closed = True
 
 
-def run_streaming(run: Callable, directory: os.PathLike):
+def run_streaming(run: Callable, directory: os.PathLike, world=None):
     """Run phase 2 with a :class:`StreamWriter` into ``directory``: ``(run's result, summary)``.
 
     Args:
       run: ``run(sink) -> BatchResult``, e.g. ``lambda sink: experiment.run_phase2(..., sink=sink)``.
       directory: where the tables and ``cpts/`` go (a run directory or its staging folder).
+      world: a model-world run's truth (:class:`StreamWriter`), or None.
 
     Returns:
       what ``run`` returned (its ``timings``; no arrays) and the run summary (``summary.json``).
     """
-    writer = StreamWriter(directory)
+    writer = StreamWriter(directory, world=world)
     try:
         result = run(writer.add)
         summary = writer.close()

@@ -7,14 +7,17 @@ Tables (DESIGN "Results are tidy tables"):
   columns :data:`STEP_COLUMNS`;
 * ``control.parquet``: the no-fence control (``experiment.control=no_fence``): one row per seed,
   ``epoch = 0``, the same columns (the seed played epoch 0 with ``env.barrier=false``);
-* ``summary.json``: the cross-seed summary (:func:`summarise_run`) with ``claims`` and
-  ``convergence`` (:mod:`acslwl_jax.output.claims`);
+* ``summary.json``: the cross-seed summary (:func:`summarise_run`) with ``claims`` (the final
+  model), ``claims_first`` (the first epoch with the HV), ``convergence`` and ``learning_curve``
+  (:mod:`acslwl_jax.output.claims`); model-world runs: ``recovery`` instead of the claims
+  (:mod:`acslwl_jax.output.recovery`);
 * ``cpts.npz``: every seed's final HV CPT, children CPTs, structure masks and ``hv_visits``.
 
 Floor-invariant surprise columns (SPEC §7), for X in D, HA, BT, TVF and CU (= |C_U|), over the
 epoch's executed steps: ``reject_share_X`` (share whose test rejects; CU: ``|C_U| >= z``),
 ``n_impossible_X`` (outcomes the model gave probability 0 before any floor), ``cs_median_X`` and
-``cs_trimmed_X`` (median and 10 % trimmed mean of C_S over the other steps). The epoch means
+``cs_trimmed_X`` (median and 10 % trimmed mean of C_S over the other steps), ``surprisal_X`` (mean
+``-log p`` of the observed outcome over the other steps: claim 5's statistic). The epoch means
 ``mean_cs_X`` / ``mean_abs_cu`` stay, but they are floor-dependent (set by ``surprise.p_floor`` /
 ``v_floor`` wherever an impossible outcome occurs).
 """
@@ -161,7 +164,7 @@ def steps_table(result, seed_offset: int | None = None) -> pd.DataFrame:
 
 def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarray,
                   structure: np.ndarray, hv_visits: np.ndarray | None = None,
-                  control: pd.DataFrame | None = None) -> dict:
+                  control: pd.DataFrame | None = None, world=None, hv_error=None) -> dict:
     """The cross-seed summary the paper reports (SPEC §7), as measured.
 
     Args:
@@ -173,10 +176,19 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
       structure: bool[n_seeds, 4] final HV parents (= children) per seed (all False without HV).
       hv_visits: optional float[n_seeds, 5, 11, 2, 2], transitions per state in the last fit's data.
       control: optional no-fence control rows (:func:`control_table`).
+      world: a model-world run's :class:`~acslwl_jax.output.recovery.WorldTruth` (None: the detour world).
+      hv_error: with ``world``, the per-seed ``(learned, uninformed)`` HV-table errors
+        (:func:`acslwl_jax.output.recovery.hv_table_error`), or None.
 
     Returns:
-      a JSON-able dict; ``claims`` (SPEC §7, :func:`acslwl_jax.output.claims.evaluate`) and
-      ``convergence`` (``{stopped_share, lo, hi, median_epochs, ...}``) included.
+      a JSON-able dict; ``claims`` (SPEC §7 on the final model, :func:`acslwl_jax.output.claims.evaluate`),
+      ``claims_first`` (the same at the first epoch with the HV), ``convergence`` (``{converged_share,
+      not_converged_share, median_epochs, ...}``) and ``learning_curve`` included; ``before`` is epoch 0,
+      ``after`` each seed's final epoch (as for the claims), ``after_first`` its first epoch with the HV.
+      With ``world``: ``recovery`` and ``world_truth``, and empty ``claims`` / ``claims_first``.
+
+    Raises:
+      acslwl_jax.output.claims.ImplementationCheckError: claim 3's check fails (an engine bug).
     """
     # Row subsets are boolean masks and each summary reads its columns one at a time through them
     # (_behaviour): no masked copy of the whole table (ten million rows for a million seeds).
@@ -219,13 +231,16 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
     out["bt_marginal_before"] = bt[:, 0].mean(0).tolist() if n else None
     out["bt_marginal_hv1"] = bt[with_bt][:, 1].mean(0).tolist() if with_bt.any() else None
     out["bt_marginal_index"] = "[bt_t][bt_t+1], uniform over the 55 actions"
-    # Behaviour before (epoch 0) and after learning (last epoch of seeds with the HV on).
+    # Behaviour before (epoch 0) and after learning: each seed's final epoch (its convergence epoch,
+    # or the last one) with the HV on, as the claims define it; and its first epoch with the HV.
     hv_active = np.asarray(seeds["hv_active"].to_numpy(), dtype=bool)
-    after = (epoch == seeds["epoch"].max()) & hv_active
+    after = claims_lib.after_rows(seeds, claims_lib.FINAL)
+    after_first = claims_lib.after_rows(seeds, claims_lib.FIRST)
     n_after = int(np.count_nonzero(after))
     out["before"] = _behaviour(seeds, first)
     out["after"] = _behaviour(seeds, after) if n_after else None
     out["after_n_seeds"] = n_after
+    out["after_first"] = _behaviour(seeds, after_first) if after_first.any() else None
     # Every epoch played with the HV (the last epoch alone can sit on one phase of an oscillation).
     out["with_hv_all_epochs"] = _behaviour(seeds, hv_active) if hv_active.any() else None
     # groupby("epoch")'s groups: the epochs in order, each epoch's rows in table order
@@ -234,8 +249,17 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
         out["control_no_fence"] = {"detection_rate": rate(control.detected.to_numpy()),
                                    **_behaviour(control)}
     out["convergence"] = claims_lib.convergence(seeds)
-    out["claims"] = claims_lib.as_records(claims_lib.evaluate(seeds, final_hv, final_bt, structure,
-                                                              hv_visits, control))
+    out["learning_curve"] = claims_lib.learning_curve(seeds)
+    if world is not None:  # the model world: recovery of the known truth instead of the detour claims
+        from acslwl_jax.output import recovery
+
+        out["world_truth"] = recovery.truth_record(world)
+        out["recovery"] = recovery.as_records(recovery.evaluate(seeds, structure, world, hv_error))
+        out["claims"], out["claims_first"] = [], []
+        return out
+    for key, after_epoch in (("claims", claims_lib.FINAL), ("claims_first", claims_lib.FIRST)):
+        out[key] = claims_lib.as_records(claims_lib.evaluate(seeds, final_hv, final_bt, structure, hv_visits,
+                                                             control, after_epoch))
     return out
 
 
