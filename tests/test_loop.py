@@ -152,6 +152,100 @@ def test_visited_tv_on_hand_made_cpt_pairs():
     np.testing.assert_allclose(float(em.visited_tv(d_only, old, prev, now)), 0.75, rtol=1e-5)
 
 
+STATE = (2, 5, 1, 0)  # D = 2, HA = 5, touching the fence, target not in view
+
+
+def _bt_column(model, sf, sa, p_bump):
+    """``model`` with its BT child's h = 1 column (BT_t = 1, sf, sa) set to P(BT' = 1) = p_bump."""
+    bt = np.asarray(model.cpts[2]).copy()
+    bt[:, 1, sf, sa, 1] = [1.0 - p_bump, p_bump]
+    return model._replace(cpts=(model.cpts[0], model.cpts[1], jnp.asarray(bt, model.cpts[2].dtype), model.cpts[3]))
+
+
+def _fence_pair():
+    """Hand-made fits of two epochs at the fence (HV on, structure {BT}).
+
+    ``old`` (the fit after the previous epoch) learned that the action it used at BT = 1, ``a_old``,
+    bumps (P(BT'=1 | h=1) = 0.9); its MEU action at :data:`STATE` is then another one, ``a_star``.
+    This epoch the agent tries ``a_star`` for the first time at the fence and bumps, so ``new`` learns
+    that column too, and the MEU action at the state changes: what the agent does is not settled.
+    Every other column and the HV table are the same in both fits.
+    """
+    base = ddn.with_hidden_variable(ddn.paper_prior(), BT_ONLY, BT_ONLY)
+    hv = np.zeros((5, 11, 2, 2), np.float32)
+    hv[:, :, 1, :] = 0.75  # P(HV=1 | BT=1), as after a fit at the fence
+    a_old = (1, 5)
+    old = _bt_column(base._replace(hv=jnp.asarray(hv)), *a_old, 0.9)
+    p_old = ddn.policy_of(old)
+    a_star = tuple(int(v) for v in np.asarray(p_old.action[STATE]))
+    assert a_star != a_old  # the old fit already avoids the action it learned from
+    new = _bt_column(old, *a_star, 0.9)
+    p_new = ddn.policy_of(new)
+    assert tuple(int(v) for v in np.asarray(p_new.action[STATE])) != a_star  # precondition: the policy moves
+    prev = _visits([STATE], [(2, 1, *a_old)])
+    now = _visits([STATE], [(2, 1, *a_star)])
+    return old, p_old, new, p_new, prev, now
+
+
+def test_stop_rule_a_newly_tried_action_that_changes_the_policy_is_not_converged():
+    """SPEC §6: between two fits where the action tried for the first time moves its column and the
+    policy, ``stable`` (and ``policy``) say not converged; ``visited_tv`` alone compares only the
+    columns visited in both epochs (none moved) and calls it converged, which is the defect."""
+    old, p_old, new, p_new, prev, now = _fence_pair()
+    m = experiment.convergence_metrics(new, p_new, old, p_old, prev, now)
+    assert float(m["visited_tv"]) == 0.0  # the only column visited in both epochs did not move ...
+    assert float(m["policy_change"]) == 1.0  # ... yet the MEU action of the one visited state changed
+    # either-epoch TV: the newly tried column moved from the prior (L, 1 - L) to (0.1, 0.9), weight 1; the
+    # state (1 + 1 visits) and the old column (1 visit) did not move
+    a_star = tuple(int(v) for v in np.asarray(p_old.action[STATE]))
+    prior_stay = float(np.asarray(old.cpts[2])[0, 1, a_star[0], a_star[1], 1])
+    np.testing.assert_allclose(float(m["visited_tv_either"]), abs(prior_stay - 0.1) / 4.0, rtol=1e-5)
+    tol = 0.05
+    conv = {rule: bool(experiment.stop_rule(rule, m, tol)[1]) for rule in ("stable", "policy", "visited_tv")}
+    assert conv == {"stable": False, "policy": False, "visited_tv": True}
+    # the same fits compared with themselves: converged under every rule
+    same = experiment.convergence_metrics(new, p_new, new, p_new, prev, now)
+    assert all(bool(experiment.stop_rule(rule, same, tol)[1]) for rule in ("stable", "policy", "visited_tv",
+                                                                          "max_change"))
+
+
+def test_stop_rule_stable_needs_both_the_policy_and_the_tv():
+    """``stable`` = unchanged policy AND the either-epoch TV below epoch_tol: a TV move that leaves the
+    policy alone converges under ``policy`` but not under ``stable``; the reported metric is the TV."""
+    old, p_old, _, _, prev, now = _fence_pair()
+    a_star = tuple(int(v) for v in np.asarray(p_old.action[STATE]))
+    # the newly tried column moves toward *less* bumping: the MEU action stays a_star
+    calmer = _bt_column(old, *a_star, 0.05)
+    p_calmer = ddn.policy_of(calmer)
+    assert tuple(int(v) for v in np.asarray(p_calmer.action[STATE])) == a_star
+    m = experiment.convergence_metrics(calmer, p_calmer, old, p_old, prev, now)
+    assert float(m["policy_change"]) == 0.0 and float(m["visited_tv"]) == 0.0
+    metric, stable = experiment.stop_rule("stable", m, 0.05)
+    assert float(metric) == pytest.approx(float(m["visited_tv_either"])) and float(metric) > 0.05
+    assert not bool(stable) and bool(experiment.stop_rule("policy", m, 0.05)[1])
+    assert bool(experiment.stop_rule("stable", m, 0.5)[1])  # below a looser tolerance it converges
+    with pytest.raises(ValueError, match="experiment.stop"):
+        experiment.stop_rule("never", m, 0.05)
+
+
+def test_visited_tv_either_weights_the_columns_of_both_epochs():
+    """em.visited_tv(either=True): every column visited in either epoch, weighted by its visits in both."""
+    old = ddn.with_hidden_variable(ddn.paper_prior(), BT_ONLY, BT_ONLY)
+    hv = np.asarray(old.hv).copy()
+    hv[2, 5, 1, 0] = 0.75  # visited in both epochs (1 + 3 visits): |0.75 - 0|
+    hv[0, 0, 0, 0] = 0.9  # visited now only (2 visits)
+    hv[4, 0, 0, 0] = 0.3  # visited in neither: left out
+    new = old._replace(hv=jnp.asarray(hv))
+    prev = _visits([(2, 5, 1, 0)])
+    now_hv = np.zeros((5, 11, 2, 2))
+    now_hv[2, 5, 1, 0], now_hv[0, 0, 0, 0] = 3.0, 2.0
+    now = em.Visits(jnp.asarray(now_hv, jnp.float32), _visits().child)
+    expect = (4.0 * 0.75 + 2.0 * 0.9) / (4.0 + 2.0)
+    np.testing.assert_allclose(float(em.visited_tv(new, old, prev, now, either=True)), expect, rtol=1e-5)
+    np.testing.assert_allclose(float(em.visited_tv(new, old, prev, now)), 0.75, rtol=1e-5)  # both: one state
+    assert float(em.visited_tv(new, old, _visits(), _visits(), either=True)) == 1.0  # nothing visited
+
+
 def test_policy_change_counts_visited_states_only():
     prior = ddn.paper_prior()
     visited = np.zeros((5, 11, 2, 2), bool)
@@ -222,8 +316,11 @@ def test_run_reports_stop_epoch_metric_and_control(small_runs):
     for i in range(stop.size):
         if stop[i] >= 0:
             assert not stopped[i, stop[i] - 1] and stopped[i, stop[i]]
-            # visited_tv is the default rule: the metric at the stopping epoch is below the tolerance
+            # stable is the default rule: at the converging fit the policy on the states visited in
+            # either epoch is unchanged and the either-epoch TV (the metric) is below the tolerance
             assert 0.0 <= s.stop_metric[i, stop[i]] < 0.05
+            assert s.stop_metric[i, stop[i]] == s.visited_tv_either[i, stop[i]]
+            assert s.policy_change[i, stop[i]] == 0.0
             assert np.all(s.stop_metric[i, stop[i] + 1:] == -1.0)  # no fit after stopping
         else:
             assert not stopped[i].any()
@@ -241,7 +338,7 @@ def test_new_config_keys_are_validated():
         load_config(overrides={"experiment.t_max": 100_000, "experiment.max_epochs": 11})
     cfg = load_config()
     assert (cfg.em.data, cfg.experiment.stop, cfg.experiment.max_epochs, cfg.experiment.epoch_tol) == (
-        "cumulative", "visited_tv", 10, 0.05)
+        "cumulative", "stable", 10, 0.05)
 
 
 def test_phase1_parents_union_gives_bt_the_action_parents():

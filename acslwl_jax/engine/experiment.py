@@ -399,16 +399,53 @@ def fit_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, prior: d
         counts = jax.tree.map(lambda c, f: c + f, carry.counts, fit_counts)
         fit_visits = fit_visits + carry.counts.hv_total
     policy = policy_of(fitted, params, static)
-    visited_states = (carry.visits.hv > 0) | (pending.visits.hv > 0)
+    metrics = convergence_metrics(fitted, policy, carry.model, carry.policy, carry.visits, pending.visits)
     return FitOutcome(
         model=fitted, policy=policy, iterations=result.iterations.astype(jnp.int32),
         loglik=result.final_loglik, marginal_loglik=result.marginal_loglik,
-        change=em.max_parameter_change(fitted, carry.model),
-        visited_tv=em.visited_tv(fitted, carry.model, carry.visits, pending.visits),
-        policy_change=policy_change(policy, carry.policy, visited_states).astype(dtype),
-        counts=counts, em_visits=fit_visits,
-        visited_tv_either=em.visited_tv(fitted, carry.model, carry.visits, pending.visits, either=True),
+        change=metrics["change"], visited_tv=metrics["visited_tv"], policy_change=metrics["policy_change"],
+        counts=counts, em_visits=fit_visits, visited_tv_either=metrics["visited_tv_either"],
     )
+
+
+def convergence_metrics(new: ddn_lib.DDN, new_policy: ddn_lib.Policy, old: ddn_lib.DDN,
+                        old_policy: ddn_lib.Policy, visits_prev: em.Visits, visits_now: em.Visits) -> dict:
+    """The metrics of ``experiment.stop`` between two fits (SPEC §6), as float scalars.
+
+    ``change``: the largest CPT entry change (``em.max_parameter_change``); ``visited_tv`` /
+    ``visited_tv_either``: the visit-weighted TV over the columns visited in both / either of the two
+    epochs (``em.visited_tv``); ``policy_change``: the share of the states visited in either epoch whose
+    MEU action differs between the two policies (:func:`policy_change`).
+
+    Args:
+      new, new_policy: this epoch's fit and its MEU decisions; old, old_policy: the previous ones.
+      visits_prev, visits_now: :class:`~acslwl_jax.model.em.Visits` of the previous epoch and this one.
+    """
+    visited_states = (visits_prev.hv > 0) | (visits_now.hv > 0)
+    return dict(change=em.max_parameter_change(new, old),
+                visited_tv=em.visited_tv(new, old, visits_prev, visits_now),
+                visited_tv_either=em.visited_tv(new, old, visits_prev, visits_now, either=True),
+                policy_change=policy_change(new_policy, old_policy, visited_states).astype(new.hv.dtype))
+
+
+def stop_rule(stop: str, metrics, epoch_tol) -> tuple[Array, Array]:
+    """``(metric, converged)`` of the ``experiment.stop`` rule ``stop`` on :func:`convergence_metrics`
+    (a dict or a :class:`FitOutcome`; SPEC §6):
+
+    * ``stable`` (default): ``policy_change == 0`` **and** ``visited_tv_either < epoch_tol`` (metric: the TV);
+    * ``policy``: ``policy_change == 0`` (metric: policy_change);
+    * ``visited_tv``: ``visited_tv < epoch_tol``; ``max_change``: ``change < epoch_tol``.
+    """
+    get = metrics.get if isinstance(metrics, dict) else lambda k: getattr(metrics, k)
+    if stop == "stable":
+        return get("visited_tv_either"), (get("policy_change") <= 0.0) & (get("visited_tv_either") < epoch_tol)
+    if stop == "visited_tv":
+        return get("visited_tv"), get("visited_tv") < epoch_tol
+    if stop == "max_change":
+        return get("change"), get("change") < epoch_tol
+    if stop == "policy":
+        return get("policy_change"), get("policy_change") <= 0.0
+    raise ValueError(f"experiment.stop must be stable, policy, visited_tv or max_change, got {stop!r}")
 
 
 def no_fit(carry: SeedCarry) -> FitOutcome:
@@ -431,19 +468,7 @@ def finish_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, fit: 
       ``(carry, summary)``: the next :class:`SeedCarry` and the :class:`EpochSummary`.
     """
     run_em = pending.run_em
-    if static.stop == "stable":
-        # SPEC §6: the policy on every state visited in either epoch is unchanged AND the TV over the
-        # columns visited in either epoch is below epoch_tol. The metric reported is the TV part.
-        metric = fit.visited_tv_either
-        converged = (fit.policy_change <= 0.0) & (fit.visited_tv_either < params.epoch_tol)
-    elif static.stop == "visited_tv":
-        metric, converged = fit.visited_tv, fit.visited_tv < params.epoch_tol
-    elif static.stop == "max_change":
-        metric, converged = fit.change, fit.change < params.epoch_tol
-    elif static.stop == "policy":
-        metric, converged = fit.policy_change, fit.policy_change <= 0.0
-    else:
-        raise ValueError(f"experiment.stop must be stable, policy, visited_tv or max_change, got {static.stop!r}")
+    metric, converged = stop_rule(static.stop, fit, params.epoch_tol)
     metric = jnp.where(run_em, metric, -1.0)
     # A seed stops after a fit made with the HV already on (the first fit compares with no HV).
     stop_now = pending.learning & carry.hv_on & run_em & converged
