@@ -77,6 +77,27 @@ def test_run_figures_on_a_hand_made_table(tmp_path):
         _check_png(p)
 
 
+def test_learning_curve_figure_from_the_summary(tmp_path):
+    """run_figures draws figures/learning_curve.png from summary["learning_curve"]
+    (claims.learning_curve): the curve's means, its seeds still learning and improved_share in the title."""
+    from acslwl_jax.output import claims
+
+    bumps = np.array([[10, 5, 6, 4], [12, 13, 14, 15], [8, 2, 2, 2]])
+    n, e = bumps.shape
+    seeds = pd.DataFrame({"seed": np.repeat(np.arange(n), e), "epoch": np.tile(np.arange(e), n),
+                          "bumps": bumps.ravel(), "reached": (bumps < 5).ravel(),
+                          "stop_epoch": np.repeat([-1, -1, 1], e)})
+    summary = {"learning_curve": claims.learning_curve(seeds)}
+    written = plots.run_figures(tmp_path, seeds, pd.DataFrame(columns=STEP_COLUMNS), summary=summary)
+    assert [p.name for p in written] == ["learning_curve.png"]
+    _check_png(written[0])
+    table = plots.learning_curve(summary)
+    np.testing.assert_allclose(table.bumps_mean, bumps.mean(axis=0))
+    assert list(table.n_active) == [3, 3, 2, 2]  # the third seed converged at the end of epoch 1
+    fig = plots.learning_curve_figure(table, title=plots.learning_curve_title(summary, table))
+    assert "epochs 1-3" in fig._suptitle.get_text() and "66.7 %" in fig._suptitle.get_text()
+
+
 def test_no_traced_seed_no_figure(tmp_path):
     assert plots.run_figures(tmp_path, pd.DataFrame(), pd.DataFrame(columns=STEP_COLUMNS),
                              params.arena(load_config())) == []

@@ -275,7 +275,8 @@ def run_figures(out_dir: os.PathLike, seeds: pd.DataFrame, steps: pd.DataFrame, 
     fig_dir = pathlib.Path(out_dir) / "figures"
     written: list[pathlib.Path] = []
     if seeds is not None and len(seeds) and {"epoch", "bumps", "reached"} <= set(seeds.columns):
-        written.append(save_png(learning_curve_figure(learning_curve(summary, seeds)),
+        curve = learning_curve(summary, seeds)
+        written.append(save_png(learning_curve_figure(curve, title=learning_curve_title(summary, curve)),
                                 fig_dir / "learning_curve.png"))
     if summary and summary.get("claims"):
         written.append(save_png(claims_figure(summary["claims"]), fig_dir / "claims.png"))
@@ -314,7 +315,8 @@ def _curve_from_summary(curve) -> pd.DataFrame | None:
         for key, rec in items:
             bumps, reached = rec["bumps"], rec["reached"]
             rows.append({"epoch": int(rec.get("epoch", key)), "n": int(rec.get("n", reached.get("n", 0))),
-                         "n_active": int(rec.get("n_active", rec.get("learning", 0)) or 0),
+                         "n_active": int(rec.get("n_active", rec.get("learning", (rec.get("still_learning") or {})
+                                                                        .get("k", 0))) or 0),
                          "bumps_mean": float(bumps["mean"]), "bumps_lo": float(bumps["lo"]),
                          "bumps_hi": float(bumps["hi"]), "reached_rate": float(reached["rate"]),
                          "reached_lo": float(reached["lo"]), "reached_hi": float(reached["hi"])})
@@ -352,6 +354,19 @@ def learning_curve(summary: dict | None = None, seeds: pd.DataFrame | None = Non
                      "bumps_lo": m["lo"], "bumps_hi": m["hi"], "reached_rate": r["rate"], "reached_lo": r["lo"],
                      "reached_hi": r["hi"]})
     return pd.DataFrame(rows, columns=list(CURVE_COLUMNS))
+
+
+def learning_curve_title(summary: dict | None, curve: pd.DataFrame) -> str:
+    """The learning-curve figure's title: the seeds and, when the summary has it, ``improved_share``
+    (the share of seeds whose bumps in each of the last 3 epochs are below their epoch-0 bumps)."""
+    n = int(curve.n.max()) if len(curve) else 0
+    title = f"learning curve ({n} seeds)"
+    imp = ((summary or {}).get("learning_curve") or {})
+    imp = imp.get("improved_share") if isinstance(imp, dict) else None
+    if imp and imp.get("window"):
+        title += (f"\nbumps below epoch 0 in each of epochs {imp['window'][0]}-{imp['window'][-1]}: "
+                  f"{100 * imp['rate']:.1f} % of seeds [{100 * imp['lo']:.1f}, {100 * imp['hi']:.1f}]")
+    return title
 
 
 def learning_curve_figure(curve: pd.DataFrame, out: os.PathLike | None = None, title: str | None = None):

@@ -372,12 +372,12 @@ symbolic link.
 | `seeds.parquet` | one row per (seed, epoch); columns below |
 | `steps.parquet` | one row per (seed, epoch, step) of the first `output.trace_seeds` seeds; columns below |
 | `control.parquet` | no-fence control (`experiment.control=no_fence`): epoch 0 of the same seeds without the fence |
-| `summary.json` | cross-seed summary (Wilson 95 % rates, before/after), `claims` and `convergence` (below) |
+| `summary.json` | cross-seed summary (Wilson 95 % rates, before/after), `claims`, `claims_first`, `convergence`, `learning_curve` (below) |
 | `cpts.npz` | final `hv`, `cpt_D/HA/BT/TVF`, `structure`, `detect_epoch`, `seed`, `hv_visits`, `stop_epoch` |
 | `cpts/part-*.npz` | streamed runs (`experiment.chunk_size > 0`): the same arrays, a shard per chunk (`read_cpts`) |
 | `run.json` | the resolved configuration, the command-line overrides, versions, git revision, devices, timings |
 | `phase1_edges.parquet`, `phase1.json` | with `agent.initial_ddn=learned`: phase 1's edges and report |
-| `figures/*.png` | with `output.figures=true` |
+| `figures/*.png` | with `output.figures=true`: `learning_curve.png`, and trajectories and surprises of the traced seeds |
 | `.hydra/` | Hydra's composed `config.yaml`, `hydra.yaml`, `overrides.yaml` of the job |
 | `DONE` | JSON: the manifest (size and SHA-256 of every file), the resolved configuration, its hash, the run id |
 | `FAILED` | JSON, instead of `DONE`: the error type, message, traceback tail and `reason` (below) |
@@ -387,9 +387,21 @@ symbolic link.
 
 `control.parquet` has the seeds-table columns, one row per seed with `epoch` 0 (claim 0). In
 `cpts.npz`, `hv_visits` [n, 5, 11, 2, 2] counts the transitions per state x_t in each seed's last fit.
-`summary.json["claims"]` lists SPEC §7's claims 0-7 as `{id, name, verdict, statistic, lo, hi, n,
-measure}` with `verdict` one of `holds`, `fails`, `undetermined` (`acslwl_jax/output/claims.py`);
-`summary.json["convergence"]` is `{stopped_share, lo, hi, k, n, median_epochs, ...}` (Wilson 95 %).
+`summary.json["claims"]` lists SPEC §7's claims 0-7 scored on the **final** model as `{id, name,
+verdict, statistic, lo, hi, n, measure, after}` with `verdict` one of `holds`, `fails`, `undetermined`
+and `after` = `"final"` (each seed's convergence epoch `stop_epoch`, or its last epoch when it never
+converged); `summary.json["claims_first"]` is the same list scored at the first epoch with the HV
+(`detect_epoch + 1`, `after` = `"first"`: a transient, not the result of learning)
+(`acslwl_jax/output/claims.py`). `summary["before"]` is epoch 0, `summary["after"]` each seed's final
+epoch (as for the claims), `summary["after_first"]` its first epoch with the HV.
+`summary.json["convergence"]` is `{converged_share, not_converged_share, median_epochs,
+median_epochs_converged, max_epochs}`, each share `{rate, lo, hi, k, n}` (Wilson 95 %): only seeds that
+converged under `experiment.stop` count as converged. `summary.json["learning_curve"]` is `{epochs,
+improved_share}`: per epoch `{epoch, n, bumps: {mean, lo, hi}, reached, still_learning}` (Student-t and
+Wilson 95 %) and the share of seeds whose bumps in each of the run's last 3 epochs are below their
+epoch-0 bumps (`window`: those epochs). A model-world run (`env.kind=model_world`) has
+`summary.json["recovery"]` (`size`, `power`, `related_set`, `hv_table`: the known truth recovered,
+`acslwl_jax/output/recovery.py`) and `world_truth` instead, with empty `claims` and `claims_first`.
 
 **Resume.** Running a job again on a directory with `DONE` skips it (nothing is touched) when the
 resolved configuration has the same hash (the keys under `output.*`, `experiment.chunk_size` and
@@ -425,7 +437,7 @@ cpts = np.load(run / "cpts.npz")                             # cpts["hv"]: (n_se
 
 # The data dictionary travels with each table:
 schema = pq.read_schema(run / "seeds.parquet")
-print(schema.metadata[b"acslwl.schema_version"])             # b'1'
+print(schema.metadata[b"acslwl.schema_version"])             # b'2'
 print(schema.field("bumps").metadata)                        # {b'description': ..., b'unit': b'count'}
 
 # Check a finished directory against its manifest:
