@@ -6,13 +6,14 @@ Runs (unless finished: ``DONE``) one ``acslwl-run`` per combination::
         experiment.control=none output.dir=OUT/DATA_STOP
 
 and prints a markdown table of each run's own ``summary.json["convergence"]`` (share of seeds that
-stopped, Wilson 95 %, median epochs played while learning), the mean bumps and the reach rate of
-the last epoch, and the claim verdicts (``summary.json["claims"]``; claim 0 needs the control, so it
-is undetermined here). No number is computed here that the runs did not write.
+converged, Wilson 95 %, median epochs played while learning), the mean bumps and the reach rate of
+the last epoch, the learning curve's ``improved_share``, and the claim verdicts on the final model
+(``summary.json["claims"]``) and at the first epoch with the HV (``claims_first``); claim 0 needs the
+control, so it is undetermined here. No number is computed here that the runs did not write.
 
 Usage::
 
-    python scripts/loop_matrix.py --out outputs/loop_matrix          # 9 runs, then the table
+    python scripts/loop_matrix.py --out outputs/loop_matrix          # 12 runs, then the table
     python scripts/loop_matrix.py --out outputs/loop_matrix --seeds 64 --epochs 6   # a quick look
 """
 
@@ -27,7 +28,7 @@ import sys
 import pandas as pd
 
 DATA = ("cumulative", "epoch", "posterior")
-STOPS = ("visited_tv", "max_change", "policy")
+STOPS = ("stable", "visited_tv", "max_change", "policy")
 SHORT = {"holds": "H", "fails": "F", "undetermined": "–"}
 
 
@@ -38,16 +39,19 @@ def command(data: str, stop: str, seeds: int, epochs: int, out: pathlib.Path) ->
 
 def row(data: str, stop: str, path: pathlib.Path) -> dict:
     s = json.loads((path / "summary.json").read_text())
-    c = s["convergence"]
+    c = s["convergence"]["converged_share"]
+    imp = (s.get("learning_curve") or {}).get("improved_share") or {}
     last = max(int(e) for e in s["per_epoch"])
     b = s["per_epoch"][str(last)]  # JSON keys are strings
     return {
         "em.data": f"`{data}`", "experiment.stop": f"`{stop}`",
-        "seeds stopped": f"{100 * c['stopped_share']:.1f}% [{100 * c['lo']:.1f}, {100 * c['hi']:.1f}]",
-        "median epochs": f"{c['median_epochs']:g}",
+        "seeds converged": f"{100 * c['rate']:.1f}% [{100 * c['lo']:.1f}, {100 * c['hi']:.1f}]",
+        "median epochs": f"{s['convergence']['median_epochs']:g}",
         f"bumps, epoch {last}": f"{b['bumps']['mean']:.2f}",
         f"reached, epoch {last}": f"{100 * b['reached']['rate']:.1f}%",
-        "claims 0-7": " ".join(SHORT[x["verdict"]] for x in s["claims"]),
+        "improved (last 3 epochs)": f"{100 * imp['rate']:.1f}%" if imp else "–",
+        "claims 0-7 (final)": " ".join(SHORT[x["verdict"]] for x in s["claims"]),
+        "claims 0-7 (first)": " ".join(SHORT[x["verdict"]] for x in s.get("claims_first") or []),
     }
 
 

@@ -184,12 +184,19 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
         n_hold = sum(c["verdict"] == "holds" for c in det["claims"])
         add(f"confirmed: {n_hold} of 8 claims hold")
         add("")
+        first = det.get("claims_first") or []
+        if first:
+            add(f"(on the final model, `summary.json[\"claims\"]`; at the first epoch with the HV, `claims_first`, "
+                f"a transient: {sum(c['verdict'] == 'holds' for c in first)} of 8)")
+            add("")
     else:
         add("confirmed: not run (the `+variant=detour` confirmation run is missing)")
         add("")
     add("`+variant=detour` (conf/variant/detour.yaml, the best configuration of the search) and the SPEC")
     add(f"defaults, on {n_confirm:,} seeds with `experiment.seed={CONFIRM_SEED}` (the search used")
-    add("`experiment.seed=0`: disjoint seeds). Verdict, statistic, its 95 % interval and the seeds behind it:")
+    add("`experiment.seed=0`: disjoint seeds). Verdict on the final model (each seed's convergence epoch or its")
+    add("last), statistic, its 95 % interval and the seeds behind it; after the semicolon, the verdict at the")
+    add("first epoch with the HV (`claims_first`):")
     add("")
     cols = [name for name, s in conf.items() if s is not None]
     if cols:
@@ -199,7 +206,8 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
             cells = []
             for name in cols:
                 c = next((c for c in conf[name]["claims"] if c["id"] == cid), None)
-                cells.append(_claim_cell(c) if c else "–")
+                f = next((c for c in conf[name].get("claims_first") or [] if c["id"] == cid), None)
+                cells.append((_claim_cell(c) if c else "–") + (f"; first: {f['verdict']}" if f else ""))
             add(f"| {CLAIM_SHORT[cid]} | " + " | ".join(cells) + " |")
         add("")
         revs = sorted({json.loads((runs / n / "run.json").read_text()).get("git_revision") or "?" for n in cols})

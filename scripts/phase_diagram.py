@@ -4,7 +4,9 @@ For every point of the grid ``agent.p`` x ``agent.l_right`` (the HA balance of t
 and ``L = P(BT'=0 | BT=1)`` of a right Step Aside) one run of the engine with the SPEC defaults
 otherwise (and its no-fence control), then per point: the reach rate before (epoch 0) and after
 learning (summary.json "after": the last epoch played with the hidden variable), the share of
-seeds whose final structure is exactly {D, BT}, and the claims that hold (``summary.json["claims"]``).
+seeds whose final structure is exactly {D, BT}, and the claims that hold on the final model
+(``summary.json["claims"]``; "after" is each seed's final epoch, as ``summary["after"]``), with those that
+hold at the first epoch with the HV (``claims_first``) beside them.
 Heatmaps with the paper's point (p = 0.2, L-right = 0.65) marked go to
 ``docs/operating-region/phase_*.png``, the numbers to ``docs/operating-region/phase_diagram.csv``.
 
@@ -75,6 +77,7 @@ def point_row(runs: pathlib.Path, p: float, l_right: float) -> dict | None:
         "reach_after": after.get("rate"), "reach_after_lo": after.get("lo"), "reach_after_hi": after.get("hi"),
         "d_bt_share": dbt.get("rate"), "d_bt_lo": dbt.get("lo"), "d_bt_hi": dbt.get("hi"),
         "claims_held": len(held), "held_ids": ",".join(map(str, held)),
+        "held_ids_first": ",".join(str(c["id"]) for c in s.get("claims_first") or [] if c["verdict"] == "holds"),
     }
 
 

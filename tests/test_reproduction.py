@@ -153,8 +153,10 @@ def test_faithful_numbers_come_from_the_cli_code_path(study):
     header, rows = _table(_block(study["doc"], "detection"))
     assert cell == rows[0][1]
     header, rows = _table(_block(study["doc"], "verdicts"))
-    c1 = summary["claims"][1]
-    assert rows[1][1] == f"**{c1['verdict']}**: {c1['statistic']:.3g} [{c1['lo']:.3g}, {c1['hi']:.3g}] (n={c1['n']})"
+    c1, f1 = summary["claims"][1], summary["claims_first"][1]
+    assert (c1["after"], f1["after"]) == ("final", "first")
+    assert rows[1][1] == (f"**{c1['verdict']}**: {c1['statistic']:.3g} [{c1['lo']:.3g}, {c1['hi']:.3g}] "
+                          f"(n={c1['n']}); first: {f1['verdict']}")
     run = json.loads((study["runs"] / "faithful" / "run.json").read_text())
     assert all(o in run["overrides"] for o in repro.TINY_SIZE)
 

@@ -51,7 +51,9 @@ def test_objective_counts_holding_claims_first_then_margins():
 
 
 def test_claim_margins_follow_each_verdict_rule():
-    assert objective.claim_margin({"id": 0, "verdict": "holds", "lo": 0.0, "hi": 0.1}) == pytest.approx(0.8)
+    assert objective.claim_margin({"id": 0, "verdict": "holds", "lo": 0.0, "hi": 0.05}) == pytest.approx(0.5)
+    assert objective.claim_margin({"id": 0, "verdict": "fails", "lo": 0.4, "hi": 0.45}) == -1.0
+    assert objective.claim_margin({"id": 4, "verdict": "holds", "lo": 0.3, "hi": 0.4}) == pytest.approx(0.5)
     assert objective.claim_margin({"id": 2, "verdict": "fails", "lo": 0.3, "hi": 0.4}) == pytest.approx(-0.4)
     assert objective.claim_margin({"id": 6, "verdict": "holds", "lo": -9.0, "hi": -2.0}) > 0.9
     assert objective.claim_margin({"id": 5, "verdict": "undetermined", "lo": None, "hi": None}) == -1.0

@@ -28,8 +28,11 @@ Optuna value must be), a missing or undetermined claim gives the worst value sta
 
   with ``m_i`` the claim's signed margin (positive on the holding side), clipped to [-1, 1]:
 
-  * rate claims (1, 2, 3, 4, 7; verdict "Wilson lower bound > 0.5"): ``m = 2 (lo - 0.5)``;
-  * claim 0 (verdict "Wilson upper bound of the no-fence detection rate < 0.5"): ``m = 2 (0.5 - hi)``;
+  * rate claims (1, 2, 3, 7; verdict "Wilson lower bound > 0.5"): ``m = 2 (lo - 0.5)``;
+  * claim 0 (verdict "Wilson upper bound of the no-fence detection rate <= 0.10",
+    ``claims.SPECIFICITY_MAX``): ``m = (0.10 - hi) / 0.10``;
+  * claim 4 (verdict "the median difference's lower bound > 0.05", ``claims.BT_EFFECT``):
+    ``m = 2 (lo - 0.05)``;
   * paired-difference claims (5, 6; verdict "the difference is below 0 with 95 % confidence"):
     ``m = tanh(-hi)`` (hi: the upper end of the difference's 95 % interval);
   * an undetermined claim, or one without an interval: ``m = -1``.
@@ -44,7 +47,9 @@ import math
 from collections.abc import Callable, Iterable, Mapping
 from typing import NamedTuple
 
-RATE_CLAIMS = (1, 2, 3, 4, 7)
+from acslwl_jax.output.claims import BT_EFFECT, SPECIFICITY_MAX
+
+RATE_CLAIMS = (1, 2, 3, 7)
 DIFFERENCE_CLAIMS = (5, 6)
 N_CLAIMS = 8  # claims 0..7
 
@@ -59,7 +64,9 @@ def claim_margin(claim: Mapping) -> float:
         return v is not None and math.isfinite(float(v))
 
     if cid == 0 and ok(hi):
-        m = 2.0 * (0.5 - float(hi))
+        m = (SPECIFICITY_MAX - float(hi)) / SPECIFICITY_MAX
+    elif cid == 4 and ok(lo):
+        m = 2.0 * (float(lo) - BT_EFFECT)
     elif cid in RATE_CLAIMS and ok(lo):
         m = 2.0 * (float(lo) - 0.5)
     elif cid in DIFFERENCE_CLAIMS and ok(hi):

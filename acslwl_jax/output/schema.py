@@ -372,12 +372,12 @@ symbolic link.
 | `seeds.parquet` | one row per (seed, epoch); columns below |
 | `steps.parquet` | one row per (seed, epoch, step) of the first `output.trace_seeds` seeds; columns below |
 | `control.parquet` | no-fence control (`experiment.control=no_fence`): epoch 0 of the same seeds without the fence |
-| `summary.json` | cross-seed summary (Wilson 95 % rates, before/after), `claims`, `claims_first`, `convergence`, `learning_curve` (below) |
+| `summary.json` | cross-seed summary (before/after), `claims`, `claims_first`, `convergence`, `learning_curve` |
 | `cpts.npz` | final `hv`, `cpt_D/HA/BT/TVF`, `structure`, `detect_epoch`, `seed`, `hv_visits`, `stop_epoch` |
 | `cpts/part-*.npz` | streamed runs (`experiment.chunk_size > 0`): the same arrays, a shard per chunk (`read_cpts`) |
 | `run.json` | the resolved configuration, the command-line overrides, versions, git revision, devices, timings |
 | `phase1_edges.parquet`, `phase1.json` | with `agent.initial_ddn=learned`: phase 1's edges and report |
-| `figures/*.png` | with `output.figures=true`: `learning_curve.png`, and trajectories and surprises of the traced seeds |
+| `figures/*.png` | with `output.figures=true`: `learning_curve.png`; the traced seeds' paths and surprises |
 | `.hydra/` | Hydra's composed `config.yaml`, `hydra.yaml`, `overrides.yaml` of the job |
 | `DONE` | JSON: the manifest (size and SHA-256 of every file), the resolved configuration, its hash, the run id |
 | `FAILED` | JSON, instead of `DONE`: the error type, message, traceback tail and `reason` (below) |
