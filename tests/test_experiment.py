@@ -130,8 +130,10 @@ def test_batched_epoch_runs_em_only_where_needed_and_equals_the_per_seed_epoch(p
     import jax
     import jax.numpy as jnp
 
+    # visited_tv with a loose tolerance: part of the seeds converge within 4 epochs, so the comparison
+    # covers epochs where some seeds fit and others do not (under the default stable rule none would)
     cfg = load_config(overrides={"experiment.n_seeds": 96, "experiment.t_max": 30, "experiment.max_epochs": 4,
-                                 "em.max_iters": 10, "experiment.epoch_tol": 0.3})
+                                 "em.max_iters": 10, "experiment.epoch_tol": 0.3, "experiment.stop": "visited_tv"})
     static, phase, _ = params.phase2_inputs(cfg)
     prior = params.paper_prior(cfg)
     n = 96

@@ -111,3 +111,24 @@ def test_a_model_world_run_is_scored_by_recovery_not_by_the_detour_claims(effect
         assert got[rid]["n"] > 0
     text = format_summary(s, res.info, "out")
     assert "recovery of the known truth" in text and "claims (after" not in text
+
+
+def test_streamed_and_sharded_model_world_runs_give_the_same_recovery(tmp_path):
+    """experiment.chunk_size > 0 (StreamWriter) and seed-range shards merged by the aggregator score the
+    same truth as one in-memory run."""
+    from acslwl_jax import api
+    from acslwl_jax.output import aggregate
+
+    base = ["experiment.t_max=20", "experiment.max_epochs=2", "env.kind=model_world", "world.effect=1.0",
+            "em.max_iters=5", "output.trace_seeds=0", "output.progress=false"]
+    whole = api.run(overrides=[*base, "experiment.n_seeds=64"]).summary
+    cfg = api.resolve(overrides=[*base, "experiment.n_seeds=64", "experiment.chunk_size=32"])
+    streamed, _ = api.run_directory(cfg, tmp_path / "streamed")
+    assert streamed["recovery"] == whole["recovery"] and streamed["world_truth"] == whole["world_truth"]
+    shards = []
+    for start in (0, 32):
+        cfg = api.resolve(overrides=[*base, "experiment.n_seeds=32", f"experiment.seed_start={start}"])
+        api.run_directory(cfg, tmp_path / f"shard{start}")
+        shards.append(tmp_path / f"shard{start}")
+    _, merged = aggregate.merge_shards(shards)
+    assert merged["recovery"] == whole["recovery"] and merged["claims"] == []
