@@ -32,8 +32,9 @@ _API = {"run": "acslwl_jax.api", "RunResult": "acslwl_jax.api", "load_run": "acs
         "load_study": "acslwl_jax.study",
         # what load_run / RunResult.save (a run directory) and load_sweep / aggregate_sweep raise
         "RunError": "acslwl_jax.api", "AggregateError": "acslwl_jax.api"}
-# Modules that are part of the public API: ``acslwl_jax.claims`` scores the paper's claims (SPEC §7).
-_MODULES = {"claims": "acslwl_jax.output.claims"}
+# Modules that are part of the public API: ``acslwl_jax.claims`` scores the paper's claims (SPEC §7),
+# ``acslwl_jax.recovery`` a model-world run's recovery of the known truth.
+_MODULES = {"claims": "acslwl_jax.output.claims", "recovery": "acslwl_jax.output.recovery"}
 
 __all__ = sorted(_API) + sorted(_MODULES)
 

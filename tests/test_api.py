@@ -269,11 +269,12 @@ def test_load_sweep_has_every_job_with_its_resolved_config(tmp_path):
 def test_public_names_are_re_exported_by_name():
     import acslwl_jax
     from acslwl_jax import api, config
-    from acslwl_jax.output import claims
+    from acslwl_jax.output import claims, recovery
 
     assert acslwl_jax.run is api.run and acslwl_jax.RunResult is api.RunResult
     assert acslwl_jax.load_config is config.load_config and acslwl_jax.claims is claims
+    assert acslwl_jax.recovery is recovery
     assert set(acslwl_jax.__all__) >= {"run", "RunResult", "load_run", "load_sweep", "aggregate_sweep",
-                                       "load_config", "Config", "claims"}
+                                       "load_config", "Config", "claims", "recovery"}
     with pytest.raises(AttributeError):
         acslwl_jax.no_such_name  # noqa: B018

@@ -69,7 +69,7 @@ def test_defaults_follow_spec():
     assert cfg.experiment.n_seeds == 1024 and cfg.experiment.t_max == 100
     # SPEC §6 (revised): evidence accumulates and the stopping rule can be met
     assert cfg.experiment.max_epochs == 10 and cfg.experiment.epoch_tol == 0.05
-    assert cfg.experiment.stop == "visited_tv" and cfg.em.data == "cumulative" and cfg.em.hv_estimator == "map"
+    assert cfg.experiment.stop == "stable" and cfg.em.data == "cumulative" and cfg.em.hv_estimator == "map"
     assert cfg.surprise.alpha == 0.05 and cfg.surprise.test == "per_step"
     assert cfg.em.kappa == 1.0 and cfg.em.update_hv0 is False and cfg.em.init == "threshold"
     assert cfg.env.agent_side == 0.75 and cfg.env.spike_gap == 0.5

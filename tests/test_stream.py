@@ -106,7 +106,7 @@ def test_streamed_cpts_and_summary_equal_the_in_memory_ones(runs):
 
 def test_the_writer_keeps_no_rows_and_a_few_bytes_per_seed(runs):
     # The summary's table columns are read back from the files at close, not kept per chunk: what
-    # the writer holds is the per-seed CPT slices (summary_arrays, visits_input), ~116 B a seed.
+    # the writer holds is the per-seed CPT slices (summary_arrays, visits_input), ~148 B a seed.
     kept = runs[4]
     assert len(kept) == 3 and kept[-1][0] == 80  # three chunks
     for n, held in kept:

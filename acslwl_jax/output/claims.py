@@ -433,15 +433,14 @@ def evaluate(seeds: pd.DataFrame, hv: np.ndarray, cpt_bt: np.ndarray, structure:
 
 
 def evaluate_run(path, after: str = FINAL) -> list[Claim]:
-    """:func:`evaluate` from a run directory's files (``seeds.parquet``, ``cpts.npz`` or ``cpts/``,
-    ``control.parquet``)."""
-    from acslwl_jax.output import stream
-
+    """:func:`evaluate` from a run directory's files (``seeds.parquet``, ``cpts.npz``, ``control.parquet``;
+    a streamed run's ``cpts/`` shards: read them with ``output.stream.read_cpts`` and call :func:`evaluate`)."""
     path = pathlib.Path(path)
     seeds = pd.read_parquet(path / "seeds.parquet")
-    cpts = stream.read_cpts(path, keys=["hv", "cpt_BT", "structure", "hv_visits"])
+    cpts = np.load(path / "cpts.npz")
     control = pd.read_parquet(path / "control.parquet") if (path / "control.parquet").exists() else None
-    return evaluate(seeds, cpts["hv"], cpts["cpt_BT"], cpts["structure"], cpts.get("hv_visits"), control, after)
+    visits = cpts["hv_visits"] if "hv_visits" in cpts else None
+    return evaluate(seeds, cpts["hv"], cpts["cpt_BT"], cpts["structure"], visits, control, after)
 
 
 def as_records(claims: list[Claim]) -> list[dict]:

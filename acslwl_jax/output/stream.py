@@ -13,13 +13,13 @@ With ``experiment.chunk_size`` the engine hands every chunk of seeds to a sink
 and keeps in memory only the CPT slices the run summary needs
 (:func:`acslwl_jax.output.tables.summarise_run`, :func:`summary_arrays`): the
 ``P(HV=1 | BT_t, D_t)`` slice of the HV CPT (10 numbers per seed), the action-averaged BT CPT
-(8 numbers), the structure (4) and the visit counts summed over HA_t and TVF_t (10), ~116 bytes per
+(8 numbers), the structure (4) and the visit counts summed over HA_t and TVF_t (10), ~148 bytes per
 seed instead of the full CPTs (70 KB per seed). No table rows are kept: at :meth:`StreamWriter.close`,
 after the chunk loop and once the files are closed, the seeds-table columns the summary reads
-(:data:`SUMMARY_COLUMNS`, ~156 bytes per seed and epoch: 1.6 GB for a million seeds of 10 epochs)
+(:data:`SUMMARY_COLUMNS`, ~176 bytes per seed and epoch: 1.8 GB for a million seeds of 10 epochs)
 are read back from ``seeds.parquet``, and those of ``control.parquet``, once
 (:func:`read_summary_columns`). So during the chunk loop the memory of a run grows with
-``chunk_size`` and by ~116 bytes per seed with ``n_seeds``; the summary then needs about one copy of
+``chunk_size`` and by ~148 bytes per seed with ``n_seeds``; the summary then needs about one copy of
 those columns (``summarise_run`` takes no row-masked copies of the table). The files and the summary
 are those of the in-memory path (``tests/test_stream.py``): the same rows, the same CPTs, the same
 summary.
@@ -66,15 +66,16 @@ def cpt_arrays(batch) -> dict[str, np.ndarray]:
 
 
 def summary_arrays(cpts: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The CPT arrays :func:`tables.summarise_run` reads, reduced to ~76 bytes per seed.
+    """The CPT arrays :func:`tables.summarise_run` reads, reduced to ~108 bytes per seed.
 
     Returns ``(hv, bt, structure)`` where ``hv`` keeps only ``[:, :, 0:1, :, 0:1]`` (the summary's
     ``P(HV=1 | BT_t, D_t)`` at HA_t = 0, TVF_t = 0) and ``bt`` is the BT CPT averaged over the 55
-    actions with the axes kept (``mean(axis=(-3, -2), keepdims=True)``); passed to ``summarise_run``
-    they give exactly the summary of the full arrays (the same per-seed means).
+    actions in float64 with the axes kept (``mean(axis=(-3, -2), keepdims=True)``); passed to
+    ``summarise_run`` they give exactly the summary of the full arrays (the same per-seed float64 means,
+    which claim 4's medians read bit for bit).
     """
     hv = np.ascontiguousarray(cpts["hv"][:, :, 0:1, :, 0:1])
-    bt = np.asarray(cpts["cpt_BT"]).mean(axis=(-3, -2), keepdims=True)
+    bt = np.asarray(cpts["cpt_BT"], np.float64).mean(axis=(-3, -2), keepdims=True)
     return hv, bt, np.asarray(cpts["structure"], bool)
 
 
@@ -164,7 +165,7 @@ class StreamWriter:
         self._writers: dict = {}
         self._handles: list = []  # the files under the writers (a writer does not close a file it was given)
         self._part = 0
-        # Per seed, for the summary (summary_arrays, visits_input): ~116 bytes. No table rows.
+        # Per seed, for the summary (summary_arrays, visits_input): ~148 bytes. No table rows.
         self._hv: list[np.ndarray] = []
         self._bt: list[np.ndarray] = []
         self._structure: list[np.ndarray] = []

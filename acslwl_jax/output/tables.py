@@ -226,7 +226,7 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
         }
     else:
         out["hv_table_bt_d"] = {"n_seeds": 0}
-    bt = marginal_bt_table(np.asarray(final_bt))  # [n, h, bt, bt']
+    bt = marginal_bt_table(np.asarray(final_bt, np.float64))  # [n, h, bt, bt'] (as claim 4 and the stream)
     with_bt = structure[:, 2]
     out["bt_marginal_before"] = bt[:, 0].mean(0).tolist() if n else None
     out["bt_marginal_hv1"] = bt[with_bt][:, 1].mean(0).tolist() if with_bt.any() else None
