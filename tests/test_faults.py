@@ -139,7 +139,7 @@ def test_the_loading_example_of_docs_outputs_runs(contested):
     assert str(out) in code
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=ENV)
     assert proc.returncode == 0, proc.stderr
-    assert "b'1'" in proc.stdout and "b'count'" in proc.stdout
+    assert f"b'{schema.SCHEMA_VERSION}'" in proc.stdout and "b'count'" in proc.stdout
 
 
 def test_resume_checks_the_config_and_touches_nothing(contested):
