@@ -363,7 +363,8 @@ def claim5(seeds: pd.DataFrame, after: str = FINAL) -> Claim:
     for v, p in per.items():
         t, imp = p["test"], p["imp"]
         parts.append(f"{v} {t['mean_diff']:+.3g} [{t['mean_lo']:+.3g}, {t['mean_hi']:+.3g}] "
-                     f"({100 * p['drop']:.1f} % of {t['before_mean']:.3g}; {t['n_ties']} ties; n={t['n']}), "
+                     f"({-100 * p['drop']:+.1f} % of the before mean {t['before_mean']:.3g}; {t['n_ties']} ties; "
+                     f"n={t['n']}), "
                      f"impossible {imp['value']:+.3g} [hi {imp['hi']:+.3g}]")
     measure = (f"mean paired difference (after - before) of surprisal_{worst} (nats, Student-t 95 %), the "
                f"smallest relative drop; holds when for BT, D and CU hi < 0, drop >= {100 * RELATIVE_DROP:g} % "
