@@ -9,7 +9,9 @@ run per finished job (:func:`log_sweep`). Each run gets:
 * **metrics**: the summary's rates with their Wilson bounds (``detection_rate_epoch0``,
   ``detection_rate_epoch0.lo`` / ``.hi``, ``hv_added_rate``, ``structure.<SET>``,
   ``related_epoch0.<SET>``; ``+`` in a set name becomes ``_``), ``before.*`` / ``after.*`` behaviour,
-  the convergence numbers, per claim ``claim<id>.holds`` (1 / 0; absent when undetermined),
+  the convergence numbers (``convergence.converged_share`` with its bounds, ...),
+  ``learning_curve.improved_share`` with its bounds, per claim on the final model ``claim<id>.holds``
+  (1 / 0; absent when undetermined) and at the first epoch with the HV ``claim<id>.first_holds``,
   ``claim<id>.statistic``, ``.lo``, ``.hi`` and ``claim<id>.margin`` (the signed distance to its
   threshold, :func:`acslwl_jax.output.objective.claim_margin`), ``claims.holding`` and ``objective``,
   and ``wall_time_s`` / ``seed_steps_per_s``;
@@ -110,9 +112,16 @@ def run_metrics(summary: Mapping[str, Any], info: Mapping[str, Any] | None = Non
     control = summary.get("control_no_fence") or {}
     _rate(out, "control.detection_rate", control.get("detection_rate"))
     for key, value in (summary.get("convergence") or {}).items():
+        if isinstance(value, Mapping):  # converged_share, not_converged_share: rates
+            _rate(out, f"convergence.{key}", value)
+            continue
         v = _finite(value) if not isinstance(value, bool) else None
         if v is not None:
             out[_name(f"convergence.{key}")] = v
+    _rate(out, "learning_curve.improved_share", (summary.get("learning_curve") or {}).get("improved_share"))
+    for c in summary.get("claims_first") or []:  # the first epoch with the HV, beside the final claims
+        if c.get("verdict") in ("holds", "fails"):
+            out[f"claim{c.get('id')}.first_holds"] = 1.0 if c["verdict"] == "holds" else 0.0
     claims = summary.get("claims") or []
     for c in claims:
         cid = c.get("id")

@@ -221,6 +221,11 @@ def test_claims_panel_colours_each_claim_by_its_verdict(tmp_path):
         assert matplotlib.colors.to_rgba(colour) == matplotlib.colors.to_rgba(plots.VERDICT_COLOURS[verdict])
     texts = [t.get_text() for ax in fig.axes for t in ax.texts]
     assert any(t.startswith("undetermined (n=10)") for t in texts)
+    # each panel marks its own claim's threshold (SPEC §7): claim 0 at 0.10, claim 1 at 0.5
+    from acslwl_jax.output.claims import THRESHOLDS
+
+    for ax, cid in zip(fig.axes[:2], (0, 1), strict=True):
+        assert [ln.get_xdata()[0] for ln in ax.lines if ln.get_linestyle() == ":"] == [THRESHOLDS[cid]]
 
 
 def test_surprise_figure_marks_floor_dependent_values():

@@ -73,6 +73,9 @@ MIN_SUBPOPULATION = 100  # claim 3: fewer {BT, D} seeds than this: undetermined
 MIN_SUBPOPULATION_SHARE = 0.10  # claim 3: a smaller share of the seeds with {BT, D}: undetermined
 BT_EFFECT = 0.05  # claim 4: the median difference's interval must lie above this
 RELATIVE_DROP = 0.10  # claim 5: the mean surprisal drop must be at least this share of the before mean
+#: The value each claim's statistic is judged against (its interval's side of it decides; claim 5 also
+#: needs the relative drop and the impossible counts, claim 6 the fence steps).
+THRESHOLDS = {0: SPECIFICITY_MAX, 1: 0.5, 2: 0.5, 3: 0.5, 4: BT_EFFECT, 5: 0.0, 6: 0.0, 7: 0.5}
 
 NAMES = {
     0: "specificity: no latent variable detected without the fence",

@@ -150,7 +150,7 @@ def compare_pair(a: Sample, b: Sample, epochs: Sequence[int] | None = None) -> p
     for s in sorted(set(st_a) | set(st_b)):
         rows.append(_proportion_row(f"final structure = {s}", st_a == s, st_b == s))
     if "stop_epoch" in sa.columns and "stop_epoch" in sb.columns:
-        rows.append(_proportion_row("stopped learning (stop_epoch >= 0)", _per_seed(sa, "stop_epoch") >= 0,
+        rows.append(_proportion_row("converged (experiment.stop; stop_epoch >= 0)", _per_seed(sa, "stop_epoch") >= 0,
                                     _per_seed(sb, "stop_epoch") >= 0))
     if a.control is not None and b.control is not None and len(a.control) and len(b.control):
         rows.append(_proportion_row("no-fence control: detected", a.control.detected, b.control.detected, 0))

@@ -431,13 +431,14 @@ def claims_figure(claims, out: os.PathLike | None = None, title: str | None = No
         if stat is not None:
             err = None if lo is None or hi is None else [[max(stat - lo, 0)], [max(hi - stat, 0)]]
             ax.errorbar([stat], [0], xerr=err, fmt="o", color=colour, capsize=4, ms=6)
-            span = [v for v in (lo, hi, stat) if v is not None]
+            from acslwl_jax.output.claims import THRESHOLDS
+
+            threshold = THRESHOLDS.get(c.get("id"))  # the claim's own threshold (SPEC §7), dotted
+            span = [v for v in (lo, hi, stat, threshold) if v is not None]
             pad = max(max(span) - min(span), abs(stat) * 0.1, 1e-3)
             ax.set_xlim(min(span) - pad, max(span) + pad)
-            if "wilson" in str(c.get("measure", "")).lower():
-                ax.axvline(0.5, color="gray", ls=":", lw=0.8)
-            elif min(span) - pad < 0 < max(span) + pad:
-                ax.axvline(0.0, color="gray", ls=":", lw=0.8)
+            if threshold is not None:
+                ax.axvline(threshold, color="gray", ls=":", lw=0.8)
             from matplotlib.ticker import MaxNLocator
 
             ax.xaxis.set_major_locator(MaxNLocator(5))

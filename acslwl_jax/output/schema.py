@@ -190,21 +190,35 @@ SUMMARY_DOCS: dict[str, str] = {
                        "layout); null when there is none",
     "bt_marginal_index": "the layout of the two `bt_marginal_*` tables",
     "before": f"behaviour in epoch 0: {BEHAVIOUR_BLOCK}",
-    "after": "the same over the last epoch of the seeds that play it with the HV; null when none does",
+    "after": "the same over each seed's final epoch (its convergence epoch stop_epoch, or the last one) "
+             "played with the HV, as the claims' *after*; null when there is none",
     "after_n_seeds": "seeds counted in `after`",
+    "after_first": "the same over each seed's first epoch with the HV (detect_epoch + 1), as `claims_first`'s "
+                   "*after*; null when there is none",
     "with_hv_all_epochs": "the same over every (seed, epoch) played with the HV; null when none",
     "per_epoch": "{epoch: behaviour block} for every epoch (all seeds)",
     "control_no_fence": "the no-fence control (experiment.control=no_fence): `detection_rate` (a rate) and its "
                         "behaviour block; absent without a control",
-    "convergence": "{stopped_share, lo, hi, k, n, median_epochs, median_epochs_stopped, max_epochs}: seeds "
-                   "whose learning stopped (experiment.stop; Wilson 95 %) and the epochs played",
-    "claims": "SPEC §7's claims 0-7: a list of {id, name, verdict (holds | fails | undetermined), statistic, "
-              "lo, hi, n, measure} (acslwl_jax/output/claims.py; RunResult.claims as a table)",
+    "convergence": "{converged_share, not_converged_share, median_epochs, median_epochs_converged, "
+                   "max_epochs}: the seeds that converged under experiment.stop (stop_epoch >= 0) and those that "
+                   "reached max_epochs without converging, each a rate {rate, lo, hi, k, n} (Wilson 95 %); the "
+                   "median epochs played while learning",
+    "claims": "SPEC §7's claims 0-7 on the final model: a list of {id, name, verdict (holds | fails | "
+              "undetermined), statistic, lo, hi, n, measure, after = final} (acslwl_jax/output/claims.py; "
+              "RunResult.claims as a table); empty in a model-world run (see `recovery`)",
+    "claims_first": "the same claims scored at the first epoch with the HV (after = first, a transient), "
+                    "beside `claims`; empty in a model-world run",
+    "learning_curve": "{epochs, improved_share}: per epoch {epoch, n, bumps {mean, lo, hi} (Student-t 95 %), "
+                      "reached (a rate), still_learning (a rate)}, and the share of seeds (a rate, with its "
+                      "`window` of epochs) whose bumps in each of the run's last 3 epochs are below their epoch 0",
 }
 # Keys another part of the engine may add (read where present; documented here so the page lists them).
 SUMMARY_OPTIONAL_DOCS: dict[str, str] = {
-    "claims_first": "the claims scored at the first epoch with the HV (`after` = first), beside `claims`",
-    "learning_curve": "per epoch: mean bumps and reach with 95 % intervals and the seeds still learning",
+    "recovery": "a model-world run (env.kind=model_world): the known truth recovered, records {id (size | "
+                "power | related_set | hv_table), name, verdict, statistic, lo, hi, n, measure} "
+                "(acslwl_jax/output/recovery.py)",
+    "world_truth": "a model-world run: the truth the recovery is scored against {related_set, has_latent, "
+                   "children, alpha, hv_support, hv}",
 }
 
 # aggregate.parquet (acslwl-aggregate, output/aggregate.py): one row per (job, epoch). NAME and SET
@@ -237,6 +251,11 @@ AGGREGATE_COLUMN_DOCS: dict[str, str] = {
     "claim<id>_hi": "upper end of its 95 % interval",
     "claim<id>_first_verdict": "the claim's verdict at the first epoch with the HV (`claims_first`), where "
                                "the runs have it",
+    "recovery_<id>_verdict": "a model-world job: the recovery record <id> (size, power, related_set, hv_table) "
+                             "holds, fails or is undetermined (summary.json recovery)",
+    "recovery_<id>_stat": "its statistic",
+    "recovery_<id>_lo": "lower end of its 95 % interval",
+    "recovery_<id>_hi": "upper end of its 95 % interval",
     "wall_time_s": "wall time of the job (s; summed over shards)",
     "seed_steps_per_s": "simulated seed-steps per second of phase 2, the first call's compile included",
 }
@@ -252,6 +271,9 @@ def aggregate_pattern(column: str) -> str | None:
              (r"^rate_.+$", "rate_NAME"), (r"^claim\d+_first_verdict$", "claim<id>_first_verdict"),
              (r"^claim\d+_verdict$", "claim<id>_verdict"), (r"^claim\d+_stat$", "claim<id>_stat"),
              (r"^claim\d+_lo$", "claim<id>_lo"), (r"^claim\d+_hi$", "claim<id>_hi"),
+             (r"^recovery_[a-z_]+_verdict$", "recovery_<id>_verdict"),
+             (r"^recovery_[a-z_]+_stat$", "recovery_<id>_stat"),
+             (r"^recovery_[a-z_]+_lo$", "recovery_<id>_lo"), (r"^recovery_[a-z_]+_hi$", "recovery_<id>_hi"),
              (r"^(bumps|steps|right_share)_mean_before$", "NAME_mean_before"),
              (r"^(bumps|steps|right_share)_sem_before$", "NAME_sem_before"),
              (r"^(bumps|steps|right_share)_mean$", "NAME_mean"), (r"^(bumps|steps|right_share)_sem$", "NAME_sem"),
@@ -377,7 +399,7 @@ symbolic link.
 | `cpts/part-*.npz` | streamed runs (`experiment.chunk_size > 0`): the same arrays, a shard per chunk (`read_cpts`) |
 | `run.json` | the resolved configuration, the command-line overrides, versions, git revision, devices, timings |
 | `phase1_edges.parquet`, `phase1.json` | with `agent.initial_ddn=learned`: phase 1's edges and report |
-| `figures/*.png` | with `output.figures=true`: `learning_curve.png`; the traced seeds' paths and surprises |
+| `figures/*.png` | with `output.figures=true`: `learning_curve.png`, `claims.png`; the traced seeds' paths, surprises |
 | `.hydra/` | Hydra's composed `config.yaml`, `hydra.yaml`, `overrides.yaml` of the job |
 | `DONE` | JSON: the manifest (size and SHA-256 of every file), the resolved configuration, its hash, the run id |
 | `FAILED` | JSON, instead of `DONE`: the error type, message, traceback tail and `reason` (below) |
