@@ -603,7 +603,8 @@ def aggregate_table(path: os.PathLike, verify: bool = True) -> pd.DataFrame:
         if len(members) == 1:
             meta.update(_claim_columns(members[0][0]))
         else:  # the claims of the experiment over all its shards' seeds
-            meta.update(_claim_columns(None, merge_shards([m[0] for m in members], verify=False)[1]))  # verified by select_jobs
+            merged = merge_shards([m[0] for m in members], verify=False)  # verified by select_jobs
+            meta.update(_claim_columns(None, merged[1]))
         for r in job_rows(seeds, related_sets, structure_sets):
             rows.append({**meta, **r})
             for k in keys:
