@@ -4,8 +4,12 @@
 # <dir>/trials/<number>/; its values are three objectives of its claims (acslwl_jax/output/objective.py):
 # the claims that hold (maximise), the learning-to-detour margin of claims 6 and 7 (maximise) and the
 # no-fence false-detection rate of claim 0 (minimise). The result is the Pareto front (pareto.csv,
-# study.best_trials). The space is the first search's (conf/search/detour_tpe.yaml): the prior family,
-# the utility weights and the detection/learning switches; adding a key is one line under `space:`.
+# study.best_trials). The space is the first search's (conf/search/detour_tpe.yaml: the prior family,
+# the utility weights and the detection/learning switches) plus the two levers of SPEC §5 that the
+# first search could not reach: sharing what is learned across actions (em.tying, em.tie_l2) and
+# planning past one step (agent.horizon, agent.gamma), and the prior smoothing agent.zero_mass.
+# (em.refit_every, SPEC §5, is not in the engine yet, so not in the space.) Adding a key is one line
+# under `space:`.
 #   acslwl-search                                             # this study, 64 trials of 512 seeds
 #   acslwl-search search.workers=2                            # two trials at a time (processes)
 #   acslwl-search search.n_trials=80                          # resume: continue to 80 finished trials
@@ -53,15 +57,41 @@ space:
   surprise.calibration: {type: categorical, choices: [none, model_world]}
   em.data: {type: categorical, choices: [cumulative, posterior, epoch]}
   em.kappa: {type: float, low: 0.1, high: 10.0, log: true}
+  # Beyond the paper (SPEC §5): tying of the HV effect across actions, the planning horizon, prior smoothing.
+  em.tying: {type: categorical, choices: [none, shared, hierarchical]}
+  em.tie_l2: {type: float, low: 0.01, high: 10.0, log: true}  # used by shared / hierarchical only
+  agent.horizon: {type: categorical, choices: [1, 3, 5]}
+  agent.gamma: {type: float, low: 0.5, high: 0.99}  # used by horizon > 1 only
+  agent.zero_mass: {type: float, low: 0.0, high: 0.05}
 points:
   # The SPEC defaults (the paper's prior and utility, per-step test at alpha = 0.05).
   paper: {agent.p: 0.2, agent.l_left: 0.5, agent.l_straight: 0.6, agent.l_right: 0.65, agent.c_straight: 0.99,
           agent.c_aside: 0.95, agent.d_up: 0.0, utility.depth: -2.0, utility.heading: -1.0, utility.tvf: 10.0,
           utility.bump: -10.0, utility.energy_scale: 0.1, surprise.test: per_step, surprise.alpha: 0.05,
-          surprise.detect_threshold: 0.975, surprise.calibration: none, em.data: cumulative, em.kappa: 1.0}
+          surprise.detect_threshold: 0.975, surprise.calibration: none, em.data: cumulative, em.kappa: 1.0,
+          em.tying: none, em.tie_l2: 1.0, agent.horizon: 1, agent.gamma: 0.9, agent.zero_mass: 0.0}
   # +variant=detour (conf/variant/detour.yaml): the first search's best configuration.
   detour: {agent.p: 0.449, agent.l_left: 0.307, agent.l_straight: 0.43, agent.l_right: 0.833, agent.c_straight: 0.999,
            agent.c_aside: 0.972, agent.d_up: 0.0208, utility.depth: -2.68, utility.heading: -1.32, utility.tvf: 6.7,
            utility.bump: -7.45, utility.energy_scale: 0.169, surprise.test: per_step, surprise.alpha: 0.01,
-           surprise.detect_threshold: 0.99, surprise.calibration: none, em.data: posterior, em.kappa: 4.83}
-enqueue: [paper, detour]  # evaluated first
+           surprise.detect_threshold: 0.99, surprise.calibration: none, em.data: posterior, em.kappa: 4.83,
+           em.tying: none, em.tie_l2: 1.0, agent.horizon: 1, agent.gamma: 0.9, agent.zero_mass: 0.0}
+  # The paper's learner with both levers (SPEC §5 defaults of the new keys: tie_l2 1, gamma 0.9).
+  paper_shared_h5: {agent.p: 0.2, agent.l_left: 0.5, agent.l_straight: 0.6, agent.l_right: 0.65, agent.c_straight: 0.99,
+                    agent.c_aside: 0.95, agent.d_up: 0.0, utility.depth: -2.0, utility.heading: -1.0, utility.tvf: 10.0,
+                    utility.bump: -10.0, utility.energy_scale: 0.1, surprise.test: per_step, surprise.alpha: 0.05,
+                    surprise.detect_threshold: 0.975, surprise.calibration: none, em.data: cumulative, em.kappa: 1.0,
+                    em.tying: shared, em.tie_l2: 1.0, agent.horizon: 5, agent.gamma: 0.9, agent.zero_mass: 0.0}
+  paper_hier_h5: {agent.p: 0.2, agent.l_left: 0.5, agent.l_straight: 0.6, agent.l_right: 0.65, agent.c_straight: 0.99,
+                  agent.c_aside: 0.95, agent.d_up: 0.0, utility.depth: -2.0, utility.heading: -1.0, utility.tvf: 10.0,
+                  utility.bump: -10.0, utility.energy_scale: 0.1, surprise.test: per_step, surprise.alpha: 0.05,
+                  surprise.detect_threshold: 0.975, surprise.calibration: none, em.data: cumulative, em.kappa: 1.0,
+                  em.tying: hierarchical, em.tie_l2: 1.0, agent.horizon: 5, agent.gamma: 0.9, agent.zero_mass: 0.0}
+  # The first search's best with both levers.
+  detour_shared_h5: {agent.p: 0.449, agent.l_left: 0.307, agent.l_straight: 0.43, agent.l_right: 0.833,
+                     agent.c_straight: 0.999, agent.c_aside: 0.972, agent.d_up: 0.0208, utility.depth: -2.68,
+                     utility.heading: -1.32, utility.tvf: 6.7, utility.bump: -7.45, utility.energy_scale: 0.169,
+                     surprise.test: per_step, surprise.alpha: 0.01, surprise.detect_threshold: 0.99,
+                     surprise.calibration: none, em.data: posterior, em.kappa: 4.83,
+                     em.tying: shared, em.tie_l2: 1.0, agent.horizon: 5, agent.gamma: 0.9, agent.zero_mass: 0.0}
+enqueue: [paper, detour, paper_shared_h5, paper_hier_h5, detour_shared_h5]  # evaluated first
