@@ -4,9 +4,9 @@ Runs (unless finished: ``DONE``) one ``acslwl-run`` per combination, the default
 
     acslwl-run experiment.n_seeds=SEEDS em.tying=TYING agent.horizon=H output.dir=OUT/TYING_hH
 
-and prints, per run and epoch, the mean bumps (95 % interval, 1.96 sem) and the reach rate (Wilson
-95 %) from the run's ``summary.json["per_epoch"]``, and from its ``seeds.parquet`` the share of seeds
-whose bumps in each of their last 3 epochs are below their epoch-0 bumps (SPEC §7 learning curve).
+and prints, per run and epoch, the mean bumps (Student-t 95 % interval) and the reach rate (Wilson
+95 %) and the ``improved_share`` (seeds whose bumps in each of the last 3 epochs are below their
+epoch-0 bumps), all from the run's own ``summary.json["learning_curve"]`` (SPEC §7).
 
 Usage::
 
@@ -17,39 +17,18 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
-import subprocess
 import sys
 
-import numpy as np
-import pandas as pd
+from acslwl_jax.output import report
 
 TYINGS = ("none", "shared", "hierarchical")
 HORIZONS = (1, 5)
 
 
-def command(tying: str, horizon: int, seeds: int, epochs: int, out: pathlib.Path) -> list[str]:
-    return ["acslwl-run", f"experiment.n_seeds={seeds}", f"experiment.max_epochs={epochs}", f"em.tying={tying}",
-            f"agent.horizon={horizon}", "output.progress=false", f"output.dir={out}"]
-
-
-def curve(path: pathlib.Path) -> pd.DataFrame:
-    s = json.loads((path / "summary.json").read_text())
-    rows = []
-    for e, b in sorted(s["per_epoch"].items(), key=lambda kv: int(kv[0])):
-        m, sem = b["bumps"]["mean"], b["bumps"]["sem"]
-        r = b["reached"]
-        rows.append({"epoch": int(e), "bumps": m, "bumps_lo": m - 1.96 * sem, "bumps_hi": m + 1.96 * sem,
-                     "reach": r["rate"], "reach_lo": r["lo"], "reach_hi": r["hi"]})
-    return pd.DataFrame(rows)
-
-
-def below_epoch0_last3(path: pathlib.Path) -> float:
-    seeds = pd.read_parquet(path / "seeds.parquet", columns=["seed", "epoch", "bumps"])
-    wide = seeds.pivot(index="seed", columns="epoch", values="bumps").sort_index(axis=1)
-    b = wide.to_numpy()
-    return float(np.mean(np.all(b[:, -3:] < b[:, :1], axis=1)))
+def overrides(tying: str, horizon: int, seeds: int, epochs: int) -> list[str]:
+    return [f"experiment.n_seeds={seeds}", f"experiment.max_epochs={epochs}", f"em.tying={tying}",
+            f"agent.horizon={horizon}"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,30 +37,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=512)
     p.add_argument("--epochs", type=int, default=10)
     args = p.parse_args(argv)
-    tables = []
+    runs = {}
     for tying in TYINGS:
         for h in HORIZONS:
             out = args.out / f"{tying}_h{h}"
-            if not (out / "DONE").exists():
-                cmd = command(tying, h, args.seeds, args.epochs, out)
-                print(" ".join(cmd), flush=True)
-                subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-            c = curve(out)
-            c.insert(0, "run", f"{tying} H={h}")
-            tables.append((f"{tying} H={h}", c, below_epoch0_last3(out)))
-    epochs = sorted(tables[0][1].epoch)
+            report.ensure_run(out, overrides(tying, h, args.seeds, args.epochs), log=print)
+            runs[f"{tying} H={h}"] = report.read_summary(out)["learning_curve"]
+    epochs = [e["epoch"] for e in next(iter(runs.values()))["epochs"]]
     print("\nmean bumps per epoch (95 % interval)")
-    print("| run | " + " | ".join(f"e{e}" for e in epochs) + " | below e0 in last 3 |")
+    print("| run | " + " | ".join(f"e{e}" for e in epochs) + " | improved_share |")
     print("|---|" + "---|" * (len(epochs) + 1))
-    for name, c, share in tables:
-        cells = [f"{r.bumps:.1f} [{r.bumps_lo:.1f}, {r.bumps_hi:.1f}]" for r in c.itertuples()]
-        print(f"| {name} | " + " | ".join(cells) + f" | {100 * share:.1f} % |")
-    print("\nreach rate per epoch, % (Wilson 95 %)")
+    for name, curve in runs.items():
+        cells = [f"{e['bumps']['mean']:.1f} [{e['bumps']['lo']:.1f}, {e['bumps']['hi']:.1f}]" for e in curve["epochs"]]
+        print(f"| {name} | " + " | ".join(cells) + f" | {report.rate_text(curve['improved_share'])} |")
+    print("\nreach rate per epoch (Wilson 95 %)")
     print("| run | " + " | ".join(f"e{e}" for e in epochs) + " |")
     print("|---|" + "---|" * len(epochs))
-    for name, c, _ in tables:
-        cells = [f"{100 * r.reach:.1f} [{100 * r.reach_lo:.0f}, {100 * r.reach_hi:.0f}]" for r in c.itertuples()]
-        print(f"| {name} | " + " | ".join(cells) + " |")
+    for name, curve in runs.items():
+        print(f"| {name} | " + " | ".join(report.rate_text(e["reached"], counts=False) for e in curve["epochs"]) + " |")
     return 0
 
 

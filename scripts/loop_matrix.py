@@ -20,32 +20,32 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
-import subprocess
 import sys
 
 import pandas as pd
+
+from acslwl_jax.output import report
 
 DATA = ("cumulative", "epoch", "posterior")
 STOPS = ("stable", "visited_tv", "max_change", "policy")
 SHORT = {"holds": "H", "fails": "F", "undetermined": "–"}
 
 
-def command(data: str, stop: str, seeds: int, epochs: int, out: pathlib.Path) -> list[str]:
-    return ["acslwl-run", f"experiment.n_seeds={seeds}", f"experiment.max_epochs={epochs}", f"em.data={data}",
-            f"experiment.stop={stop}", "experiment.control=none", f"output.dir={out}"]
+def overrides(data: str, stop: str, seeds: int, epochs: int) -> list[str]:
+    return [f"experiment.n_seeds={seeds}", f"experiment.max_epochs={epochs}", f"em.data={data}",
+            f"experiment.stop={stop}", "experiment.control=none"]
 
 
 def row(data: str, stop: str, path: pathlib.Path) -> dict:
-    s = json.loads((path / "summary.json").read_text())
+    s = report.read_summary(path)
     c = s["convergence"]["converged_share"]
     imp = (s.get("learning_curve") or {}).get("improved_share") or {}
     last = max(int(e) for e in s["per_epoch"])
     b = s["per_epoch"][str(last)]  # JSON keys are strings
     return {
         "em.data": f"`{data}`", "experiment.stop": f"`{stop}`",
-        "seeds converged": f"{100 * c['rate']:.1f}% [{100 * c['lo']:.1f}, {100 * c['hi']:.1f}]",
+        "seeds converged": report.rate_text(c, counts=False),
         "median epochs": f"{s['convergence']['median_epochs']:g}",
         f"bumps, epoch {last}": f"{b['bumps']['mean']:.2f}",
         f"reached, epoch {last}": f"{100 * b['reached']['rate']:.1f}%",
@@ -66,15 +66,10 @@ def main(argv: list[str] | None = None) -> int:
     for data in DATA:
         for stop in STOPS:
             path = out / f"{data}_{stop}"
-            if not (path / "DONE").exists():
-                cmd = command(data, stop, args.seeds, args.epochs, path) + ["output.progress=false"]
-                print("[loop_matrix]", " ".join(cmd), file=sys.stderr)
-                subprocess.run(cmd, check=True, capture_output=True)
+            report.ensure_run(path, overrides(data, stop, args.seeds, args.epochs),
+                              log=lambda line: print("[loop_matrix]", line, file=sys.stderr))
             rows.append(row(data, stop, path))
-    df = pd.DataFrame(rows)
-    lines = ["| " + " | ".join(df.columns) + " |", "|" + "---|" * len(df.columns)]
-    lines += ["| " + " | ".join(str(v) for v in r) + " |" for r in df.itertuples(index=False)]
-    print("\n".join(lines))
+    print(report.md_table(pd.DataFrame(rows)))
     return 0
 
 

@@ -16,7 +16,8 @@ Reads, and runs where missing (each run through ``python -m acslwl_jax.cli``, sk
     python scripts/operating_region.py                        # run what is missing, write the doc
     python scripts/operating_region.py --render-only          # only rewrite the doc from finished runs
 
-Every number in the doc is read from those runs' own files by this script.
+Every number in the doc is read from those runs' own files (``report.read_summary``, verified against
+each run's ``DONE``); running, formatting and the claim cells are acslwl_jax/output/report.py's.
 """
 
 from __future__ import annotations
@@ -24,10 +25,9 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import os
 import pathlib
-import subprocess
-import sys
+
+from acslwl_jax.output import report
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "operating-region.md"
@@ -36,20 +36,8 @@ STUDY = ROOT / "multirun" / "detour_search"
 RUNS = ROOT / "outputs" / "operating_region"
 CONFIRM_SEED = 1  # experiment.seed of the confirmation runs (the search: 0)
 CLAIM_SHORT = {0: "0 specificity (no fence)", 1: "1 detection", 2: "2 related = {BT, D}",
-               3: "3 P(HV \\| BT, D) shape", 4: "4 BT marginal", 5: "5 surprises drop",
+               3: "3 P(HV | BT, D) shape", 4: "4 BT marginal", 5: "5 surprises drop",
                6: "6 fewer bumps, sooner past", 7: "7 target reached"}
-
-
-def _cli(out: pathlib.Path, overrides: list[str]) -> None:
-    if (out / "DONE").exists():
-        return
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    args = [sys.executable, "-m", "acslwl_jax.cli", *overrides, "output.progress=false", f"output.dir={out}"]
-    print("operating_region: acslwl-run " + " ".join(overrides), flush=True)
-    proc = subprocess.run(args, cwd=ROOT, env=env, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise SystemExit(f"operating_region: the run {out} failed:\n{proc.stderr[-3000:]}")
 
 
 def confirm_runs(n_seeds: int) -> dict[str, list[str]]:
@@ -69,25 +57,8 @@ def calibration_runs(n_seeds: int) -> dict[str, list[str]]:
     return out
 
 
-def _summary(path: pathlib.Path) -> dict | None:
-    f = path / "summary.json"
-    return json.loads(f.read_text()) if f.exists() else None
-
-
-def _fmt(v, digits=3):
-    if v is None:
-        return "–"
-    return f"{v:.{digits}g}" if abs(v) < 1000 else f"{v:.3g}"
-
-
 def _nf_rate(s: dict):
     return ((s.get("control_no_fence") or {}).get("detection_rate") or {}).get("rate")
-
-
-def _claim_cell(c: dict) -> str:
-    if c["verdict"] == "undetermined":
-        return "undetermined"
-    return f"**{c['verdict']}**: {_fmt(c['statistic'])} [{_fmt(c['lo'])}, {_fmt(c['hi'])}] (n={c['n']})"
 
 
 def study_trials(study_dir: pathlib.Path) -> list[dict]:
@@ -96,7 +67,7 @@ def study_trials(study_dir: pathlib.Path) -> list[dict]:
 
     trials = []
     for run in sorted([*study_dir.glob("*/run.json"), *study_dir.glob("trials/*/run.json")]):
-        s = _summary(run.parent)
+        s = report.read_summary(run.parent)
         if s is None or not s.get("claims"):
             continue
         info = json.loads(run.read_text())
@@ -105,7 +76,7 @@ def study_trials(study_dir: pathlib.Path) -> list[dict]:
             k, _, v = o.partition("=")
             if k.startswith(("agent.", "utility.", "surprise.", "em.")) and k != "surprise.calibration_seeds":
                 params[k] = v
-        held = tuple(c["id"] for c in s["claims"] if c["verdict"] == "holds")
+        held = tuple(report.held(s["claims"]))
         trials.append({"dir": run.parent.name, "params": params, "claims": s["claims"], "held": held,
                        "value": objective.objective(s["claims"]), "mtime": run.stat().st_mtime})
     trials.sort(key=lambda t: t["mtime"])
@@ -147,7 +118,7 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
     add("")
 
     # ---- the short answer (learning to detour = claims 6 and 7 together)
-    conf = {name: _summary(runs / name) for name in confirm_runs(n_confirm)}
+    conf = {name: report.read_summary(runs / name) for name in confirm_runs(n_confirm)}
     det = conf.get("detour")
     trials_all = study_trials(study_dir)
     phase_csv0 = FIG / "phase_diagram.csv"
@@ -170,9 +141,8 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
         add(f"- Phase diagram (SPEC defaults otherwise): both hold at {', '.join(pts) or 'no point'} of "
             f"{len(phase0)} points.")
     if det is not None:
-        held = [c["id"] for c in det["claims"] if c["verdict"] == "holds"]
-        spec = conf.get("spec_defaults")
-        spec_held = [c["id"] for c in spec["claims"] if c["verdict"] == "holds"] if spec else []
+        held = report.held(det["claims"])
+        spec_held = report.held((conf.get("spec_defaults") or {}).get("claims"))
         add(f"- Confirmation: `+variant=detour` holds {', '.join(map(str, held))} on fresh seeds; "
             f"the SPEC defaults hold {', '.join(map(str, spec_held)) or '–'}.")
     add("")
@@ -181,13 +151,13 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
     add("## Confirmation on fresh seeds")
     add("")
     if det is not None:
-        n_hold = sum(c["verdict"] == "holds" for c in det["claims"])
+        n_hold = len(report.held(det["claims"]))
         add(f"confirmed: {n_hold} of 8 claims hold")
         add("")
         first = det.get("claims_first") or []
         if first:
             add(f"(on the final model, `summary.json[\"claims\"]`; at the first epoch with the HV, `claims_first`, "
-                f"a transient: {sum(c['verdict'] == 'holds' for c in first)} of 8)")
+                f"a transient: {len(report.held(first))} of 8)")
             add("")
     else:
         add("confirmed: not run (the `+variant=detour` confirmation run is missing)")
@@ -200,15 +170,7 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
     add("")
     cols = [name for name, s in conf.items() if s is not None]
     if cols:
-        add("| claim | " + " | ".join(f"`{c}`" for c in cols) + " |")
-        add("|---|" + "---|" * len(cols))
-        for cid in range(8):
-            cells = []
-            for name in cols:
-                c = next((c for c in conf[name]["claims"] if c["id"] == cid), None)
-                f = next((c for c in conf[name].get("claims_first") or [] if c["id"] == cid), None)
-                cells.append((_claim_cell(c) if c else "–") + (f"; first: {f['verdict']}" if f else ""))
-            add(f"| {CLAIM_SHORT[cid]} | " + " | ".join(cells) + " |")
+        add(report.md_table(report.verdicts_table({n: conf[n] for n in cols}, CLAIM_SHORT.get)))
         add("")
         revs = sorted({json.loads((runs / n / "run.json").read_text()).get("git_revision") or "?" for n in cols})
         add(f"Engine revision of these runs (run.json `git_revision`): {', '.join(r[:10] for r in revs)}.")
@@ -217,16 +179,17 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
         add("")
         add("```bash")
         for name, ov in confirm_runs(n_confirm).items():
-            add(f"acslwl-run {' '.join(ov)} output.dir=outputs/operating_region/{name}")
+            add(report.command_text(ov, f"outputs/operating_region/{name}"))
         add("```")
         add("")
         for name in cols:
             s = conf[name]
             b, a = (s.get("before") or {}).get("reached") or {}, (s.get("after") or {}).get("reached") or {}
             sets = sorted((s.get("structure_sets") or {}).items(), key=lambda kv: -kv[1]["k"])[:3]
-            add(f"- `{name}`: reach before {_fmt(b.get('rate'))}, after {_fmt(a.get('rate'))}; final structures "
+            add(f"- `{name}`: reach before {report.num(b.get('rate'))}, after {report.num(a.get('rate'))}; "
+                "final structures "
                 + ", ".join(f"{k} {v['rate']:.3f}" for k, v in sets)
-                + f"; no-fence detection {_fmt(_nf_rate(s))}.")
+                + f"; no-fence detection {report.num(_nf_rate(s))}.")
         add("")
 
     # ---- search
@@ -274,7 +237,7 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
     phase = pd.read_csv(phase_csv) if phase_csv.exists() else None
     if phase is not None:
         sets += [tuple(int(v) for v in str(h).split(",") if v not in ("", "nan")) for h in phase.held_ids.fillna("")]
-    sets += [tuple(c["id"] for c in s["claims"] if c["verdict"] == "holds") for s in conf.values() if s]
+    sets += [tuple(report.held(s["claims"])) for s in conf.values() if s]
     add("## Which claims can hold together (Pareto front)")
     add("")
     apart: list[tuple[int, int]] = []
@@ -304,7 +267,7 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
     if det is not None:
         for c in det["claims"]:
             if c["verdict"] != "holds":
-                add(f"- claim {CLAIM_SHORT[c['id']]} ({c['verdict']} under `+variant=detour`): {_claim_cell(c)}; "
+                add(f"- claim {CLAIM_SHORT[c['id']]} ({c['verdict']} under `+variant=detour`): {report.claim_cell(c)}; "
                     f"{c.get('measure', '')}.")
         add("")
     for name in cols:
@@ -313,8 +276,8 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
             rate = (nf.get("detection_rate") or {}).get("rate")
             imp = (nf.get("n_impossible_HA") or {}).get("mean")
             reach = (nf.get("reached") or {}).get("rate")
-            add(f"- `{name}`, no-fence control: detection rate {_fmt(rate)}; HA outcomes the model gives "
-                f"probability 0, per seed: {_fmt(imp)}; target reached {_fmt(reach)}.")
+            add(f"- `{name}`, no-fence control: detection rate {report.num(rate)}; HA outcomes the model gives "
+                f"probability 0, per seed: {report.num(imp)}; target reached {report.num(reach)}.")
     add("")
     add("Mechanism of the no-fence false detections of the SPEC defaults (read from the control's steps):")
     add("the appendix HA column for SF = 0 and SA = 5 is F1 = p (1 - 0) + (1 - p)(1 - 0) = 1, so the prior")
@@ -356,13 +319,13 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
     for key, label in labels.items():
         cells = []
         for cal in ("none", "model_world"):
-            s = _summary(runs / f"{key}_{cal}")
+            s = report.read_summary(runs / f"{key}_{cal}")
             r = (s or {}).get("detection_rate_epoch0")
-            cells.append("–" if r is None else f"{r['rate']:.3f} [{r['lo']:.3f}, {r['hi']:.3f}] ({r['k']}/{r['n']})")
+            cells.append(report.rate_text(r))
         add(f"| {label} | " + " | ".join(cells) + " |")
     def _r(name):
-        r = ((_summary(runs / name) or {}).get("detection_rate_epoch0") or {}).get("rate")
-        return _fmt(r)
+        r = ((report.read_summary(runs / name) or {}).get("detection_rate_epoch0") or {}).get("rate")
+        return report.num(r)
 
     add("")
     add(f"Calibration moves the model-world size from {_r('size_none')} to {_r('size_model_world')} (the")
@@ -384,7 +347,7 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
     add("")
     add("```bash")
     for name, ov in calibration_runs(n_calib).items():
-        add(f"acslwl-run {' '.join(ov)} output.dir=outputs/operating_region/{name}")
+        add(report.command_text(ov, f"outputs/operating_region/{name}"))
     add("```")
     add("")
 
@@ -400,8 +363,9 @@ def render(n_confirm: int, n_calib: int, study_dir: pathlib.Path, runs: pathlib.
         add("| p | L-right | reach, epoch 0 | reach, last epoch with HV | {D, BT} share | claims that hold |")
         add("|---|---|---|---|---|---|")
         for _, r in phase.iterrows():
-            add(f"| {r.p:g} | {r.l_right:g} | {_fmt(r.reach_before)} | {_fmt(r.reach_after)} | "
-                f"{_fmt(r.d_bt_share)} | {int(r.claims_held)} ({r.held_ids if isinstance(r.held_ids, str) else ''}) |")
+            add(f"| {r.p:g} | {r.l_right:g} | {report.num(r.reach_before)} | {report.num(r.reach_after)} | "
+                f"{report.num(r.d_bt_share)} | {int(r.claims_held)} "
+                f"({r.held_ids if isinstance(r.held_ids, str) else ''}) |")
         add("")
         for name in ("reach_before", "reach_after", "d_bt_share", "claims_held"):
             if (FIG / f"phase_{name}.png").exists():
@@ -424,7 +388,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not args.render_only:
         for name, ov in {**confirm_runs(args.confirm_seeds), **calibration_runs(args.calib_seeds)}.items():
-            _cli(args.runs / name, ov)
+            report.ensure_run(args.runs / name, ov, cwd=ROOT,
+                              log=lambda line: print(f"operating_region: {line}", flush=True))
     text = render(args.confirm_seeds, args.calib_seeds, args.study, args.runs)
     args.doc.write_text(text)
     print(f"operating_region: wrote {args.doc}")

@@ -23,11 +23,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
-import subprocess
 import sys
 import time
+
+from acslwl_jax.output import report
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 OUT = ROOT / "docs" / "operating-region"
@@ -47,27 +47,19 @@ def point_dir(runs: pathlib.Path, p: float, l_right: float) -> pathlib.Path:
 
 def run_point(runs: pathlib.Path, p: float, l_right: float, n_seeds: int, extra: list[str]) -> float:
     """Run one grid point through the CLI (skipped when finished); returns its wall time in seconds."""
-    out = point_dir(runs, p, l_right)
-    args = [sys.executable, "-m", "acslwl_jax.cli", f"agent.p={p:g}", f"agent.l_right={l_right:g}",
-            f"experiment.n_seeds={n_seeds}", "output.trace_seeds=0", "output.progress=false",
-            f"output.dir={out}", *extra]
+    overrides = [f"agent.p={p:g}", f"agent.l_right={l_right:g}", f"experiment.n_seeds={n_seeds}",
+                 "output.trace_seeds=0", *extra]
     t0 = time.perf_counter()
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    proc = subprocess.run(args, cwd=ROOT, env=env, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise SystemExit(f"phase_diagram: the run {out} failed:\n{proc.stderr[-2000:]}")
+    report.ensure_run(point_dir(runs, p, l_right), overrides, cwd=ROOT)
     return time.perf_counter() - t0
 
 
 def point_row(runs: pathlib.Path, p: float, l_right: float) -> dict | None:
     """The numbers of one finished point (None when its run is missing)."""
-    path = point_dir(runs, p, l_right) / "summary.json"
-    if not path.exists():
+    s = report.read_summary(point_dir(runs, p, l_right))
+    if s is None:
         return None
-    s = json.loads(path.read_text())
-    claims = s.get("claims") or []
-    held = [c["id"] for c in claims if c["verdict"] == "holds"]
+    held = report.held(s.get("claims"))
     dbt = (s.get("structure_sets") or {}).get("D+BT", {"rate": 0.0, "lo": 0.0, "hi": 0.0})
     before = (s.get("before") or {}).get("reached") or {}
     after = (s.get("after") or {}).get("reached") or {}
@@ -77,7 +69,7 @@ def point_row(runs: pathlib.Path, p: float, l_right: float) -> dict | None:
         "reach_after": after.get("rate"), "reach_after_lo": after.get("lo"), "reach_after_hi": after.get("hi"),
         "d_bt_share": dbt.get("rate"), "d_bt_lo": dbt.get("lo"), "d_bt_hi": dbt.get("hi"),
         "claims_held": len(held), "held_ids": ",".join(map(str, held)),
-        "held_ids_first": ",".join(str(c["id"]) for c in s.get("claims_first") or [] if c["verdict"] == "holds"),
+        "held_ids_first": ",".join(map(str, report.held(s.get("claims_first")))),
     }
 
 

@@ -48,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="write from this recorded summary.json (no run is read)")
     parser.add_argument("--record", type=pathlib.Path, default=RECORD, help="where the run's summary is recorded")
     parser.add_argument("--readme", type=pathlib.Path, default=README)
-    parser.add_argument("--check", action="store_true", help="write nothing; exit 1 when README differs from the record")
+    parser.add_argument("--check", action="store_true",
+                        help="write nothing; exit 1 when README differs from the record")
     args = parser.parse_args(argv)
     if args.seeds is not None and args.seeds < 1:
         parser.error(f"--seeds must be >= 1, got {args.seeds}")

@@ -21,31 +21,34 @@ Usage::
 Runs are kept in ``--out`` (default ``outputs/reproduction``, git-ignored) and a finished run (``DONE``) is not run
 again (``acslwl-run``'s resume), so re-generating the tables after editing the prose is cheap.
 
-"Before" is epoch 0 (the paper prior, no hidden variable). "After" is the first epoch played with
-the hidden variable (the epoch after the first EM, the paper's "after learning"), and, as a check
-of stability, the last epoch (``experiment.max_epochs - 1``). Rates carry Wilson 95 % intervals;
-means carry their standard error; before/after differences are paired over the seeds that have a
-hidden variable, with the one-sided Wilcoxon signed-rank p-value (``output.stats.paired_test``).
+"Before" is epoch 0 (the paper prior, no hidden variable). "After" is the **final model**: each seed's
+final epoch, its convergence epoch under ``experiment.stop`` or the last one
+(``acslwl_jax.output.claims.after_epochs``, the epochs the runs' own ``summary.json["claims"]`` are
+scored on); the first epoch played with the hidden variable (``detect_epoch + 1``, a transient the
+loop goes on to replace) is reported apart, as the ``claims_first`` column and the "first HV epoch"
+columns. Rates carry Wilson 95 % intervals; means carry their standard error; before/after
+differences are paired over the seeds that have a hidden variable, with the one-sided Wilcoxon
+signed-rank p-value (``output.stats.paired_test``).
+
+Running (``acslwl-run`` unless a run's ``DONE`` verifies), loading (``acslwl_jax.load_run``), the
+generated blocks and the verdict cells are acslwl_jax/output/report.py's.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
-import os
 import pathlib
-import re
-import subprocess
 import sys
 import time
 
 import numpy as np
 import pandas as pd
 
+import acslwl_jax
 from acslwl_jax.output import claims as claims_lib
-from acslwl_jax.output import stats
+from acslwl_jax.output import report, stats
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 OBS = ("D", "HA", "BT", "TVF")
@@ -125,47 +128,19 @@ COMMON = ("output.progress=false",)
 # Running
 
 
-def cli_args(spec: RunSpec, size: tuple[str, ...], out_dir: pathlib.Path) -> list[str]:
-    """The ``acslwl-run`` arguments of one configuration (the same list the docs print)."""
-    # A run's own overrides come after the size, so that a configuration may shorten the run
-    # (the no-fence control plays one epoch).
-    return [*size, *spec.overrides, *COMMON, f"output.dir={out_dir}", f"hydra.run.dir={out_dir}"]
+def run_overrides(spec: RunSpec, size: tuple[str, ...]) -> list[str]:
+    """The ``acslwl-run`` overrides of one configuration (the same list the docs print). A run's own
+    overrides come after the size, so that a configuration may shorten the run."""
+    return [*size, *spec.overrides]
 
 
 def command_text(spec: RunSpec, size: tuple[str, ...], out_root: str = "outputs/reproduction") -> str:
     """The shell command that regenerates one configuration's run."""
-    args = [*size, *spec.overrides, f"output.dir={out_root}/{spec.name}"]
-    quoted = [f'"{a}"' if any(c in a for c in "[],") else a for a in args]
-    return "acslwl-run " + " ".join(quoted)
-
-
-def _env() -> dict:
-    env = dict(os.environ)
-    cache = env.get("ACSLWL_REPRO_CACHE", str(pathlib.Path.home() / ".cache" / "acslwl-jax-repro"))
-    env.setdefault("JAX_COMPILATION_CACHE_DIR", cache)
-    env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
-    env.setdefault("HYDRA_FULL_ERROR", "1")
-    return env
-
-
-def run_config(spec: RunSpec, size: tuple[str, ...], out_root: pathlib.Path, log=print) -> pathlib.Path:
-    """Run one configuration with ``python -m acslwl_jax.cli`` unless its run is finished."""
-    out_dir = out_root / spec.name
-    if (out_dir / "DONE").exists():
-        log(f"[reproduction] {spec.name}: finished run in {out_dir} (kept)")
-        return out_dir
-    args = [sys.executable, "-m", "acslwl_jax.cli", *cli_args(spec, size, out_dir)]
-    log(f"[reproduction] {spec.name}: {' '.join(args[3:])}")
-    t0 = time.perf_counter()
-    proc = subprocess.run(args, cwd=out_root, env=_env(), capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise RuntimeError(f"acslwl-run failed for {spec.name} (exit {proc.returncode}):\n{proc.stderr[-4000:]}")
-    log(f"[reproduction] {spec.name}: done in {time.perf_counter() - t0:.0f} s")
-    return out_dir
+    return report.command_text(run_overrides(spec, size), f"{out_root}/{spec.name}")
 
 
 # ----------------------------------------------------------------------------------------------
-# Loading a run
+# A loaded run
 
 
 @dataclasses.dataclass
@@ -219,20 +194,16 @@ STEP_ARRAYS = (
 
 
 def load_run(name: str, path: pathlib.Path) -> Run:
-    """Read one run directory."""
-    path = pathlib.Path(path)
-    seeds = pd.read_parquet(path / "seeds.parquet").sort_values(["seed", "epoch"])
-    steps = pd.read_parquet(path / "steps.parquet", columns=["seed", "epoch", "t", *STEP_ARRAYS])
-    steps = steps.sort_values(["seed", "epoch", "t"]).reset_index(drop=True)
-    cpts = dict(np.load(path / "cpts.npz"))
-    summary = json.loads((path / "summary.json").read_text())
-    info = json.loads((path / "run.json").read_text())
+    """A finished run directory through the public loader (``acslwl_jax.load_run``, verified), with its
+    traced steps as arrays [n_traced, n_epochs, t_max]."""
+    res = acslwl_jax.load_run(path)
+    seeds = res.seeds.sort_values(["seed", "epoch"])
+    steps = res.steps.sort_values(["seed", "epoch", "t"]).reset_index(drop=True)
     n_tr = int(steps.seed.nunique()) if len(steps) else 0
     n_ep = int(seeds.epoch.max()) + 1
-    t_max = int(info["config"]["experiment"]["t_max"])
+    t_max = int(res.info["config"]["experiment"]["t_max"])
     arrays = {c: steps[c].to_numpy().reshape(n_tr, n_ep, t_max) for c in STEP_ARRAYS} if n_tr else {}
-    control = pd.read_parquet(path / "control.parquet") if (path / "control.parquet").exists() else None
-    return Run(name, path, seeds, steps, cpts, summary, info, arrays, control)
+    return Run(name, pathlib.Path(path), seeds, steps, res.cpts, res.summary, res.info, arrays, res.control)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -268,17 +239,13 @@ def fmt(stat: dict | None, digits: int = 3, pct: bool | None = None) -> str:
 
 
 def after_epochs(run: Run) -> dict[str, np.ndarray]:
-    """Per seed: the epoch index of 'before' (0), 'first' (first epoch with the HV) and 'last'.
-
-    -1 where the seed has no such epoch (no hidden variable, or it was added at the last epoch).
-    """
-    first = run.seeds[run.seeds.epoch == 0].sort_values("seed")
-    detect = first.detect_epoch.to_numpy()
-    n_ep = run.n_epochs
-    after_first = np.where((detect >= 0) & (detect + 1 < n_ep), detect + 1, -1)
-    last_hv = run.seeds[run.seeds.epoch == n_ep - 1].sort_values("seed").hv_active.to_numpy(bool)
-    after_last = np.where(last_hv, n_ep - 1, -1)
-    return {"before": np.zeros_like(detect), "first": after_first, "last": after_last}
+    """Per seed: the epoch of 'before' (0), 'final' (the final model, as the claims score it) and
+    'first' (the first epoch with the HV): ``claims.after_epochs``; -1 where the seed has none."""
+    out = {"before": np.zeros(run.n_seeds, np.int64)}
+    for window in (claims_lib.FINAL, claims_lib.FIRST):
+        epoch, has = claims_lib.after_epochs(run.seeds, window)
+        out[window] = np.where(has, epoch, -1)
+    return out
 
 
 def _pick(per_epoch: np.ndarray, epochs: np.ndarray) -> np.ndarray:
@@ -320,10 +287,16 @@ def step_measures(run: Run) -> dict[str, np.ndarray]:
 # Claims
 
 
+def _from_summary(r: dict | None) -> dict | None:
+    """A rate of ``summary.json`` (``{rate, lo, hi, k, n}``) in this script's format."""
+    return None if r is None else {"value": r["rate"], "lo": r["lo"], "hi": r["hi"], "k": r["k"], "n": r["n"],
+                                   "kind": "rate"}
+
+
 def claim_detection(run: Run) -> dict:
-    first = run.seeds[run.seeds.epoch == 0].sort_values("seed")
-    structure = first.structure_set.to_numpy()
-    out = {"detected_epoch0": rate_of(first.detected), "hv_added": rate_of(structure != "none")}
+    """Detection in epoch 0 (the run's own summary) and what the first latent event of a traced seed is."""
+    out = {"detected_epoch0": _from_summary(run.summary["detection_rate_epoch0"]),
+           "hv_added": _from_summary(run.summary["hv_added_rate"])}
     if run.arrays:
         a = run.arrays
         lat = a["latent"][:, 0].astype(bool)
@@ -342,20 +315,23 @@ def claim_detection(run: Run) -> dict:
 
 
 def claim_related(run: Run) -> dict:
-    first = run.seeds[run.seeds.epoch == 0].sort_values("seed")
-    rel = first.related_set.to_numpy()
-    struct = first.structure_set.to_numpy()
+    """The related sets of epoch 0 and the final structures, as the run's summary counts them."""
+    related = run.summary["related_sets_epoch0"]
+    structures = run.summary["structure_sets"]
+    first = run.seeds[run.seeds.epoch == 0]
+    rel = {k: _from_summary(v) for k, v in related.items()}
+    other = first.related_set.astype(str).isin(["D+BT", "BT"]).to_numpy()
     out = {
-        "related_D+BT": rate_of(rel == "D+BT"),
-        "related_BT": rate_of(rel == "BT"),
-        "related_other": rate_of(~np.isin(rel, ["D+BT", "BT"])),
+        "related_D+BT": rel.get("D+BT") or rate_of(np.zeros(run.n_seeds, bool)),
+        "related_BT": rel.get("BT") or rate_of(np.zeros(run.n_seeds, bool)),
+        "related_other": rate_of(~other),
         "BT_related": rate_of(first.related_BT),
         "D_related": rate_of(first.related_D),
-        "structure_D+BT": rate_of(struct == "D+BT"),
+        "structure_D+BT": _from_summary(structures.get("D+BT")) or rate_of(np.zeros(run.n_seeds, bool)),
     }
-    out["sets_epoch0"] = {k: rate_of(rel == k) for k in pd.Series(rel).value_counts().index[:6]}
-    counts = pd.Series(struct).value_counts()
-    out["structure_sets"] = {k: rate_of(struct == k) for k in counts.index[:6]}
+    ranked = lambda sets: sorted(sets, key=lambda k: -sets[k]["k"])[:6]  # noqa: E731
+    out["sets_epoch0"] = {k: rel[k] for k in ranked(related)}
+    out["structure_sets"] = {k: _from_summary(structures[k]) for k in ranked(structures)}
     return out
 
 
@@ -479,7 +455,7 @@ def claim_before_after(run: Run) -> dict:
     mats = {c: seed_epoch_matrix(run, c).astype(np.float64) for c in seed_cols}
     sm = step_measures(run) if run.arrays else {}
     traced = run.arrays["active"].shape[0] if run.arrays else 0
-    for window in ("first", "last"):
+    for window in (claims_lib.FINAL, claims_lib.FIRST):
         res = {}
         for c, m in mats.items():
             res[c] = paired(run, _pick(m, ep["before"]), _pick(m, ep[window]))
@@ -524,13 +500,12 @@ def learned_action_share(run: Run) -> dict:
 
 
 def per_epoch(run: Run) -> dict:
-    g = run.seeds.groupby("epoch")
+    """Mean bumps and reach per epoch (the run's ``summary["learning_curve"]``) and the mean CPT change."""
+    curve = run.summary["learning_curve"]["epochs"]
     return {
-        "bumps": g.bumps.mean().tolist(),
-        "reached": g.reached.mean().tolist(),
-        "cpt_change": g.cpt_change.mean().tolist(),
-        "stopped": g.stopped.mean().tolist(),
-        "hv_active": g.hv_active.mean().tolist(),
+        "bumps": [e["bumps"]["mean"] for e in curve],
+        "reached": [e["reached"]["rate"] for e in curve],
+        "cpt_change": run.seeds.groupby("epoch").cpt_change.mean().tolist(),
     }
 
 
@@ -671,17 +646,7 @@ def _spec(name: str) -> RunSpec:
     return next(s for s in CONFIGS if s.name == name)
 
 
-def _cell(value) -> str:
-    return str(value).replace("|", "\\|").replace("\n", " ")
-
-
-def md_table(df: pd.DataFrame) -> str:
-    """A GitHub markdown table (``|`` inside a cell escaped)."""
-    cols = list(df.columns)
-    lines = ["| " + " | ".join(_cell(c) for c in cols) + " |", "|" + "---|" * len(cols)]
-    for _, row in df.iterrows():
-        lines.append("| " + " | ".join(_cell(v) for v in row.tolist()) + " |")
-    return "\n".join(lines)
+md_table = report.md_table
 
 
 def table_configs(results: dict, size: tuple[str, ...]) -> pd.DataFrame:
@@ -704,24 +669,7 @@ def table_configs(results: dict, size: tuple[str, ...]) -> pd.DataFrame:
 def table_verdicts(results: dict) -> pd.DataFrame:
     """The runs' own verdicts on the final model (``summary.json["claims"]``, :mod:`acslwl_jax.output.claims`),
     each cell followed by the verdict at the first epoch with the HV (``summary.json["claims_first"]``)."""
-    names = _names(results)
-    per_run = {n: {c["id"]: c for c in results[n]["claims"]} for n in names}
-    per_run_first = {n: {c["id"]: c for c in results[n].get("claims_first") or []} for n in names}
-    rows = []
-    for cid, text in claims_lib.NAMES.items():
-        row = {"claim": f"({cid}) {text}"}
-        for n in names:
-            c = per_run[n].get(cid)
-            if c is None:
-                row[f"`{n}`"] = "–"
-                continue
-            stat = "–" if c["statistic"] is None else f"{c['statistic']:.3g}"
-            ci = "" if c["lo"] is None else f" [{c['lo']:.3g}, {c['hi']:.3g}]"
-            first = per_run_first[n].get(cid)
-            tail = f"; first: {first['verdict']}" if first else ""
-            row[f"`{n}`"] = f"**{c['verdict']}**: {stat}{ci} (n={c['n']}){tail}"
-        rows.append(row)
-    return pd.DataFrame(rows)
+    return report.verdicts_table({n: results[n] for n in _names(results)})
 
 
 def table_claim_measures(results: dict) -> pd.DataFrame:
@@ -735,10 +683,8 @@ def table_convergence(results: dict) -> pd.DataFrame:
     rows = []
     for n in _names(results):
         c = results[n]["convergence"]
-        share = c["converged_share"]
         rows.append({"configuration": f"`{n}`",
-                     "seeds converged (experiment.stop)": f"{100 * share['rate']:.1f}% [{100 * share['lo']:.1f}, "
-                                                          f"{100 * share['hi']:.1f}] ({share['k']}/{share['n']})",
+                     "seeds converged (experiment.stop)": report.rate_text(c["converged_share"]),
                      "median epochs played while learning": f"{c['median_epochs']:g} of {c['max_epochs']}"})
     return pd.DataFrame(rows)
 
@@ -852,47 +798,46 @@ def _p(p: float) -> str:
 
 
 def table_before_after(r: dict, claims: tuple[int, ...]) -> pd.DataFrame:
+    """Epoch 0 against the final model (the claims' *after*), and apart against the first HV epoch."""
     rows = []
+    fin, first = r["before_after"][claims_lib.FINAL], r["before_after"][claims_lib.FIRST]
     for key, label, claim in BA_ROWS:
-        if claim not in claims:
+        if claim not in claims or fin.get(key) is None:
             continue
-        f, last = r["before_after"]["first"].get(key), r["before_after"]["last"].get(key)
-        if f is None:
-            continue
+        f, e = fin[key], first[key]
         rows.append(
             {
                 "quantity": label,
                 "before (epoch 0)": fmt(f["before"]),
-                "after (first HV epoch)": fmt(f["after"]),
-                "paired Δ (first)": fmt(f["diff"]),
+                "after (final model)": fmt(f["after"]),
+                "paired Δ (final)": fmt(f["diff"]),
                 "Wilcoxon p, after < before": _p(f["wilcoxon"]["p_less"]),
-                "seeds with a drop (first)": fmt(f["dropped"]),
-                "after (last epoch)": fmt(last["after"]),
-                "paired Δ (last)": fmt(last["diff"]),
+                "seeds with a drop (final)": fmt(f["dropped"]),
+                "first HV epoch": fmt(e["after"]),
+                "paired Δ (first)": fmt(e["diff"]),
             }
         )
     if 7 in claims:
-        f, last = r["before_after"]["first"], r["before_after"]["last"]
         rows.append(
             {
                 "quantity": "target reached",
-                "before (epoch 0)": fmt(f["reached_before"]),
-                "after (first HV epoch)": fmt(f["reached_after"]),
-                "paired Δ (first)": "",
+                "before (epoch 0)": fmt(fin["reached_before"]),
+                "after (final model)": fmt(fin["reached_after"]),
+                "paired Δ (final)": "",
                 "Wilcoxon p, after < before": "",
-                "seeds with a drop (first)": "",
-                "after (last epoch)": fmt(last["reached_after"]),
-                "paired Δ (last)": "",
+                "seeds with a drop (final)": "",
+                "first HV epoch": fmt(first["reached_after"]),
+                "paired Δ (first)": "",
             }
         )
     return pd.DataFrame(rows)
 
 
 def table_summary_all(results: dict) -> pd.DataFrame:
-    """Claims 5-7 across every configuration, first HV epoch vs epoch 0 (floor-invariant medians)."""
+    """Claims 5-7 across every configuration, the final model vs epoch 0 (floor-invariant medians)."""
     rows = []
     for n in _names(results):
-        ba = results[n]["before_after"]["first"]
+        ba = results[n]["before_after"][claims_lib.FINAL]
         rows.append(
             {
                 "configuration": f"`{n}`",
@@ -919,7 +864,6 @@ def table_epochs(results: dict) -> pd.DataFrame:
                 "mean bumps per epoch (0 / 1 / ...)": j(pe["bumps"]),
                 "reached per epoch": j(pe["reached"], "{:.3f}"),
                 "largest CPT change after the epoch, mean": j(pe["cpt_change"]),
-                "seeds converged (experiment.stop) at the end": f"{100 * pe['stopped'][-1]:.1f}%",
                 "first HV epoch: share of BT=1 steps with an action the EM saw": fmt(la["share"]) if la else "–",
                 "seeds using an unseen action at BT=1": fmt(la["seeds_with_unseen"]) if la else "–",
             }
@@ -1072,7 +1016,7 @@ def long_rows(results: dict) -> pd.DataFrame:
             for kind in ("uniform", "weighted"):
                 for (h, b), v in r["bt_table"][kind].items():
                     add(n, 4, f"bt_{kind}_hv{h}_bt{b}_p1", "final", v)
-        for window in ("first", "last"):
+        for window in (claims_lib.FINAL, claims_lib.FIRST):
             for k, v in r["before_after"][window].items():
                 if isinstance(v, dict) and "before" in v:
                     for part in ("before", "after", "diff", "dropped"):
@@ -1114,10 +1058,10 @@ def figures(runs: dict[str, Run], assets: pathlib.Path) -> list[pathlib.Path]:
         if _spec(name).role == "control" or not run.arrays:
             continue
         cfg = load_config(run.info["config"])
-        ep = after_epochs(run)["first"]
+        ep = after_epochs(run)[claims_lib.FINAL]
         show = list(range(min(6, run.arrays["active"].shape[0])))
         after = int(ep[0]) if ep[0] >= 0 else None
-        for label, epoch in (("before", 0), ("after", after)):
+        for label, epoch in (("before", 0), ("after", after)):  # after: seed 0's final model
             if epoch is None:
                 continue
             fig = plots.trajectory_figure(run.steps, params.arena(cfg), epoch=epoch, seeds=show)
@@ -1128,10 +1072,10 @@ def figures(runs: dict[str, Run], assets: pathlib.Path) -> list[pathlib.Path]:
 
 
 def surprise_population_figure(run: Run, out: pathlib.Path) -> pathlib.Path:
-    """Median over seeds of C_S(BT), C_S(D) and abs C_U at each step, before vs the first HV epoch."""
+    """Median over seeds of C_S(BT), C_S(D) and abs C_U at each step, before vs the final model."""
     from acslwl_jax.output import plots
 
-    ep = after_epochs(run)["first"][: run.arrays["active"].shape[0]]
+    ep = after_epochs(run)[claims_lib.FINAL][: run.arrays["active"].shape[0]]
     fig = plots._figure(7.0, 7.0)
     axes = fig.subplots(3, 1, sharex=True)
     a = run.arrays
@@ -1154,7 +1098,7 @@ def surprise_population_figure(run: Run, out: pathlib.Path) -> pathlib.Path:
         ax.set_yscale("symlog", linthresh=1.0)
     axes[0].legend(fontsize=8)
     axes[-1].set_xlabel("step t")
-    fig.suptitle(f"{run.name}: surprise per step, epoch 0 vs the first epoch with the HV")
+    fig.suptitle(f"{run.name}: surprise per step, epoch 0 vs the final model")
     return plots.save_png(fig, out)
 
 
@@ -1162,31 +1106,9 @@ def surprise_population_figure(run: Run, out: pathlib.Path) -> pathlib.Path:
 # The document
 
 
-BLOCK = re.compile(
-    r"(<!-- BEGIN GENERATED: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- END GENERATED: "
-    r"(?P=name) -->)",
-    re.S,
-)
-
-
 def write_blocks(doc: pathlib.Path, blocks: dict[str, str]) -> None:
-    """Replace every generated block of ``doc``; blocks the doc lacks are appended at its end."""
-    text = doc.read_text() if doc.exists() else "# Reproduction study (generated tables)\n"
-    seen = set()
-
-    def sub(m):
-        name = m.group("name")
-        if name not in blocks:
-            return m.group(0)
-        seen.add(name)
-        return f"{m.group(1)}{blocks[name].rstrip()}\n{m.group(4)}"
-
-    text = BLOCK.sub(sub, text)
-    for name, body in blocks.items():
-        if name not in seen:
-            text += f"\n<!-- BEGIN GENERATED: {name} -->\n{body.rstrip()}\n<!-- END GENERATED: {name} -->\n"
-    doc.parent.mkdir(parents=True, exist_ok=True)
-    doc.write_text(text)
+    """Replace every generated block of ``doc`` (``report.write_blocks``); missing blocks are appended."""
+    report.write_blocks(doc, blocks, title="# Reproduction study (generated tables)\n")
 
 
 def build_blocks(results: dict, size: tuple[str, ...], tiny: bool) -> dict[str, str]:
@@ -1258,7 +1180,9 @@ def main(argv: list[str] | None = None) -> int:
     runs: dict[str, Run] = {}
     results: dict[str, dict] = {}
     for spec in chosen:
-        path = run_config(spec, size, out_root)
+        path = out_root / spec.name
+        report.ensure_run(path, run_overrides(spec, size), cwd=out_root,
+                          log=lambda line, n=spec.name: print(f"[reproduction] {n}: {line}", flush=True))
         run = load_run(spec.name, path)
         runs[spec.name] = run
         results[spec.name] = measure(run)

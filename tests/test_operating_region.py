@@ -44,13 +44,18 @@ def test_detour_variant_exists_and_comments_every_key():
 
 def test_phase_diagram_rows_read_the_runs_own_summary(tmp_path):
     mod = _load("phase_diagram")
+    from acslwl_jax.output import store
+
+    summary = {"n_seeds": 8, "claims": [{"id": 1, "verdict": "holds"}, {"id": 2, "verdict": "fails"}],
+               "structure_sets": {"D+BT": {"rate": 0.5, "lo": 0.2, "hi": 0.8}},
+               "before": {"reached": {"rate": 0.0, "lo": 0.0, "hi": 0.3}}, "after": {}}
     run = mod.point_dir(tmp_path, 0.2, 0.65)
-    run.mkdir(parents=True)
-    (run / "summary.json").write_text(
-        '{"n_seeds": 8, "claims": [{"id": 1, "verdict": "holds"}, {"id": 2, "verdict": "fails"}],'
-        ' "structure_sets": {"D+BT": {"rate": 0.5, "lo": 0.2, "hi": 0.8}},'
-        ' "before": {"reached": {"rate": 0.0, "lo": 0.0, "hi": 0.3}}, "after": {}}')
+    store.save_directory(run, {"agent": {"p": 0.2}}, lambda d: store.write_json(summary, d / "summary.json"))
     row = mod.point_row(tmp_path, 0.2, 0.65)
     assert row["claims_held"] == 1 and row["held_ids"] == "1" and row["d_bt_share"] == 0.5
     assert row["reach_before"] == 0.0 and row["reach_after"] is None
     assert mod.point_row(tmp_path, 0.4, 0.65) is None
+    unfinished = mod.point_dir(tmp_path, 0.8, 0.65)  # a summary without DONE is not a finished point
+    unfinished.mkdir()
+    (unfinished / "summary.json").write_text('{"n_seeds": 8}')
+    assert mod.point_row(tmp_path, 0.8, 0.65) is None

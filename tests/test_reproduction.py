@@ -115,9 +115,9 @@ def test_every_block_is_a_table_with_the_documented_columns(study):
 
     for name in ("faithful", "learned"):
         header, rows = _table(_block(doc, f"before-after-{name}"))
-        assert header == ["quantity", "before (epoch 0)", "after (first HV epoch)",
-                          "paired Δ (first)", "Wilcoxon p, after < before", "seeds with a drop (first)",
-                          "after (last epoch)", "paired Δ (last)"]
+        assert header == ["quantity", "before (epoch 0)", "after (final model)",
+                          "paired Δ (final)", "Wilcoxon p, after < before", "seeds with a drop (final)",
+                          "first HV epoch", "paired Δ (first)"]
         assert rows[-1][0] == "target reached"
     for name in ("summary-all", "positions", "side-step", "d-rejections", "meta", "convergence",
                  "claim-measures"):
@@ -159,13 +159,3 @@ def test_faithful_numbers_come_from_the_cli_code_path(study):
                           f"(n={c1['n']}); first: {f1['verdict']}")
     run = json.loads((study["runs"] / "faithful" / "run.json").read_text())
     assert all(o in run["overrides"] for o in repro.TINY_SIZE)
-
-
-def test_write_blocks_keeps_the_prose(tmp_path):
-    doc = tmp_path / "doc.md"
-    doc.write_text("intro\n<!-- BEGIN GENERATED: a -->\nold\n<!-- END GENERATED: a -->\noutro\n")
-    repro.write_blocks(doc, {"a": "new table", "b": "appended"})
-    text = doc.read_text()
-    assert text.startswith("intro\n") and "outro\n" in text and "old" not in text
-    assert "<!-- BEGIN GENERATED: a -->\nnew table\n<!-- END GENERATED: a -->" in text
-    assert text.rstrip().endswith("<!-- END GENERATED: b -->")

@@ -8,7 +8,8 @@ hand and no two generators format or run things differently:
   path as a user's run) into a run directory unless that directory is finished and intact (its
   ``DONE`` verified against its manifest, :func:`acslwl_jax.output.store.check_done`); a directory
   that is unfinished, or finished with another configuration, is left to the CLI's resume rules.
-  The drivers read a finished run with the public loader, ``acslwl_jax.load_run``.
+  The drivers read a finished run with the public loader, ``acslwl_jax.load_run``, or only its
+  verified summary (:func:`read_summary`).
 * :func:`replace_blocks` / :func:`write_blocks` replace the text between
   ``<!-- BEGIN GENERATED: name -->`` and ``<!-- END GENERATED: name -->`` markers of a markdown file,
   leaving the prose around them alone.
@@ -23,6 +24,7 @@ Nothing here prints: :func:`ensure_run` reports through an optional ``log`` call
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import pathlib
@@ -86,6 +88,19 @@ def is_done(out_dir: os.PathLike) -> bool:
         return False
     store.check_done(out_dir)
     return True
+
+
+def read_summary(out_dir: os.PathLike) -> dict | None:
+    """The ``summary.json`` of the finished run in ``out_dir``, its files first verified against
+    ``DONE``'s manifest (:func:`is_done`); None when the directory holds no finished run. For the
+    drivers that need only the summary (the tables: ``acslwl_jax.load_run``).
+
+    Raises:
+      store.Damaged: ``DONE`` exists but a file is missing or changed.
+    """
+    if not is_done(out_dir):
+        return None
+    return json.loads((pathlib.Path(out_dir) / "summary.json").read_text())
 
 
 def ensure_run(out_dir: os.PathLike, overrides: Sequence[str], *, cwd: os.PathLike | None = None,
