@@ -444,7 +444,7 @@ def claim_before_after(run: Run) -> dict:
         "mean_cs_BT": "mean C_S(BT) per step",
         "mean_cs_D": "mean C_S(D) per step",
         "mean_abs_cu": "mean |C_U| per step",
-        **{f"{stat}_{v}": stat for stat in ("cs_median", "cs_trimmed", "reject_share", "n_impossible")
+        **{f"{stat}_{v}": stat for stat in ("surprisal", "cs_median", "cs_trimmed", "reject_share", "n_impossible")
            for v in ("BT", "D", "CU")},
         "fence_steps": "steps left of the fence",
         "bumps": "bumps per epoch",
@@ -769,6 +769,9 @@ def table_bt(results: dict, names: list[str]) -> pd.DataFrame:
 
 
 BA_ROWS = (
+    ("surprisal_BT", "surprisal of BT, mean -log p over possible outcomes (claim 5's statistic)", 5),
+    ("surprisal_D", "surprisal of D, mean -log p over possible outcomes (claim 5's statistic)", 5),
+    ("surprisal_CU", "surprisal of the utility, mean -log p over possible outcomes (claim 5's statistic)", 5),
     ("cs_median_BT", "C_S(BT), epoch median over possible outcomes (floor-invariant)", 5),
     ("cs_trimmed_BT", "C_S(BT), 10 % trimmed mean over possible outcomes (floor-invariant)", 5),
     ("reject_share_BT", "share of steps where the BT test rejects (floor-invariant)", 5),
@@ -834,16 +837,16 @@ def table_before_after(r: dict, claims: tuple[int, ...]) -> pd.DataFrame:
 
 
 def table_summary_all(results: dict) -> pd.DataFrame:
-    """Claims 5-7 across every configuration, the final model vs epoch 0 (floor-invariant medians)."""
+    """Claims 5-7 across every configuration, the final model vs epoch 0 (claim 5's surprisals)."""
     rows = []
     for n in _names(results):
         ba = results[n]["before_after"][claims_lib.FINAL]
         rows.append(
             {
                 "configuration": f"`{n}`",
-                "Δ median C_S(BT)": fmt(ba["cs_median_BT"]["diff"]),
-                "Δ median C_S(D)": fmt(ba["cs_median_D"]["diff"]),
-                "Δ median abs C_U": fmt(ba["cs_median_CU"]["diff"]),
+                "Δ surprisal BT": fmt(ba["surprisal_BT"]["diff"]),
+                "Δ surprisal D": fmt(ba["surprisal_D"]["diff"]),
+                "Δ surprisal utility": fmt(ba["surprisal_CU"]["diff"]),
                 "bumps before → after": f"{ba['bumps']['before']['value']:.2f} → {ba['bumps']['after']['value']:.2f}",
                 "Δ first right step": fmt(ba.get("first_right_t", {}).get("diff")),
                 "reached before": fmt(ba["reached_before"]),
