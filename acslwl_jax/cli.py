@@ -416,6 +416,12 @@ def learning_lines(summary: dict, run_info: dict | None = None) -> list[str]:
                      f"{100 * share['rate']:.1f}% [{100 * share['lo']:.1f}, {100 * share['hi']:.1f}] "
                      f"({share['k']}/{share['n']}); not converged by epoch {conv['max_epochs']}: "
                      f"{100 * conv['not_converged_share']['rate']:.1f}%; median epochs {conv['median_epochs']:g}")
+    sel = conv.get("stop_selection")
+    if sel:
+        b, r = sel["bumps"], sel["reached"]
+        lines.append(f"  stop-epoch selection ({sel['n']} seeds with replays of their final model): replays - "
+                     f"convergence epoch: bumps {b['value']:+.2f} [{b['lo']:+.2f}, {b['hi']:+.2f}], reach "
+                     f"{100 * r['value']:+.1f} pp [{100 * r['lo']:+.1f}, {100 * r['hi']:+.1f}]")
     curve = summary.get("learning_curve") or {}
     if curve.get("epochs"):
         per = ", ".join(f"{e['epoch']}: {e['bumps']['mean']:.2f}/{100 * e['reached']['rate']:.0f}%"
@@ -459,6 +465,9 @@ def format_summary(summary: dict, run_info: dict, out_dir: pathlib.Path) -> str:
         if summary.get(key):
             lines.append(f"  {title}:")
             lines.extend("    " + claim_line(c) for c in summary[key])
+    if summary.get("claims_last"):
+        lines.append("  claims_last (after = every seed's last epoch: the final model on fresh keys once converged): "
+                     + ", ".join(f"{c['id']} {c['verdict']}" for c in summary["claims_last"]))
     return "\n".join(lines)
 
 

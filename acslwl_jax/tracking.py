@@ -112,6 +112,13 @@ def run_metrics(summary: Mapping[str, Any], info: Mapping[str, Any] | None = Non
     control = summary.get("control_no_fence") or {}
     _rate(out, "control.detection_rate", control.get("detection_rate"))
     for key, value in (summary.get("convergence") or {}).items():
+        if key == "stop_selection":  # replays - convergence epoch: paired mean differences
+            for what in ("bumps", "reached"):
+                for part in ("value", "lo", "hi"):
+                    v = _finite(((value or {}).get(what) or {}).get(part))
+                    if v is not None:
+                        out[_name(f"convergence.stop_selection.{what}" + ("" if part == "value" else f".{part}"))] = v
+            continue
         if isinstance(value, Mapping):  # converged_share, not_converged_share: rates
             _rate(out, f"convergence.{key}", value)
             continue
@@ -119,9 +126,10 @@ def run_metrics(summary: Mapping[str, Any], info: Mapping[str, Any] | None = Non
         if v is not None:
             out[_name(f"convergence.{key}")] = v
     _rate(out, "learning_curve.improved_share", (summary.get("learning_curve") or {}).get("improved_share"))
-    for c in summary.get("claims_first") or []:  # the first epoch with the HV, beside the final claims
-        if c.get("verdict") in ("holds", "fails"):
-            out[f"claim{c.get('id')}.first_holds"] = 1.0 if c["verdict"] == "holds" else 0.0
+    for key, suffix in (("claims_first", "first"), ("claims_last", "last")):  # beside the final claims
+        for c in summary.get(key) or []:
+            if c.get("verdict") in ("holds", "fails"):
+                out[f"claim{c.get('id')}.{suffix}_holds"] = 1.0 if c["verdict"] == "holds" else 0.0
     claims = summary.get("claims") or []
     for c in claims:
         cid = c.get("id")
@@ -170,8 +178,9 @@ def run_tags(run_dir: pathlib.Path, info: Mapping, summary: Mapping, done: Mappi
         tags["mlflow.source.git.commit"] = str(info["git_revision"])
     for c in summary.get("claims") or []:
         tags[f"claim{c.get('id')}.verdict"] = str(c.get("verdict"))
-    for c in summary.get("claims_first") or []:
-        tags[f"claim{c.get('id')}.first_verdict"] = str(c.get("verdict"))
+    for key, suffix in (("claims_first", "first"), ("claims_last", "last")):
+        for c in summary.get(key) or []:
+            tags[f"claim{c.get('id')}.{suffix}_verdict"] = str(c.get("verdict"))
     return {_name(k): v[:5000] for k, v in tags.items()}
 
 

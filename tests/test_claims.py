@@ -275,6 +275,55 @@ def test_missing_data_is_undetermined():
     assert got[2].verdict == claims.FAILS
 
 
+def test_a_stop_epoch_picked_for_its_few_bumps_is_caught_by_the_replays():
+    """The search's trial that "learned to detour" (issue 25): the stop rule fires after an epoch that met
+    the fence little, so the convergence epoch bumps less than the frozen final model does on its later,
+    fresh episodes. Claim 6 holds on the convergence epoch (claims) and fails on the last epoch
+    (claims_last); convergence()["stop_selection"] gives the gap, replays - convergence epoch."""
+    r = np.random.default_rng(11)
+    n, n_epochs = 120, 6
+    stop = np.where(np.arange(n) % 3 == 0, -1, 2 + np.arange(n) % 2)  # 2/3 converge at epoch 2 or 3
+    rows, gap = [], []
+    for s in range(n):
+        replays = []
+        for e in range(n_epochs):
+            at_stop = e == stop[s]
+            bumps = 14 if e == 0 else 4 if at_stop else 22
+            bumps += int(r.integers(0, 3))
+            if stop[s] >= 0 and e > stop[s]:
+                replays.append(bumps)
+            if at_stop:
+                b_stop = bumps
+            rows.append(dict(seed=s, epoch=e, detect_epoch=0, stop_epoch=stop[s], hv_active=e >= 1, bumps=bumps,
+                             fence_steps=bumps, detected=True, reached=e == 0 or at_stop, related_set="D+BT"))
+        if replays:
+            gap.append(np.mean(replays) - b_stop)
+    seeds = pd.DataFrame(rows)
+    final, last = claims.claim6(seeds, claims.FINAL), claims.claim6(seeds, claims.LAST)
+    assert final.verdict == claims.HOLDS and last.verdict == claims.FAILS
+    b, a = claims.before_after(seeds, "bumps", claims.LAST)
+    wide = seeds.pivot(index="seed", columns="epoch", values="bumps").to_numpy(float)
+    np.testing.assert_array_equal(a, wide[:, -1])
+    assert claims.claim7(seeds, claims.FINAL).verdict == claims.HOLDS
+    assert claims.claim7(seeds, claims.LAST).verdict == claims.FAILS
+    sel = claims.convergence(seeds)["stop_selection"]
+    assert sel["n"] == int((stop >= 0).sum()) == len(gap)
+    assert sel["bumps"]["value"] == pytest.approx(float(np.mean(gap)))
+    assert (sel["bumps"]["lo"], sel["bumps"]["hi"]) == pytest.approx(_t_interval(np.asarray(gap)))
+    assert sel["bumps"]["lo"] > 0 and sel["reached"]["hi"] < 0
+    # through the run summary: claims_last beside claims, tagged after = last
+    from acslwl_jax.output import tables
+
+    s_ = np.zeros((n, 4), bool)
+    s_[:, [0, 2]] = True
+    summary = tables.summarise_run(seeds, np.full((n, 5, 11, 2, 2), 0.5), cpt_bt(True, n), s_)
+    c6 = {key: next(c for c in summary[key] if c["id"] == 6) for key in ("claims", "claims_last")}
+    assert (c6["claims"]["verdict"], c6["claims_last"]["verdict"], c6["claims_last"]["after"]) == (
+        "holds", "fails", "last")
+    # no seed converged before the last epoch: no replays, no check
+    assert claims.convergence(seeds.assign(stop_epoch=-1))["stop_selection"] is None
+
+
 def test_claim_columns():
     final = claims.as_records(list(run(True).values()))
     first = claims.as_records(list(run(False, claims.FIRST).values()))
@@ -286,6 +335,10 @@ def test_claim_columns():
                                                                                              "hi")}
     side = claims.side_by_side(final, first)
     assert list(side.columns) == ["id", "name", "final", "first"] and side.final[1].startswith("holds: 1")
+    last = claims.as_records(list(run(False, claims.LAST).values()))
+    cols = claims.claim_columns(final, first, last)
+    assert cols["claim1_last_verdict"] == "fails" and cols["claim1_first_verdict"] == "fails"
+    assert list(claims.side_by_side(final, first, last).columns) == ["id", "name", "final", "first", "last"]
 
 
 def _curve_table():
@@ -426,13 +479,14 @@ def test_summarise_run_equals_its_row_masked_copies():
 
 def _before_after_of_the_sorted_table(seeds: pd.DataFrame, column: str, after: str):
     """``before_after`` written plainly: the whole table sorted by (seed, epoch), then pivoted; after =
-    ``detect_epoch + 1`` (first) or the convergence epoch, else the last one (final)."""
+    ``detect_epoch + 1`` (first), the convergence epoch, else the last one (final), or the last (last)."""
     s = seeds.sort_values(["seed", "epoch"])
     n_epochs = int(s.epoch.max()) + 1
     first = s[s.epoch == 0]
     detect = first.detect_epoch.to_numpy()
     stop = first.stop_epoch.to_numpy()
-    after_epoch = detect + 1 if after == "first" else np.where(stop >= 0, stop, n_epochs - 1)
+    after_epoch = {"first": detect + 1, "last": np.full_like(detect, n_epochs - 1),
+                   "final": np.where(stop >= 0, stop, n_epochs - 1)}[after]
     has = (detect >= 0) & (after_epoch > detect) & (after_epoch < n_epochs)
     wide = s.pivot(index="seed", columns="epoch", values=column).to_numpy(np.float64)
     idx = np.clip(after_epoch, 0, n_epochs - 1)

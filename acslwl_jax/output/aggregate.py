@@ -37,6 +37,7 @@ epoch):
 * the job's claim verdicts on the final model (SPEC §7, ``summary.json["claims"]``,
   :mod:`acslwl_jax.output.claims`), the same on every row of the job: ``claim<id>_verdict`` (holds |
   fails | undetermined), ``claim<id>_stat``, ``claim<id>_lo``, ``claim<id>_hi`` for id 0-7, and
+  ``claim<id>_last_verdict`` (``summary.json["claims_last"]``: every seed's last epoch) and
   ``claim<id>_first_verdict`` (``summary.json["claims_first"]``: the first epoch with the HV, a
   transient) beside them (missing for runs written before claims), so a sweep can be ranked by them;
   a model-world job (``env.kind=model_world``) has ``recovery_<id>_verdict/_stat/_lo/_hi`` instead
@@ -412,9 +413,12 @@ def _claim_columns(path: pathlib.Path | None, summary: dict | None = None) -> di
         except (KeyError, TypeError):
             return {}
 
-    found, first = by_id("claims"), by_id("claims_first")
-    rows = [found.get(i, {"id": i, "verdict": None}) for i in sorted(claims_lib.NAMES)]
-    return claims_lib.claim_columns(rows, [first.get(i, {"id": i, "verdict": None}) for i in sorted(claims_lib.NAMES)])
+    found, first, last = by_id("claims"), by_id("claims_first"), by_id("claims_last")
+
+    def ordered(by):
+        return [by.get(i, {"id": i, "verdict": None}) for i in sorted(claims_lib.NAMES)]
+
+    return claims_lib.claim_columns(ordered(found), ordered(first), ordered(last))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -4,18 +4,30 @@ Every run scores the eight claims of SPEC §7 from its own tables. :func:`evalua
 :class:`Claim` per claim, ``{id, name, verdict, statistic, lo, hi, n, measure, after}``, with ``verdict``
 one of ``holds | fails | undetermined``. ``summary.json["claims"]`` is this list scored on the
 **final** model (``after = "final"``), ``summary.json["claims_first"]`` the same list scored at the
-first epoch with the hidden variable (``after = "first"``, a transient, reported apart); the
-aggregate table has ``claim<id>_verdict/_stat/_lo/_hi`` (final) and ``claim<id>_first_verdict``
+first epoch with the hidden variable (``after = "first"``, a transient, reported apart), and
+``summary.json["claims_last"]`` the same list scored at the run's last epoch for every seed
+(``after = "last"``, the check of the stopping epoch's selection below); the aggregate table has
+``claim<id>_verdict/_stat/_lo/_hi`` (final), ``claim<id>_first_verdict`` and ``claim<id>_last_verdict``
 columns; ``scripts/`` and the notebooks print them; none of them keeps verdict logic of its own.
 
 *Before* is epoch 0 (the initial DDN, no hidden variable). *After* (:func:`after_epochs`) is, with
 ``after="final"``, each seed's final epoch: its convergence epoch ``stop_epoch`` (``experiment.stop``),
-or the last epoch when it never converged; with ``after="first"``, ``detect_epoch + 1``. Claims 5-7
+or the last epoch when it never converged; with ``after="first"``, ``detect_epoch + 1``; with
+``after="last"``, the run's last epoch ``max_epochs - 1`` for every seed. Claims 5-7
 pair the two over the seeds that have both (a hidden variable in the after epoch). Claims 0-4 do not
 depend on *after*: 0 and 1 read epoch 0, 2-4 the final structure and CPTs (only the final model's
 CPTs are kept, so ``claims_first`` repeats them). Rates carry Wilson 95 % intervals
 (``stats.rate``), means Student-t 95 % intervals, medians order-statistic 95 % intervals; a paired
 difference below :data:`ROUND_OFF` in absolute value is float round-off and counts as 0.
+
+*Why ``claims_last``* (a choice where SPEC §7 is silent, docs/model-choices.md): the convergence
+epoch is chosen by the stop rule, and the rule fires after an epoch whose data left the policy
+unchanged, which is more likely after an epoch that met the fence little. So the convergence epoch
+is a *selected* episode of the final model, not a fresh one. A converged seed keeps playing its final
+model, frozen, until ``max_epochs`` on fresh keys; its last epoch is an unselected episode of that
+model (for a seed that never converged, the last epoch played). ``convergence()["stop_selection"]``
+measures the gap (the replays' bumps and reach minus the convergence epoch's, paired); where it is
+not 0, read ``claims_last`` beside ``claims``.
 
 0. specificity: the no-fence control (``experiment.control=no_fence``: same seeds, no fence, one
    epoch) detects a latent variable in at most 10 % of the seeds: Wilson upper bound of the
@@ -64,8 +76,10 @@ from acslwl_jax.output import stats
 
 HOLDS, FAILS, UNDETERMINED = "holds", "fails", "undetermined"
 VERDICTS = (HOLDS, FAILS, UNDETERMINED)
-FINAL, FIRST = "final", "first"  # which epoch is "after" (summary.json["claims"], ["claims_first"])
-AFTER = (FINAL, FIRST)
+# which epoch is "after": summary.json["claims"], ["claims_first"], ["claims_last"]
+FINAL, FIRST, LAST = "final", "first", "last"
+AFTER = (FINAL, FIRST, LAST)
+SUMMARY_KEYS = {FINAL: "claims", FIRST: "claims_first", LAST: "claims_last"}
 HALF_TOL = 1e-6  # |P - 0.5| below this counts as exactly 0.5 (float32 round-off)
 ROUND_OFF = 1e-5  # |paired difference| below this is float round-off: a tie (SPEC §7)
 SPECIFICITY_MAX = 0.10  # claim 0: Wilson upper bound of the no-fence detection rate
@@ -191,7 +205,8 @@ def after_epochs(seeds: pd.DataFrame, after: str = FINAL) -> tuple[np.ndarray, n
     """Per seed (ordered by seed): the *after* epoch and whether the seed has one.
 
     ``after="final"``: the seed's final epoch, ``stop_epoch`` when it converged, else the last epoch;
-    ``after="first"``: the first epoch played with the hidden variable, ``detect_epoch + 1``. A seed has
+    ``after="first"``: the first epoch played with the hidden variable, ``detect_epoch + 1``;
+    ``after="last"``: the run's last epoch, the same for every seed. A seed has
     an after epoch when the hidden variable was added (``detect_epoch >= 0``) and the after epoch lies
     past ``detect_epoch`` and inside the run. Returns ``(epoch int[n_seeds], has bool[n_seeds])``.
     """
@@ -201,6 +216,8 @@ def after_epochs(seeds: pd.DataFrame, after: str = FINAL) -> tuple[np.ndarray, n
     detect = _per_seed(seeds, "detect_epoch").astype(np.int64)
     if after == FIRST:
         epoch = detect + 1
+    elif after == LAST:
+        epoch = np.full_like(detect, n_epochs - 1)
     else:
         stop = _per_seed(seeds, "stop_epoch").astype(np.int64)
         epoch = np.where(stop >= 0, stop, n_epochs - 1)
@@ -297,7 +314,7 @@ def claim3(hv: np.ndarray, structure: np.ndarray, hv_visits: np.ndarray | None =
     exact = _exact_bt_d(structure)
     n_seeds, k = len(exact), int(exact.sum())
     measure = "share of {D, BT} seeds with P(HV=1|BT=1,D=d) > 0.5, the smaller of d = 1, 2 (Wilson 95 %)"
-    if after == FIRST:
+    if after != FINAL:
         measure += "; final CPTs (only the final model's are kept)"
     check_unvisited_cells(hv, structure, hv_visits)
     if k == 0:
@@ -325,7 +342,7 @@ def claim4(cpt_bt: np.ndarray, structure: np.ndarray, after: str = FINAL) -> Cla
     measure = (f"median over the seeds with BT in the structure of the uniform-marginal P(BT'=1|HV=1,BT=b) - "
                f"P(BT'=1|HV=0,BT=b) (order-statistic 95 %), the b with the smaller lower bound; holds when "
                f"both lower bounds are > {BT_EFFECT:g}")
-    if after == FIRST:
+    if after != FINAL:
         measure += "; final CPTs (only the final model's are kept)"
     if not with_bt.any():
         return _claim(4, None, measure=measure + "; no seed with BT in the structure", after=after)
@@ -453,17 +470,18 @@ def as_records(claims: list[Claim]) -> list[dict]:
 
 
 def from_summary(path, after: str = FINAL) -> list[dict]:
-    """``summary.json["claims"]`` (``after="final"``) or ``["claims_first"]`` of a run directory (``[]``
-    when the run has none, e.g. written before them)."""
+    """``summary.json["claims"]`` (``after="final"``), ``["claims_first"]`` or ``["claims_last"]`` of a run
+    directory (``[]`` when the run has none, e.g. written before them)."""
     summary = json.loads((pathlib.Path(path) / "summary.json").read_text())
-    return summary.get("claims" if after == FINAL else "claims_first") or []
+    return summary.get(SUMMARY_KEYS[after]) or []
 
 
-def claim_columns(claims: list[dict], first: list[dict] | None = None) -> dict:
+def claim_columns(claims: list[dict], first: list[dict] | None = None, last: list[dict] | None = None) -> dict:
     """Flat columns of one run (aggregate table): ``claim<id>_verdict``, ``_stat``, ``_lo``, ``_hi`` of the
-    final claims and, from ``first``, ``claim<id>_first_verdict``."""
+    final claims and, from ``first`` / ``last``, ``claim<id>_first_verdict`` / ``claim<id>_last_verdict``."""
     out: dict = {}
     first_by_id = {c["id"]: c for c in (first or [])}
+    last_by_id = {c["id"]: c for c in (last or [])}
     for c in claims:
         i = c["id"]
         out[f"claim{i}_verdict"] = c["verdict"]
@@ -472,6 +490,8 @@ def claim_columns(claims: list[dict], first: list[dict] | None = None) -> dict:
             out[f"claim{i}_{name}"] = math.nan if v is None else float(v)
         if first is not None:
             out[f"claim{i}_first_verdict"] = first_by_id.get(i, {}).get("verdict")
+        if last is not None:
+            out[f"claim{i}_last_verdict"] = last_by_id.get(i, {}).get("verdict")
     return out
 
 
@@ -481,9 +501,9 @@ def table(claims: list[Claim] | list[dict]) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["id", "name", "verdict", "statistic", "lo", "hi", "n", "after", "measure"])
 
 
-def side_by_side(final: list[dict], first: list[dict]) -> pd.DataFrame:
-    """Final and first verdicts of one run in one table: ``id, name, final, first`` with each cell
-    ``verdict: statistic [lo, hi] (n=...)``."""
+def side_by_side(final: list[dict], first: list[dict], last: list[dict] | None = None) -> pd.DataFrame:
+    """Final and first (and, given, last) verdicts of one run in one table: ``id, name, final, first[, last]``
+    with each cell ``verdict: statistic [lo, hi] (n=...)``."""
     def cell(c):
         if c is None:
             return "-"
@@ -492,8 +512,14 @@ def side_by_side(final: list[dict], first: list[dict]) -> pd.DataFrame:
         return f"{c['verdict']}: {stat}{ci} (n={c['n']})"
 
     by_first = {c["id"]: c for c in first}
-    return pd.DataFrame([{"id": c["id"], "name": c["name"], "final": cell(c), "first": cell(by_first.get(c["id"]))}
-                         for c in final])
+    by_last = None if last is None else {c["id"]: c for c in last}
+    rows = []
+    for c in final:
+        row = {"id": c["id"], "name": c["name"], "final": cell(c), "first": cell(by_first.get(c["id"]))}
+        if by_last is not None:
+            row["last"] = cell(by_last.get(c["id"]))
+        rows.append(row)
+    return pd.DataFrame(rows)
 
 
 def convergence(seeds: pd.DataFrame) -> dict:
@@ -501,7 +527,14 @@ def convergence(seeds: pd.DataFrame) -> dict:
     they converged under ``experiment.stop``) and ``not_converged_share`` (seeds that reached
     ``max_epochs`` without converging), each ``{rate, lo, hi, k, n}`` with its Wilson 95 % interval; the
     median number of epochs played while learning (``stop_epoch + 1``, ``max_epochs`` for a seed that
-    never converged) over all seeds and over the converged ones."""
+    never converged) over all seeds and over the converged ones.
+
+    ``stop_selection``: is the convergence epoch a fair episode of the final model? Over the seeds that
+    converged before the last epoch (so that their final model, frozen, played ``max_epochs - 1 -
+    stop_epoch`` more epochs on fresh keys), the paired mean differences *replays - convergence epoch*
+    of the bumps and of reaching the target (the replays' mean per seed), ``{value, lo, hi, n}`` with
+    Student-t 95 % intervals (None without such seeds). 0 inside the interval: the stopping epoch is
+    representative; bumps above 0: the stop rule picked an easy episode (read ``claims_last``)."""
     stop = _per_seed(seeds, "stop_epoch")
     n_epochs = int(seeds.epoch.max()) + 1
     converged = stop >= 0
@@ -510,7 +543,36 @@ def convergence(seeds: pd.DataFrame) -> dict:
     return {"converged_share": stats.rate(converged), "not_converged_share": stats.rate(~converged),
             "median_epochs": float(np.median(epochs)) if len(epochs) else math.nan,
             "median_epochs_converged": float(np.median(conv_epochs)) if len(conv_epochs) else None,
-            "max_epochs": n_epochs}
+            "max_epochs": n_epochs, "stop_selection": stop_selection(seeds)}
+
+
+def stop_selection(seeds: pd.DataFrame) -> dict | None:
+    """``convergence()["stop_selection"]``: replays of the final model minus its convergence epoch, paired
+    per seed over the seeds with ``0 <= stop_epoch < max_epochs - 1``; ``{bumps: {value, lo, hi, n},
+    reached: {value, lo, hi, n}, n}``, or None when no seed has a replay."""
+    stop = _per_seed(seeds, "stop_epoch").astype(np.int64)
+    wide = {c: _wide(seeds, c) for c in ("bumps", "reached")}
+    n_epochs = wide["bumps"].shape[1]
+    idx = np.flatnonzero((stop >= 0) & (stop < n_epochs - 1))
+    if idx.size == 0:
+        return None
+    later = np.arange(n_epochs)[None, :] > stop[idx, None]  # [k, epochs]: the replays
+    out: dict = {"n": int(idx.size)}
+    for c, w in wide.items():
+        at_stop = w[idx, stop[idx]]
+        replays = np.where(later, w[idx], 0.0).sum(axis=1) / later.sum(axis=1)
+        m = stats.mean_interval(replays - at_stop)
+        out[c] = {"value": m["value"], "lo": m["lo"], "hi": m["hi"], "n": m["n"]}
+    return out
+
+
+def _wide(seeds: pd.DataFrame, column: str) -> np.ndarray:
+    """float64[n_seeds, n_epochs]: ``column`` per (seed, epoch), seeds in order."""
+    grid = seed_epoch_grid(seeds)
+    if grid is not None:
+        return seeds[column].to_numpy().astype(np.float64).reshape(grid)
+    s = seeds[["seed", "epoch", column]]
+    return s.pivot(index="seed", columns="epoch", values=column).sort_index().to_numpy(np.float64)
 
 
 IMPROVED_WINDOW = 3  # improved_share: the run's last 3 epochs

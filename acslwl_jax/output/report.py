@@ -263,6 +263,16 @@ def learning_curve_table(curve: Mapping) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def _selection_text(sel: Mapping | None) -> str:
+    """The stop-epoch selection check (``convergence["stop_selection"]``) as one sentence, or ''."""
+    if not sel:
+        return ""
+    b, r = sel["bumps"], sel["reached"]
+    return (f" Over the {sel['n']:,} seeds that converged before the last epoch, the final model's replays "
+            f"minus its convergence epoch: bumps {b['value']:+.2f} [{b['lo']:+.2f}, {b['hi']:+.2f}], reach "
+            f"{100 * r['value']:+.1f} pp [{100 * r['lo']:+.1f}, {100 * r['hi']:+.1f}] (`stop_selection`).")
+
+
 def _sets_text(sets: Mapping[str, Mapping] | None, most: int = 4) -> str:
     ranked = sorted((sets or {}).items(), key=lambda kv: (-kv[1]["k"], kv[0]))
     return ", ".join(f"{{{k.replace('+', ', ')}}} {rate_text(v, counts=False)}" if k != "none" else
@@ -288,12 +298,18 @@ def default_run_section(summary: Mapping, run_command: str, generator: str, reco
       curve, ``improved_share`` and the detection and related sets, each number read from ``summary``.
     """
     final, first = by_id(summary.get("claims")), by_id(summary.get("claims_first"))
-    rows = [{"claim": f"({cid}) {name}",
-             "final model": f"**{final[cid]['verdict']}**" if cid in final else "–",
-             "statistic [95 %] (n), final": claim_stat(final.get(cid)),
-             "first HV epoch": f"**{first[cid]['verdict']}**" if cid in first else "–",
-             "statistic [95 %] (n), first": claim_stat(first.get(cid))}
-            for cid, name in claims_lib.NAMES.items()]
+    last = by_id(summary.get("claims_last")) if summary.get("claims_last") else None
+    rows = []
+    for cid, name in claims_lib.NAMES.items():
+        row = {"claim": f"({cid}) {name}",
+               "final model": f"**{final[cid]['verdict']}**" if cid in final else "–",
+               "statistic [95 %] (n), final": claim_stat(final.get(cid)),
+               "first HV epoch": f"**{first[cid]['verdict']}**" if cid in first else "–",
+               "statistic [95 %] (n), first": claim_stat(first.get(cid))}
+        if last is not None:
+            row["last epoch"] = f"**{last[cid]['verdict']}**" if cid in last else "–"
+            row["statistic [95 %] (n), last"] = claim_stat(last.get(cid))
+        rows.append(row)
     conv = summary.get("convergence") or {}
     curve = summary.get("learning_curve") or {}
     improved = curve.get("improved_share")
@@ -313,15 +329,20 @@ def default_run_section(summary: Mapping, run_command: str, generator: str, reco
         "The claims of SPEC §7 as the run scores them (acslwl_jax/output/claims.py): on the **final",
         "model** (`summary.json[\"claims\"]`: *after* is each seed's convergence epoch, or its last epoch",
         "when it never converged) and, apart, at the first epoch played with the hidden variable",
-        "(`summary.json[\"claims_first\"]`, a transient model the loop goes on to replace). Statistic with",
+        "(`summary.json[\"claims_first\"]`, a transient model the loop goes on to replace)"
+        + (" and at every seed's last epoch (`summary.json[\"claims_last\"]`: a converged seed's final model"
+           " replayed on fresh keys, not picked by the stop rule)" if last is not None else "") + ". Statistic with",
         f"its 95 % interval and the seeds behind it. Final model: {n_final} of {len(claims_lib.NAMES)} hold; "
-        f"first HV epoch: {n_first} of {len(claims_lib.NAMES)}.",
+        f"first HV epoch: {n_first} of {len(claims_lib.NAMES)}"
+        + (f"; last epoch: {len(held(summary.get('claims_last')))} of {len(claims_lib.NAMES)}." if last is not None
+           else "."),
         "",
         md_table(pd.DataFrame(rows)),
         "",
         f"- Converged (`summary[\"convergence\"]`, `experiment.stop`): {rate_text(conv.get('converged_share'))} "
         f"of the seeds; median epochs played while learning {num(conv.get('median_epochs'))} of "
-        f"{conv.get('max_epochs', '–')}.",
+        f"{conv.get('max_epochs', '–')}."
+        + _selection_text(conv.get("stop_selection")),
         "- Improved (`improved_share`: bumps below epoch 0's in each of epochs "
         + (", ".join(map(str, improved["window"])) if improved else "–")
         + f"): {rate_text(improved)} of the seeds.",

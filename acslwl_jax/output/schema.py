@@ -202,12 +202,17 @@ SUMMARY_DOCS: dict[str, str] = {
     "convergence": "{converged_share, not_converged_share, median_epochs, median_epochs_converged, "
                    "max_epochs}: the seeds that converged under experiment.stop (stop_epoch >= 0) and those that "
                    "reached max_epochs without converging, each a rate {rate, lo, hi, k, n} (Wilson 95 %); the "
-                   "median epochs played while learning",
+                   "median epochs played while learning; `stop_selection`: {n, bumps, reached}, over the seeds "
+                   "that converged before the last epoch the paired mean difference (Student-t 95 %) replays of "
+                   "the final model minus its convergence epoch (null without such seeds)",
     "claims": "SPEC §7's claims 0-7 on the final model: a list of {id, name, verdict (holds | fails | "
               "undetermined), statistic, lo, hi, n, measure, after = final} (acslwl_jax/output/claims.py; "
               "RunResult.claims as a table); empty in a model-world run (see `recovery`)",
     "claims_first": "the same claims scored at the first epoch with the HV (after = first, a transient), "
                     "beside `claims`; empty in a model-world run",
+    "claims_last": "the same claims scored at the run's last epoch for every seed (after = last: a converged "
+                   "seed's final model replayed on fresh keys, unselected by the stop rule), beside `claims`; "
+                   "empty in a model-world run",
     "learning_curve": "{epochs, improved_share}: per epoch {epoch, n, bumps {mean, lo, hi} (Student-t 95 %), "
                       "reached (a rate), still_learning (a rate)}, and the share of seeds (a rate, with its "
                       "`window` of epochs) whose bumps in each of the run's last 3 epochs are below their epoch 0",
@@ -251,6 +256,8 @@ AGGREGATE_COLUMN_DOCS: dict[str, str] = {
     "claim<id>_hi": "upper end of its 95 % interval",
     "claim<id>_first_verdict": "the claim's verdict at the first epoch with the HV (`claims_first`), where "
                                "the runs have it",
+    "claim<id>_last_verdict": "the claim's verdict at every seed's last epoch (`claims_last`), where the runs "
+                              "have it",
     "recovery_<id>_verdict": "a model-world job: the recovery record <id> (size, power, related_set, hv_table) "
                              "holds, fails or is undetermined (summary.json recovery)",
     "recovery_<id>_stat": "its statistic",
@@ -269,6 +276,7 @@ def aggregate_pattern(column: str) -> str | None:
         return column
     rules = [(r"^k_.+$", "k_NAME"), (r"^rate_.+_lo$", "rate_NAME_lo"), (r"^rate_.+_hi$", "rate_NAME_hi"),
              (r"^rate_.+$", "rate_NAME"), (r"^claim\d+_first_verdict$", "claim<id>_first_verdict"),
+             (r"^claim\d+_last_verdict$", "claim<id>_last_verdict"),
              (r"^claim\d+_verdict$", "claim<id>_verdict"), (r"^claim\d+_stat$", "claim<id>_stat"),
              (r"^claim\d+_lo$", "claim<id>_lo"), (r"^claim\d+_hi$", "claim<id>_hi"),
              (r"^recovery_[a-z_]+_verdict$", "recovery_<id>_verdict"),
@@ -394,7 +402,7 @@ symbolic link.
 | `seeds.parquet` | one row per (seed, epoch); columns below |
 | `steps.parquet` | one row per (seed, epoch, step) of the first `output.trace_seeds` seeds; columns below |
 | `control.parquet` | no-fence control (`experiment.control=no_fence`): epoch 0 of the same seeds without the fence |
-| `summary.json` | cross-seed summary (before/after), `claims`, `claims_first`, `convergence`, `learning_curve` |
+| `summary.json` | cross-seed summary, `claims`, `claims_first`, `claims_last`, `convergence`, `learning_curve` |
 | `cpts.npz` | final `hv`, `cpt_D/HA/BT/TVF`, `structure`, `detect_epoch`, `seed`, `hv_visits`, `stop_epoch` |
 | `cpts/part-*.npz` | streamed runs (`experiment.chunk_size > 0`): the same arrays, a shard per chunk (`read_cpts`) |
 | `run.json` | the resolved configuration, the command-line overrides, versions, git revision, devices, timings |
@@ -413,7 +421,10 @@ symbolic link.
 verdict, statistic, lo, hi, n, measure, after}` with `verdict` one of `holds`, `fails`, `undetermined`
 and `after` = `"final"` (each seed's convergence epoch `stop_epoch`, or its last epoch when it never
 converged); `summary.json["claims_first"]` is the same list scored at the first epoch with the HV
-(`detect_epoch + 1`, `after` = `"first"`: a transient, not the result of learning)
+(`detect_epoch + 1`, `after` = `"first"`: a transient, not the result of learning), and
+`summary.json["claims_last"]` the same list at the run's last epoch for every seed (`after` = `"last"`:
+a converged seed's final model replayed on fresh keys; `convergence["stop_selection"]` measures how far
+the convergence epoch is from those replays)
 (`acslwl_jax/output/claims.py`). `summary["before"]` is epoch 0, `summary["after"]` each seed's final
 epoch (as for the claims), `summary["after_first"]` its first epoch with the HV.
 `summary.json["convergence"]` is `{converged_share, not_converged_share, median_epochs,

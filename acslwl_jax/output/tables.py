@@ -255,9 +255,9 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
 
         out["world_truth"] = recovery.truth_record(world)
         out["recovery"] = recovery.as_records(recovery.evaluate(seeds, structure, world, hv_error))
-        out["claims"], out["claims_first"] = [], []
+        out["claims"], out["claims_first"], out["claims_last"] = [], [], []
         return out
-    for key, after_epoch in (("claims", claims_lib.FINAL), ("claims_first", claims_lib.FIRST)):
+    for after_epoch, key in claims_lib.SUMMARY_KEYS.items():
         out[key] = claims_lib.as_records(claims_lib.evaluate(seeds, final_hv, final_bt, structure, hv_visits,
                                                              control, after_epoch))
     return out
