@@ -28,6 +28,8 @@ _pin_cpu_isa()
 _API = {"run": "acslwl_jax.api", "RunResult": "acslwl_jax.api", "load_run": "acslwl_jax.api",
         "load_sweep": "acslwl_jax.api", "aggregate_sweep": "acslwl_jax.api", "write_aggregate": "acslwl_jax.api",
         "compare": "acslwl_jax.api", "compare_sweep": "acslwl_jax.api", "format_comparison": "acslwl_jax.api",
+        # an established latent-variable discovery method (FCI, LPCMCI) beside ACSLWL on the same seeds
+        "compare_discovery": "acslwl_jax.api", "Discovery": "acslwl_jax.api",
         "load_config": "acslwl_jax.config", "Config": "acslwl_jax.config", "ConfigError": "acslwl_jax.config",
         "load_study": "acslwl_jax.study",
         # what load_run / RunResult.save (a run directory) and load_sweep / aggregate_sweep raise

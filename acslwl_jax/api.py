@@ -45,10 +45,10 @@ from acslwl_jax.output.store import DONE, RunDirError
 CPT_KEYS = ("hv", "cpt_D", "cpt_HA", "cpt_BT", "cpt_TVF", "structure", "detect_epoch", "seed", "hv_visits",
             "stop_epoch")
 
-__all__ = ["CPT_KEYS", "DONE", "AggregateError", "Phase1Result", "Phase1Tables", "RunError", "RunResult",
-           "aggregate_sweep", "calibrate", "compare", "compare_sweep", "compose", "format_comparison",
-           "format_table", "initial_ddn", "is_finished", "load_run", "load_sweep", "resolve", "run",
-           "run_directory", "run_phase1", "save_run", "set_precision", "write_aggregate", "write_files"]
+__all__ = ["CPT_KEYS", "DONE", "AggregateError", "Discovery", "Phase1Result", "Phase1Tables", "RunError",
+           "RunResult", "aggregate_sweep", "calibrate", "compare", "compare_discovery", "compare_sweep", "compose",
+           "format_comparison", "format_table", "initial_ddn", "is_finished", "load_run", "load_sweep", "resolve",
+           "run", "run_directory", "run_phase1", "save_run", "set_precision", "write_aggregate", "write_files"]
 
 
 #: A run directory that cannot be written or read as asked (finished with another configuration, in
@@ -924,3 +924,79 @@ def format_comparison(df: pd.DataFrame, significant_only: bool = False) -> str:
     from acslwl_jax.output import compare as compare_lib
 
     return compare_lib.format_comparison(df, significant_only)
+
+
+# ----------------------------------------------------------------------------------------------
+# Established latent-variable discovery on the same trajectories
+
+
+class Discovery(NamedTuple):
+    """:func:`compare_discovery`'s answer: ``per_seed`` (one row per seed, the method's and ACSLWL's
+    verdicts, :func:`acslwl_jax.output.established.discovery_table`) and ``summary`` (rates with Wilson
+    95 % intervals and the runtime, :func:`acslwl_jax.output.established.summary`); ``str()`` prints the
+    summary as a table."""
+
+    per_seed: pd.DataFrame
+    summary: pd.DataFrame
+
+    def __str__(self) -> str:
+        from acslwl_jax.output import established
+
+        return established.format_summary(self.summary)
+
+
+def compare_discovery(run: Any, method: str = "fci", *, alpha: float = 0.05, test: str = "chisq",
+                      tiers: bool = True, nodes: Sequence[str] | None = None, seeds: Sequence[int] | None = None,
+                      tau_max: int = 1, verify: bool = True, progress: Callable | None = None) -> Discovery:
+    """An established latent-variable discovery method on each traced seed's phase-2 transitions,
+    beside ACSLWL's verdict on the same seeds (the ``[compare]`` extra: causal-learn, tigramite).
+
+    Per seed, its executed transitions ``(x_t, a_t, x_{t+1})`` pooled over its epochs; the method asks
+    whether BT and D at t+1 share a latent cause (FCI: the PAG edge ``BT' <-> D'``; LPCMCI: the
+    contemporaneous ``BT <-> D``). See :mod:`acslwl_jax.output.established` and docs/model-choices.md
+    "FCI's latent mark".
+
+    Args:
+      run: a :class:`RunResult` or a finished run directory whose ``steps.parquet`` traces the seeds
+        (``output.trace_seeds`` >= the seeds compared).
+      method: ``"fci"`` (causal-learn) or ``"lpcmci"`` (tigramite).
+      alpha: the CI tests' level (default 0.05, the paper's surprise.alpha).
+      test: FCI's CI test, ``"chisq"`` or ``"gsq"``.
+      tiers: FCI with the temporal tiers x_t < a_t < x_{t+1} as background knowledge.
+      nodes: FCI's variables (default all ten, :data:`acslwl_jax.output.established.NODES`;
+        ``established.FOCUSED``: D, BT, SF, SA, D', BT').
+      seeds: the global seed indices to compare (default every traced seed).
+      tau_max: LPCMCI's largest lag.
+      verify: check a run directory against its ``DONE`` manifest first.
+      progress: called as ``progress(done, total)`` after each seed.
+
+    Returns:
+      a :class:`Discovery` ``(per_seed, summary)``.
+
+    Raises:
+      acslwl_jax.output.established.DiscoveryError (a ValueError): no trace for the seeds (naming
+        ``output.trace_seeds``), an unknown method, test or node, alpha outside (0, 1), or the
+        method's package not installed (naming the ``[compare]`` extra).
+      RunError: a run directory that is not finished or is damaged.
+    """
+    from acslwl_jax.output import established
+
+    if isinstance(run, RunResult):
+        if run.seeds is None:
+            raise ValueError("a streamed RunResult holds no tables; give its run directory instead")
+        steps, seed_rows = run.steps, run.seeds
+    elif isinstance(run, str | os.PathLike):
+        d = pathlib.Path(run)
+        if not is_finished(d):
+            raise RunError(f"{d} is not a finished run (no DONE)")
+        if verify:
+            from acslwl_jax.output import store
+
+            store.check_done(d)
+        steps = _read_file(d, "steps.parquet", pd.read_parquet)
+        seed_rows = _read_file(d, "seeds.parquet", pd.read_parquet)
+    else:
+        raise TypeError(f"cannot compare a {type(run).__name__}: give a RunResult or a run directory")
+    table = established.discovery_table(steps, seed_rows, seeds, method, alpha, test, tiers,
+                                      established.NODES if nodes is None else tuple(nodes), tau_max, progress)
+    return Discovery(table, established.summary(table))
