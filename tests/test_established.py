@@ -44,6 +44,7 @@ def test_fci_marks_a_latent_confounder():
     assert established.latent_marks(graph, "Y", "X")[:2] == (True, True)
     assert not established.latent_marks(graph, "C", "E")[0] and established.latent_marks(graph, "C", "F")[2] == "none"
     assert established.edge_text(graph, "A", "X") == "A o-> X"
+    assert established.bidirected(graph) == ["X <-> Y"]
 
 
 def test_fci_marks_no_confounder_without_one():
@@ -96,6 +97,8 @@ def test_discovery_table_reads_the_transitions_and_marks_BT_D(latent):
     assert len(table) == 1 and row.seed == 3 and row.n_samples == len(steps)
     assert bool(row.fci_latent_BT_D) is latent and bool(row.fci_possible_latent_BT_D) is latent
     assert row.fci_edge_BT_D == ("BT' <-> D'" if latent else "none")
+    assert row.fci_bidirected == ("D' <-> BT'" if latent else "") and bool(row.fci_any_latent) is latent
+    assert established.bidirected_counts(table) == ("`D' <-> BT'` 1" if latent else "none")
     assert bool(row.acslwl_detected) is latent and bool(row.acslwl_BT_D) is latent
     s = established.summary(table).set_index("metric")
     assert s.loc["fci_latent_BT_D", "k"] == int(latent) and s.loc["fci_latent_BT_D", "n"] == 1

@@ -419,3 +419,12 @@ def edge_counts(table: pd.DataFrame) -> str:
     m = method_of(table)
     counts = table[f"{m}_edge_BT_D"].value_counts()
     return ", ".join(f"`{k}` {v}" for k, v in counts.items())
+
+
+def bidirected_counts(table: pd.DataFrame, top: int = 5) -> str:
+    """The ``top`` most frequent bidirected edges over the seeds (``"D(t-1) <-> D(t)" 8, ...``);
+    ``"none"`` when no seed has one."""
+    m = method_of(table)
+    edges = table[f"{m}_bidirected"].fillna("").astype(str).str.split("; ").explode()
+    counts = edges[edges != ""].value_counts().head(top)
+    return ", ".join(f"`{k}` {v}" for k, v in counts.items()) if len(counts) else "none"
