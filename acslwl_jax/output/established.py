@@ -20,7 +20,13 @@ The rule (:func:`latent_marks`, docs/model-choices.md "FCI's latent mark"):
   FCI asserts that neither causes the other and they share a latent cause;
 * ``possible_latent_BT_D``: BT' and D' are adjacent and neither end is a tail (``<->``, ``o->``,
   ``<-o`` or ``o-o``): a latent common cause is consistent with the PAG (it is as consistent with a
-  direct effect between them).
+  direct effect between them);
+* ``any_latent``: the PAG has a bidirected edge anywhere (the false-alarm measure where BT never
+  varies, as without the fence).
+
+``method="lpcmci"`` (:func:`lpcmci_seed`) asks tigramite's LPCMCI the same of the contemporaneous
+BT_t - D_t link of each seed's epochs read as a time series. Layer: output (it reads the result
+tables; :func:`acslwl_jax.compare_discovery` in the API resolves a run or its directory to them).
 """
 
 from __future__ import annotations
