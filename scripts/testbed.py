@@ -1,7 +1,8 @@
 """Generate the sections of docs/testbed.md: the engine as a testbed beyond the paper (issue 24).
 
 The FCI / LPCMCI section compares established latent-variable discovery with ACSLWL on the same
-traced seeds (:func:`acslwl_jax.compare_discovery`). The runs it reads are made first::
+traced seeds (:func:`acslwl_jax.compare_discovery`). The runs it reads (made by the script through
+``acslwl_jax.output.report.ensure_run`` unless the directories hold finished runs)::
 
     acslwl-run experiment.n_seeds=256 output.trace_seeds=256 output.dir=outputs/disc256
     acslwl-run experiment.n_seeds=256 output.trace_seeds=256 env.barrier=false output.dir=outputs/disc256_nofence
@@ -17,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import pathlib
-import re
 import sys
 import time
 
@@ -27,20 +27,12 @@ if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
 import acslwl_jax as ax  # noqa: E402
-from acslwl_jax.output import established  # noqa: E402
+from acslwl_jax.output import established, report  # noqa: E402
 
-RUN = {"fence": "acslwl-run experiment.n_seeds=256 output.trace_seeds=256 output.dir={dir}",
-       "no fence": "acslwl-run experiment.n_seeds=256 output.trace_seeds=256 env.barrier=false output.dir={dir}"}
-
-
-def splice(text: str, name: str, body: str) -> str:
-    """``text`` with the block between the ``name`` markers replaced by ``body`` (appended if absent)."""
-    begin, end = f"<!-- BEGIN GENERATED: {name} -->", f"<!-- END GENERATED: {name} -->"
-    block = f"{begin}\n{body.rstrip()}\n{end}"
-    pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.S)
-    if pattern.search(text):
-        return pattern.sub(lambda _: block, text)
-    return text.rstrip() + "\n\n" + block + "\n"
+#: Each world's run (made by report.ensure_run unless its directory holds a finished run).
+OVERRIDES = {"fence": ["experiment.n_seeds=256", "output.trace_seeds=256"],
+             "no fence": ["experiment.n_seeds=256", "output.trace_seeds=256", "env.barrier=false"]}
+RUN = {w: "acslwl-run " + " ".join(o) + " output.dir={dir}" for w, o in OVERRIDES.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -51,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--alpha", type=float, default=0.05)
     args = parser.parse_args(argv)
     worlds = {"fence": args.fence} | ({"no fence": args.no_fence} if args.no_fence else {})
+    for world, d in worlds.items():
+        report.ensure_run(d, OVERRIDES[world], log=print)
     out_dir = DOC.parent / "testbed"
     out_dir.mkdir(parents=True, exist_ok=True)
     variants = [("fci", {}, f"method='fci', alpha={args.alpha}"),
@@ -79,8 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         established.markdown_rows(entries), "",
         "The BT - D edges the method returned (seeds per edge type) and its most frequent bidirected edges "
         "anywhere (seeds per edge; LPCMCI's lagged ones as X(t-1) <-> Y(t)):", "", *edges])
-    text = DOC.read_text() if DOC.is_file() else ""
-    DOC.write_text(splice(text, "fci", body))
+    report.write_blocks(DOC, {"fci": body}, title="# The engine as a testbed beyond the paper\n")
     print(f"wrote {DOC}")
     return 0
 
