@@ -14,10 +14,23 @@ def _load(name):
     return mod
 
 
-def test_pareto_front_keeps_only_maximal_claim_sets():
+def test_pareto_front_keeps_the_trials_no_other_dominates():
     mod = _load("operating_region")
-    front = mod.pareto([(1, 2, 3), (1, 2), (0,), (0, 7), (3, 6), (1, 2, 3)])
-    assert sorted(front) == [(0, 7), (1, 2, 3), (3, 6)]
+
+    def trial(i, held, margin, false_detection):
+        return {"trial": i, "values": {"claims_held": held, "detour_margin": margin,
+                                       "false_detection": false_detection}}
+
+    trials = [trial(0, 3, -1.0, 0.86), trial(1, 4, 0.7, 0.86), trial(2, 3, 0.6, 0.03), trial(3, 1, -1.0, 0.0),
+              trial(4, 1, -1.0, 0.03), trial(5, 3, 0.6, 0.03)]
+    # 0 is dominated by 1 (more claims, larger margin, same false detection); 4 by 3; 2 and 5 tie (kept)
+    assert [t["trial"] for t in mod.pareto_front(trials)] == [1, 2, 3, 5]
+
+
+def test_detouring_needs_claims_6_and_7():
+    mod = _load("operating_region")
+    assert mod.detours([{"id": 6, "verdict": "holds"}, {"id": 7, "verdict": "holds"}])
+    assert not mod.detours([{"id": 6, "verdict": "holds"}, {"id": 7, "verdict": "fails"}])
 
 
 def test_doc_states_the_confirmation_once():
