@@ -62,6 +62,8 @@ def test_section_reads_every_verdict_from_the_summary():
         c["verdict"] = "holds" if c["id"] == 4 else "fails"
     for c in s["claims_first"]:
         c["verdict"] = "undetermined"
+    for c in s["claims_last"]:
+        c["verdict"] = "holds" if c["id"] in (6, 7) else "fails"
     s["learning_curve"]["epochs"][2]["bumps"]["mean"] = 123.456
     body = readme_results.section(s)
     rows = [ln for ln in body.splitlines() if ln.startswith("| (")]
@@ -69,7 +71,8 @@ def test_section_reads_every_verdict_from_the_summary():
     cells = [[x.strip() for x in r.split(" | ")] for r in rows]
     assert [c[1] for c in cells] == ["**holds**" if i == 4 else "**fails**" for i in range(8)]
     assert {c[3] for c in cells} == {"**undetermined**"}
-    assert "Final model: 1 of 8 hold; first HV epoch: 0 of 8." in body.replace("\n", " ")
+    assert [c[5] for c in cells] == ["**holds**" if i in (6, 7) else "**fails**" for i in range(8)]
+    assert "Final model: 1 of 8 hold; first HV epoch: 0 of 8; last epoch: 2 of 8." in body.replace("\n", " ")
     assert "| 2 | 123.46 [" in body
 
 
