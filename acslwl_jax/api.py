@@ -350,7 +350,8 @@ def calibrate(cfg: Config, prior, phase_params):
     """
     if cfg.surprise.calibration != "model_world":
         return phase_params, None
-    from acslwl_jax.engine import calibration, world
+    from acslwl_jax.engine import calibration
+    from acslwl_jax.engine.worlds import model_world
 
     rp = phase_params.rollout
     policy = None
@@ -361,7 +362,7 @@ def calibrate(cfg: Config, prior, phase_params):
 
         policy = jax.jit(planning.policy_of, static_argnums=(1, 2))(prior, rp.utility, cfg.agent.horizon,
                                                                     phase_params.gamma)
-    calib = calibration.calibrate_thresholds(prior, rp, world.start_observation(rp.env), cfg.experiment.t_max,
+    calib = calibration.calibrate_thresholds(prior, rp, model_world.start_observation(rp.env), cfg.experiment.t_max,
                                              cfg.surprise.calibration_seeds,
                                              cfg.experiment.seed + calibration.CALIBRATION_SALT, policy)
     return phase_params._replace(rollout=calibration.apply(rp, calib)), calib

@@ -6,7 +6,7 @@ tracing) and numeric pytrees (traced). No module under ``model/``, ``engine/`` o
 
 ==========================  =====================================================================
 :func:`env_params`          the detour world (``env.*``), :class:`~acslwl_jax.model.env.EnvParams`
-:func:`phase2_static`       phase 2 shapes and code paths, :class:`~acslwl_jax.engine.experiment.Static`
+:func:`phase2_static`       phase 2 shapes and code paths, :class:`~acslwl_jax.engine.epoch.Static`
 :func:`phase2_params`       phase 2 numbers (rollout, EM, epoch_tol, world), ``PhaseParams``
 :func:`world_params`        the model world (``world.*``, ``agent.p``), ``WorldParams``
 :func:`batch`               the host loop (seeds, root seed, chunks, shards, traces), ``BatchSpec``
@@ -31,8 +31,9 @@ import numpy as np
 
 from acslwl_jax import config as config_lib
 from acslwl_jax.config import Config, ConfigError
-from acslwl_jax.engine import experiment, rollout, world
+from acslwl_jax.engine import epoch, rollout
 from acslwl_jax.engine.batch import BatchSpec
+from acslwl_jax.engine.worlds import model_world
 from acslwl_jax.model import ddn as ddn_lib
 from acslwl_jax.model import discovery, em, utility
 from acslwl_jax.model import env as env_lib
@@ -89,9 +90,9 @@ def env_params(cfg: Config, barrier: bool | None = None) -> env_lib.EnvParams:
     return env_lib.make_env_params(**env_kwargs(cfg, barrier))
 
 
-def phase2_static(cfg: Config) -> experiment.Static:
+def phase2_static(cfg: Config) -> epoch.Static:
     """Phase 2's static part: steps, epochs, test mode, EM code path, environment kind."""
-    return experiment.Static(
+    return epoch.Static(
         t_max=cfg.experiment.t_max, max_epochs=cfg.experiment.max_epochs, test=cfg.surprise.test,
         min_rejections=cfg.surprise.min_rejections, em_method=cfg.em.method, em_init=cfg.em.init,
         em_max_iters=cfg.em.max_iters, em_update_hv0=cfg.em.update_hv0, em_data=cfg.em.data,
@@ -101,27 +102,27 @@ def phase2_static(cfg: Config) -> experiment.Static:
     )
 
 
-def world_params(cfg: Config, env: env_lib.EnvParams | None = None) -> world.WorldParams:
+def world_params(cfg: Config, env: env_lib.EnvParams | None = None) -> model_world.WorldParams:
     """The model world (``world.*`` on the configured paper prior; start observation from ``env``)."""
     w = cfg.world
-    return world.make_world_params(paper_prior(cfg), parents=w.parents, children=w.children,
+    return model_world.make_world_params(paper_prior(cfg), parents=w.parents, children=w.children,
                                    effect=w.effect, latent_rate=w.latent_rate, switch=w.switch,
                                    env_params=env_params(cfg) if env is None else env)
 
 
-def phase2_params(cfg: Config) -> experiment.PhaseParams:
+def phase2_params(cfg: Config) -> epoch.PhaseParams:
     """Phase 2's numeric pytree: rollout (world, floors, alpha, threshold), EM (kappa, tol, the tying's
     tie_l2 and tie_lr), epoch_tol, world, the planning discount ``agent.gamma``."""
     s = cfg.surprise
     rp = rollout.make_rollout_params(env_params(cfg), s.p_floor, s.v_floor, s.alpha, detect_threshold(cfg),
                                      utility_weights(cfg))
     f = lambda v: jnp.asarray(v, float)  # noqa: E731
-    return experiment.PhaseParams(
+    return epoch.PhaseParams(
         rp, em.EMParams(f(cfg.em.kappa), f(cfg.em.tol), f(cfg.em.tie_l2), f(cfg.em.tie_lr)),
         f(cfg.experiment.epoch_tol), world_params(cfg, env=rp.env), f(cfg.agent.gamma))
 
 
-def control_params(cfg: Config, phase_params: experiment.PhaseParams) -> experiment.PhaseParams | None:
+def control_params(cfg: Config, phase_params: epoch.PhaseParams) -> epoch.PhaseParams | None:
     """The no-fence control's parameters (``experiment.control``, claim 0 of SPEC §7), or None.
 
     ``phase_params`` (calibration already applied) with the world's fence removed
@@ -145,7 +146,7 @@ def batch(cfg: Config) -> BatchSpec:
                      shard=bool(ex.shard), trace_seeds=int(cfg.output.trace_seeds))
 
 
-def phase2_inputs(cfg: Config) -> tuple[experiment.Static, experiment.PhaseParams, BatchSpec]:
+def phase2_inputs(cfg: Config) -> tuple[epoch.Static, epoch.PhaseParams, BatchSpec]:
     """``(phase2_static, phase2_params, batch)`` of a configuration, the positional inputs of
     :func:`~acslwl_jax.engine.experiment.run_phase2`."""
     return phase2_static(cfg), phase2_params(cfg), batch(cfg)

@@ -36,7 +36,7 @@ import pathlib
 from acslwl_jax.config import Config, ConfigError
 from acslwl_jax.vocab import N_BT, N_D, N_HA, N_HV, N_SA, N_SF, N_TVF
 
-LANES = 32  # seeds per vectorised block (engine.experiment.LANES; no JAX import here)
+LANES = 32  # seeds per vectorised block (engine.batching.LANES; no JAX import here)
 BASE_BYTES = 900 * 2**20
 DEVICE_DDNS = 3
 HOST_DDNS = 1  # the final model (the final carry holds no prior: engine.experiment)

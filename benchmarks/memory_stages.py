@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import acslwl_jax  # noqa: F401  (the CPU ISA pin, as in a run)
 from acslwl_jax import params as acslwl_params
 from acslwl_jax.config import load_config
-from acslwl_jax.engine import experiment
+from acslwl_jax.engine import batching, epoch
 
 
 def rss() -> dict:
@@ -32,15 +32,15 @@ def main() -> None:
     p.add_argument("--seeds", type=int, default=8192)
     p.add_argument("--epochs", type=int, default=2)
     args = p.parse_args()
-    n = experiment.padded_size(args.seeds)
+    n = batching.padded_size(args.seeds)
     cfg = load_config(overrides={"experiment.n_seeds": n, "experiment.max_epochs": args.epochs})
     static, params = acslwl_params.phase2_static(cfg), acslwl_params.phase2_params(cfg)
     prior = acslwl_params.paper_prior(cfg)
     print("start", rss())
     # A chunk without traced seeds; a fresh jitted epoch (make_batched_epoch is memoised).
-    batched = experiment.make_batched_epoch(static, with_trace=False, fresh=True)
-    keys = experiment.seed_keys(cfg.experiment.seed, 0, n)
-    carry = jax.jit(jax.vmap(lambda _: experiment.init_carry(prior, static)))(jnp.arange(n))
+    batched = batching.make_batched_epoch(static, with_trace=False, fresh=True)
+    keys = batching.seed_keys(cfg.experiment.seed, 0, n)
+    carry = jax.jit(jax.vmap(lambda _: epoch.init_carry(prior, static)))(jnp.arange(n))
     jax.block_until_ready(carry)
     print("initial carry", rss())
     lowered = batched.lower(carry, keys, jnp.int32(0), params, prior)

@@ -32,6 +32,20 @@ from acslwl_jax.config import load_config
 from acslwl_jax.engine import experiment
 
 
+def memoised() -> bool:
+    """Whether the engine reuses its jitted epoch across run_phase2 calls (this script also runs on
+    older checkouts: the memo lived in engine/experiment.py, now in engine/batching.py)."""
+    import importlib
+
+    for name in ("acslwl_jax.engine.batching", "acslwl_jax.engine.experiment"):
+        try:
+            if hasattr(importlib.import_module(name), "cached_batched_epoch"):
+                return True
+        except ImportError:
+            continue
+    return False
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", type=int, default=2048)
@@ -62,7 +76,7 @@ def main() -> None:
     seed_epochs = args.seeds * static.max_epochs
     out = {"n_seeds": args.seeds, "max_epochs": static.max_epochs, "t_max": static.t_max,
            "first_call_s": first, "walls_s": walls, "wall_s": wall,
-           "epoch_fn_memoised": hasattr(experiment, "cached_batched_epoch"),
+           "epoch_fn_memoised": memoised(),
            "epoch_s": epoch_s, "epochs_1_on_s": float(sum(epoch_s[1:])),
            "seed_epochs_per_s": seed_epochs / wall, "seed_steps_per_s": seed_epochs * static.t_max / wall,
            "em_share_per_epoch": np.asarray(batch.summary.em_ran).mean(axis=0).round(3).tolist()}

@@ -11,7 +11,7 @@ One process, one run, four measurements (the JSON fields are documented in bench
 2. **EM**: ``jit(vmap(em.fit_hard))`` on ``--em-seeds`` x ``--t-max`` transitions of paper-prior
    rollouts (full mask, tol 1e-6, max 100 iterations) against the NumPy Algorithm 1 loop on
    ``--em-ref-seeds`` of them, extrapolated per seed.
-3. **Pipeline compile**: lowering and compiling ``experiment.make_batched_epoch`` (rollout,
+3. **Pipeline compile**: lowering and compiling ``batching.make_batched_epoch`` (rollout,
    detection, EM, summaries of one epoch; default config) and its first and second execution.
 4. **Profile** of the step's parts (MEU, environment, surprises) at one size, each part alone in a
    ``lax.scan`` of ``--t-max`` steps over per-step inputs.
@@ -54,7 +54,8 @@ import numpy as np  # noqa: E402
 import acslwl_jax  # noqa: E402,F401  (pins the CPU ISA unless ACSLWL_DETERMINISTIC=0)
 from acslwl_jax import params as acslwl_params  # noqa: E402
 from acslwl_jax.config import load_config  # noqa: E402
-from acslwl_jax.engine import experiment, rollout  # noqa: E402
+from acslwl_jax.engine import batching, epoch, experiment, rollout  # noqa: E402
+from acslwl_jax.engine.worlds.detour import DETOUR  # noqa: E402
 from acslwl_jax.model import ddn, em, env, spaces  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -161,22 +162,23 @@ def carries_policy() -> bool:
 
 def rollout_fn(layout: str, params, t_max: int, carried: bool = False):
     """The batched step loop: ``vmap`` = jit(vmap(rollout)); ``blocked`` = the engine's layout
-    (``experiment.blocked``: lax.map over blocks of LANES vmapped seeds, as in run_phase2).
+    (``batching.blocked``: lax.map over blocks of LANES vmapped seeds, as in run_phase2).
     ``carried``: the function takes a third argument, each seed's ``ddn.Policy``, computed once
     outside as ``run_phase2`` carries it from the last fit (otherwise the rollout builds it)."""
     def one(k, m, pol=None):
-        return rollout.rollout(k, m, params, t_max, pol) if carried else rollout.rollout(k, m, params, t_max)
+        return (rollout.rollout(k, DETOUR, params.env, m, params, t_max, pol) if carried
+                else rollout.rollout(k, DETOUR, params.env, m, params, t_max))
 
     if layout == "vmap":
         return jax.jit(jax.vmap(one))
-    run = experiment.blocked(one)
+    run = batching.blocked(one)
     if carried:
         return jax.jit(lambda k, m, pol: run((k, m, pol)))
     return jax.jit(lambda k, m: run((k, m)))
 
 
 def layouts() -> list[str]:
-    """The layouts this engine has (``blocked`` since experiment.blocked exists)."""
+    """The layouts this engine has (``blocked`` since batching.blocked exists)."""
     return ["vmap"] + (["blocked"] if hasattr(experiment, "blocked") else [])
 
 
@@ -188,7 +190,7 @@ def bench_step(sizes, t_max: int, reps: int, layout_names=None) -> list[dict]:
     lanes = getattr(experiment, "LANES", 1)
     carried = carries_policy()
     for n in sizes:
-        keys = experiment.seed_keys(0, 0, n)
+        keys = batching.seed_keys(0, 0, n)
         models = per_seed(model, n)
         # The engine's step reads the MEU table carried from the last fit: built outside the timing.
         args = (keys, models) + ((jax.jit(jax.vmap(ddn.policy_of))(models),) if carried else ())
@@ -226,9 +228,9 @@ def em_data(n: int, t_max: int) -> em.Transitions:
     """EM data of ``n`` seeds: one paper-prior epoch each (the data of phase 2's first EM)."""
     params = rollout.make_rollout_params(env.EnvParams())
     prior = ddn.paper_prior()
-    run = jax.jit(jax.vmap(lambda k: experiment.trace_transitions(
-        rollout.rollout(k, prior, params, t_max))))
-    return jax.block_until_ready(run(experiment.seed_keys(1, 0, n)))
+    run = jax.jit(jax.vmap(lambda k: epoch.trace_transitions(
+        rollout.rollout(k, DETOUR, params.env, prior, params, t_max))))
+    return jax.block_until_ready(run(batching.seed_keys(1, 0, n)))
 
 
 def _fit_kwargs(track_objective: bool) -> dict:
@@ -240,14 +242,14 @@ def _fit_kwargs(track_objective: bool) -> dict:
 
 def bench_em(data: em.Transitions, reps: int, layout_names=("vmap",)) -> list[dict]:
     """em.fit_hard batched over per-seed data sets (full mask, one prior per seed), per layout:
-    ``vmap`` = jit(vmap(em.fit_hard)), ``blocked`` = experiment.blocked; with the settings of
+    ``vmap`` = jit(vmap(em.fit_hard)), ``blocked`` = batching.blocked; with the settings of
     run_phase2's epoch loop (no per-iteration MAP objective, when the engine has the option)."""
     n = int(data.x.shape[0])
     kwargs = _fit_kwargs(False)
     prior = per_seed(ddn.paper_prior(), n)
     mask = jnp.asarray(FULL_MASK)
     params = em.EMParams(jnp.asarray(1.0), jnp.asarray(1e-6))
-    keys = experiment.seed_keys(2, 0, n)
+    keys = batching.seed_keys(2, 0, n)
     rows = []
     for layout in layout_names:
         if layout == "blocked" and n % getattr(experiment, "LANES", 1):
@@ -273,18 +275,18 @@ def bench_em(data: em.Transitions, reps: int, layout_names=("vmap",)) -> list[di
 
 
 def bench_pipeline(n_seeds: int, smoke: bool) -> dict:
-    """Lower + compile of experiment.make_batched_epoch (default config), first/second execution."""
-    n_seeds = experiment.padded_size(n_seeds) if hasattr(experiment, "padded_size") else n_seeds
+    """Lower + compile of batching.make_batched_epoch (default config), first/second execution."""
+    n_seeds = batching.padded_size(n_seeds) if hasattr(experiment, "padded_size") else n_seeds
     over = {"experiment.n_seeds": n_seeds}
     if smoke:
         over.update({"experiment.t_max": 10, "experiment.max_epochs": 2})
     cfg = load_config(overrides=over)
     static, params = acslwl_params.phase2_static(cfg), acslwl_params.phase2_params(cfg)
     prior = ddn.paper_prior(cfg.agent.p)
-    carry = jax.jit(jax.vmap(lambda _: experiment.init_carry(prior, static)))(jnp.arange(n_seeds))
-    keys = experiment.seed_keys(cfg.experiment.seed, 0, n_seeds)
+    carry = jax.jit(jax.vmap(lambda _: epoch.init_carry(prior, static)))(jnp.arange(n_seeds))
+    keys = batching.seed_keys(cfg.experiment.seed, 0, n_seeds)
     # A fresh jitted epoch (make_batched_epoch is memoised): this row measures the compile.
-    batched = experiment.make_batched_epoch(static, fresh=True)
+    batched = batching.make_batched_epoch(static, fresh=True)
     e0, e1 = jnp.asarray(0, jnp.int32), jnp.asarray(1, jnp.int32)
     t0 = time.perf_counter()
     lowered = batched.lower(carry, keys, e0, params, prior)
@@ -307,7 +309,7 @@ def batch(layout: str, fn):
     """A per-seed function over a leading seed axis: ``vmap`` or the engine's ``blocked``."""
     if layout == "vmap":
         return jax.jit(jax.vmap(fn))
-    run = experiment.blocked(fn)
+    run = batching.blocked(fn)
     return jax.jit(lambda *args: run(args))
 
 
@@ -335,7 +337,7 @@ def bench_profile(n: int, t_max: int, reps: int, layout: str, step_rows=()) -> d
     acts = jnp.asarray(np.stack([rng.integers(0, 5, (n, t_max)), rng.integers(0, 11, (n, t_max))],
                                 -1), jnp.int32)
     meus = jnp.asarray(rng.normal(size=(n, t_max)), jnp.float32)
-    keys = experiment.seed_keys(0, 0, n)
+    keys = batching.seed_keys(0, 0, n)
     ts = jnp.arange(t_max)
     has_tables = hasattr(ddn, "step_tables")
 
@@ -529,7 +531,7 @@ def bench_ablation(n: int, t_max: int, rounds: int, data: em.Transitions, layout
         return None
     params = rollout.make_rollout_params(env.EnvParams())
     models = per_seed(benchmark_model(), n)
-    keys = experiment.seed_keys(0, 0, n)
+    keys = batching.seed_keys(0, 0, n)
     stand = _stand_ins()
     variants = {"engine": [], "previous: major-axis table sums":
                 [(ddn, "step_tables", tables_major_axis_sums)],
@@ -563,7 +565,7 @@ def bench_ablation(n: int, t_max: int, rounds: int, data: em.Transitions, layout
     prior = per_seed(ddn.paper_prior(), n_em)
     mask = jnp.asarray(FULL_MASK)
     em_params = em.EMParams(jnp.asarray(1.0), jnp.asarray(1e-6))
-    em_keys = experiment.seed_keys(2, 0, n_em)
+    em_keys = batching.seed_keys(2, 0, n_em)
     if _fit_kwargs(False):
         em_variants = {"engine": ([], False), "with objective trace": ([], True),
                        "previous: log_prior two-stage sums":
@@ -831,7 +833,7 @@ def print_tables(result: dict) -> None:
                   f"on {lit['n_seeds']} seed(s), extrapolated)")
         print()
     if any(r["pipeline"] for r in result["runs"]):
-        print("Phase-2 pipeline (experiment.make_batched_epoch, default config)")
+        print("Phase-2 pipeline (batching.make_batched_epoch, default config)")
     for run in (r for r in result["runs"] if r["pipeline"]):
         p = run["pipeline"]
         print(f"{run['isa']:22s} lower {p['lower_s']:.2f} s + compile {p['compile_s']:.2f} s = "
@@ -898,7 +900,7 @@ def parse_args(argv=None):
                         "process (e.g. on a GPU, where the CPU ISA does not matter)")
     p.add_argument("--layouts", default=None,
                    help="step layouts: vmap (jit(vmap(rollout))) and/or blocked (the engine's "
-                        "experiment.blocked, as run_phase2); default both, smoke: blocked")
+                        "batching.blocked, as run_phase2); default both, smoke: blocked")
     p.add_argument("--ablation", action="store_true",
                    help="also time the step and EM with one part replaced at a time (stand-ins "
                         "and previous implementations) at --profile-seeds / --em-seeds (pinned row only)")

@@ -34,8 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from acslwl_jax.engine import experiment, rollout
-from acslwl_jax.engine import world as W
+from acslwl_jax.engine import batching, epoch, rollout
+from acslwl_jax.engine.worlds import model_world as W
 from acslwl_jax.model import ddn, detection, em, env, surprise
 from acslwl_jax.output import stats
 
@@ -71,7 +71,8 @@ def rollout_fn(t_max: int, episodic: bool = True):
     """jit(vmap over seeds): (keys, model, world, rollout params) -> (trace, latent_L)."""
 
     def one(key, model, world, params):
-        return W.world_rollout_with_latent(key, model, world, params, t_max, episodic=episodic)
+        trace = rollout.rollout(key, W.ModelWorld(episodic=episodic), world, model, params, t_max)
+        return trace, trace.world_latent
 
     return jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))
 
@@ -95,7 +96,7 @@ def em_fn(method: str):
     """jit(vmap over seeds) of em.fit on one trace each; prior and masks are arguments."""
 
     def one(key, prior, trace, mask, params):
-        data = experiment.trace_transitions(trace)
+        data = epoch.trace_transitions(trace)
         return em.fit(key, prior, data, mask, mask, params, method=method)[0]
 
     return jax.jit(jax.vmap(one, in_axes=(0, None, 0, None, None)))
@@ -395,10 +396,10 @@ def main(argv=None) -> None:
     prior = ddn.paper_prior(0.2)
     t0 = time.perf_counter()
     print(f"(a) size: {args.size_seeds} seeds")
-    size = size_study(args, prior, experiment.seed_keys(args.seed, 0, args.size_seeds))
+    size = size_study(args, prior, batching.seed_keys(args.seed, 0, args.size_seeds))
     print(f"    {time.perf_counter() - t0:.1f} s")
     print(f"(b) power: {args.seeds} seeds per point")
-    power = power_study(args, prior, experiment.seed_keys(args.seed, 0, args.seeds))
+    power = power_study(args, prior, batching.seed_keys(args.seed, 0, args.seeds))
     total = time.perf_counter() - t0
     size.to_csv(out / "size.csv", index=False)
     power.to_csv(out / "power.csv", index=False)

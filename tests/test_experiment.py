@@ -8,7 +8,7 @@ import pytest
 
 from acslwl_jax import params
 from acslwl_jax.config import load_config
-from acslwl_jax.engine import experiment
+from acslwl_jax.engine import batching, epoch, experiment
 from acslwl_jax.output import tables
 
 
@@ -97,11 +97,11 @@ def test_repeated_runs_reuse_the_jitted_epoch():
     cfg = load_config(overrides={"experiment.n_seeds": 32, "experiment.t_max": 10, "experiment.max_epochs": 2,
                                  "output.trace_seeds": 0})
     static = params.phase2_static(cfg)
-    fn = experiment.make_batched_epoch(static, with_trace=False)
-    hits = experiment.cached_batched_epoch.cache_info().hits
-    assert experiment.make_batched_epoch(static, with_trace=False) is fn
-    assert experiment.cached_batched_epoch.cache_info().hits == hits + 1
-    assert experiment.make_batched_epoch(dataclasses.replace(static, t_max=11), with_trace=False) is not fn
+    fn = batching.make_batched_epoch(static, with_trace=False)
+    hits = batching.cached_batched_epoch.cache_info().hits
+    assert batching.make_batched_epoch(static, with_trace=False) is fn
+    assert batching.cached_batched_epoch.cache_info().hits == hits + 1
+    assert batching.make_batched_epoch(dataclasses.replace(static, t_max=11), with_trace=False) is not fn
     first = run_phase2(cfg)
     traces = fn._cache_size()
     second = run_phase2(cfg)
@@ -124,7 +124,7 @@ def test_model_world_kind_runs_through_the_same_loop():
 
 @pytest.mark.parametrize("per_seed", [False, True])
 def test_batched_epoch_runs_em_only_where_needed_and_equals_the_per_seed_epoch(per_seed):
-    """make_batched_epoch (EM for the fitting seeds only, gathered into blocks: experiment.compacted)
+    """make_batched_epoch (EM for the fitting seeds only, gathered into blocks: batching.compacted)
     gives every seed the bits of the per-seed definition epoch_step (EM computed for all, selected by
     run_em), over epochs where some seeds fit and others have stopped; the prior shared or per seed."""
     import jax
@@ -137,30 +137,30 @@ def test_batched_epoch_runs_em_only_where_needed_and_equals_the_per_seed_epoch(p
     static, phase, _ = params.phase2_inputs(cfg)
     prior = params.paper_prior(cfg)
     n = 96
-    keys = experiment.seed_keys(cfg.experiment.seed, 0, n)
+    keys = batching.seed_keys(cfg.experiment.seed, 0, n)
     if per_seed:  # a different prior per seed: the paper prior with each seed's own p
         from acslwl_jax.model import ddn
 
         priors = [ddn.paper_prior(float(p)) for p in np.linspace(0.1, 0.3, n)]
         prior_arg = jax.tree.map(lambda *a: jnp.stack(a), *priors)
-        init = jax.jit(jax.vmap(lambda q: experiment.init_carry(q, static)))
+        init = jax.jit(jax.vmap(lambda q: epoch.init_carry(q, static)))
         carry_a, carry_b = init(prior_arg), init(prior_arg)
     else:
         prior_arg = prior
-        init = jax.jit(jax.vmap(lambda _: experiment.init_carry(prior, static)))
+        init = jax.jit(jax.vmap(lambda _: epoch.init_carry(prior, static)))
         carry_a, carry_b = init(jnp.arange(n)), init(jnp.arange(n))
-    batched = experiment.make_batched_epoch(static, prior_per_seed=per_seed)
-    step = experiment.blocked(lambda c, k, q, e, p: experiment.epoch_step(c, k, e, p, static, q))
+    batched = batching.make_batched_epoch(static, prior_per_seed=per_seed)
+    step = batching.blocked(lambda c, k, q, e, p: epoch.epoch_step(c, k, e, p, static, q))
     if per_seed:
         reference = jax.jit(lambda c, k, e, p, q: step((c, k, q), e, p))
     else:
-        one = experiment.blocked(lambda c, k, e, p, q: experiment.epoch_step(c, k, e, p, static, q))
+        one = batching.blocked(lambda c, k, e, p, q: epoch.epoch_step(c, k, e, p, static, q))
         reference = jax.jit(lambda c, k, e, p, q: one((c, k), e, p, q))
     fitting = []
     for e in range(static.max_epochs):
-        epoch = jnp.asarray(e, jnp.int32)
-        carry_a, sum_a, trace_a = batched(carry_a, keys, epoch, phase, prior_arg)
-        carry_b, sum_b, trace_b = reference(carry_b, keys, epoch, phase, prior_arg)
+        e_now = jnp.asarray(e, jnp.int32)
+        carry_a, sum_a, trace_a = batched(carry_a, keys, e_now, phase, prior_arg)
+        carry_b, sum_b, trace_b = reference(carry_b, keys, e_now, phase, prior_arg)
         for name, a, b in zip(sum_a._fields, sum_a, sum_b, strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f"epoch {e} {name}")
         for a, b in zip(jax.tree.leaves(carry_a), jax.tree.leaves(carry_b), strict=True):

@@ -12,7 +12,7 @@ from test_em import BT_D, BT_ONLY, make_scripted, params, to_transitions
 
 from acslwl_jax import params as params_lib
 from acslwl_jax.config import ConfigError, load_config
-from acslwl_jax.engine import experiment
+from acslwl_jax.engine import epoch, experiment, summary
 from acslwl_jax.model import ddn, em
 
 
@@ -192,7 +192,7 @@ def test_stop_rule_a_newly_tried_action_that_changes_the_policy_is_not_converged
     policy, ``stable`` (and ``policy``) say not converged; ``visited_tv`` alone compares only the
     columns visited in both epochs (none moved) and calls it converged, which is the defect."""
     old, p_old, new, p_new, prev, now = _fence_pair()
-    m = experiment.convergence_metrics(new, p_new, old, p_old, prev, now)
+    m = epoch.convergence_metrics(new, p_new, old, p_old, prev, now)
     assert float(m["visited_tv"]) == 0.0  # the only column visited in both epochs did not move ...
     assert float(m["policy_change"]) == 1.0  # ... yet the MEU action of the one visited state changed
     # either-epoch TV: the newly tried column moved from the prior (L, 1 - L) to (0.1, 0.9), weight 1; the
@@ -201,11 +201,11 @@ def test_stop_rule_a_newly_tried_action_that_changes_the_policy_is_not_converged
     prior_stay = float(np.asarray(old.cpts[2])[0, 1, a_star[0], a_star[1], 1])
     np.testing.assert_allclose(float(m["visited_tv_either"]), abs(prior_stay - 0.1) / 4.0, rtol=1e-5)
     tol = 0.05
-    conv = {rule: bool(experiment.stop_rule(rule, m, tol)[1]) for rule in ("stable", "policy", "visited_tv")}
+    conv = {rule: bool(epoch.stop_rule(rule, m, tol)[1]) for rule in ("stable", "policy", "visited_tv")}
     assert conv == {"stable": False, "policy": False, "visited_tv": True}
     # the same fits compared with themselves: converged under every rule
-    same = experiment.convergence_metrics(new, p_new, new, p_new, prev, now)
-    assert all(bool(experiment.stop_rule(rule, same, tol)[1]) for rule in ("stable", "policy", "visited_tv",
+    same = epoch.convergence_metrics(new, p_new, new, p_new, prev, now)
+    assert all(bool(epoch.stop_rule(rule, same, tol)[1]) for rule in ("stable", "policy", "visited_tv",
                                                                           "max_change"))
 
 
@@ -218,14 +218,14 @@ def test_stop_rule_stable_needs_both_the_policy_and_the_tv():
     calmer = _bt_column(old, *a_star, 0.05)
     p_calmer = ddn.policy_of(calmer)
     assert tuple(int(v) for v in np.asarray(p_calmer.action[STATE])) == a_star
-    m = experiment.convergence_metrics(calmer, p_calmer, old, p_old, prev, now)
+    m = epoch.convergence_metrics(calmer, p_calmer, old, p_old, prev, now)
     assert float(m["policy_change"]) == 0.0 and float(m["visited_tv"]) == 0.0
-    metric, stable = experiment.stop_rule("stable", m, 0.05)
+    metric, stable = epoch.stop_rule("stable", m, 0.05)
     assert float(metric) == pytest.approx(float(m["visited_tv_either"])) and float(metric) > 0.05
-    assert not bool(stable) and bool(experiment.stop_rule("policy", m, 0.05)[1])
-    assert bool(experiment.stop_rule("stable", m, 0.5)[1])  # below a looser tolerance it converges
+    assert not bool(stable) and bool(epoch.stop_rule("policy", m, 0.05)[1])
+    assert bool(epoch.stop_rule("stable", m, 0.5)[1])  # below a looser tolerance it converges
     with pytest.raises(ValueError, match="experiment.stop"):
-        experiment.stop_rule("never", m, 0.05)
+        epoch.stop_rule("never", m, 0.05)
 
 
 def test_visited_tv_either_weights_the_columns_of_both_epochs():
@@ -251,17 +251,17 @@ def test_policy_change_counts_visited_states_only():
     visited = np.zeros((5, 11, 2, 2), bool)
     visited[2, 5, 1, 0] = visited[3, 5, 0, 0] = True
     p_prior = ddn.policy_of(prior)
-    assert float(experiment.policy_change(p_prior, p_prior, jnp.asarray(visited))) == 0.0
+    assert float(epoch.policy_change(p_prior, p_prior, jnp.asarray(visited))) == 0.0
     # make bumping certain for every action at BT=1 except (sf=0, sa=10): the MEU action there changes
     bt = np.asarray(prior.cpts[2]).copy()
     bt[:, 1] = np.array([0.0, 1.0])[:, None, None, None]
     bt[:, 1, 0, 10] = np.array([1.0, 0.0])[:, None]
     other = prior._replace(cpts=(prior.cpts[0], prior.cpts[1], jnp.asarray(bt), prior.cpts[3]))
     p_other = ddn.policy_of(other)
-    a_old = experiment.policy_actions(p_prior)
-    a_new = experiment.policy_actions(p_other)
+    a_old = epoch.policy_actions(p_prior)
+    a_new = epoch.policy_actions(p_other)
     assert int(a_new[2, 5, 1, 0]) == 10 and int(a_old[2, 5, 1, 0]) != 10
-    np.testing.assert_allclose(float(experiment.policy_change(p_other, p_prior, jnp.asarray(visited))), 0.5)
+    np.testing.assert_allclose(float(epoch.policy_change(p_other, p_prior, jnp.asarray(visited))), 0.5)
 
 
 @pytest.mark.parametrize("k", [0, 1, 2, 7, 10, 23, 40])
@@ -270,7 +270,7 @@ def test_masked_median_and_trimmed_mean_match_numpy_scipy(k):
     values = r.normal(size=40).astype(np.float32)
     mask = np.zeros(40, bool)
     mask[r.choice(40, k, replace=False)] = True
-    med, trim = experiment.masked_median_trimmed(jnp.asarray(values), jnp.asarray(mask))
+    med, trim = summary.masked_median_trimmed(jnp.asarray(values), jnp.asarray(mask))
     if k == 0:
         assert float(med) == 0.0 and float(trim) == 0.0
         return

@@ -17,8 +17,8 @@ import pytest
 
 from acslwl_jax import params
 from acslwl_jax.config import ConfigError, load_config
-from acslwl_jax.engine import experiment
-from acslwl_jax.model import ddn, planning
+from acslwl_jax.engine import epoch, experiment
+from acslwl_jax.model import ddn, em, planning
 from acslwl_jax.model import utility as u
 from acslwl_jax.reference import numpy_reference as ref
 
@@ -160,7 +160,7 @@ def test_phase2_run_follows_the_planned_policy_and_scores_against_eu1():
 def test_init_carry_needs_the_planned_policy():
     static = params.phase2_static(load_config(overrides={"agent.horizon": 3}))
     with pytest.raises(ValueError, match="horizon"):
-        experiment.init_carry(ddn.paper_prior(), static)
+        epoch.init_carry(ddn.paper_prior(), static)
 
 
 @pytest.mark.parametrize("key, value", [("agent.horizon", 0), ("agent.horizon", 101), ("agent.horizon", 2.5),
@@ -172,26 +172,26 @@ def test_horizon_and_gamma_are_validated(key, value):
 
 
 def test_the_policy_after_a_fit_is_the_planned_policy_of_the_fitted_model():
-    """experiment.fit_epoch (the hook after EM) carries planning.policy_of(fitted model, H, gamma)."""
+    """epoch.fit_epoch (the hook after EM) carries planning.policy_of(fitted model, H, gamma)."""
     cfg = load_config(overrides={"experiment.t_max": 20, "experiment.max_epochs": 2, "agent.horizon": 3,
                                  "agent.gamma": 0.8})
     static, phase, _ = params.phase2_inputs(cfg)
     prior = params.paper_prior(cfg)
-    carry = experiment.init_carry(prior, static, W, POLICY(prior, W, 3, 0.8))
+    carry = epoch.init_carry(prior, static, W, POLICY(prior, W, 3, 0.8))
     r = np.random.default_rng(0)
     n = static.n_data
     x = np.stack([r.integers(1, 4, n), r.integers(0, 11, n), r.integers(0, 2, n), np.zeros(n, int)], 1)
     xn = x.copy()
     xn[:, 2] = 1  # the fence: BT' = 1 after every step
     a = np.stack([r.integers(0, 5, n), r.integers(0, 11, n)], 1)
-    data = experiment.em.Transitions(jnp.asarray(x, jnp.int32), jnp.asarray(xn, jnp.int32),
+    data = em.Transitions(jnp.asarray(x, jnp.int32), jnp.asarray(xn, jnp.int32),
                                      jnp.asarray(a, jnp.int32), jnp.full(n, 0.99), jnp.asarray(-10.0 - r.random(n)),
                                      jnp.ones(n, bool), jnp.asarray(np.arange(n) % 20 == 0))
     mask = jnp.array([True, False, True, False])
-    visits = experiment.em.visit_counts(data)
-    pending = experiment.Pending(jax.random.PRNGKey(1), jnp.array(True), jnp.array(True), jnp.array(True), mask,
+    visits = em.visit_counts(data)
+    pending = epoch.Pending(jax.random.PRNGKey(1), jnp.array(True), jnp.array(True), jnp.array(True), mask,
                                  jnp.array(True), data, visits)
-    fit = jax.jit(lambda c, p, d: experiment.fit_epoch(c, p, d, prior, phase, static))(carry, pending, data)
+    fit = jax.jit(lambda c, p, d: epoch.fit_epoch(c, p, d, prior, phase, static))(carry, pending, data)
     want = POLICY(fit.model, W, 3, 0.8)
     np.testing.assert_array_equal(np.asarray(fit.policy.action), np.asarray(want.action))
     np.testing.assert_allclose(np.asarray(fit.policy.meu), np.asarray(want.meu), rtol=1e-6)

@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from acslwl_jax.engine import experiment, rollout
+from acslwl_jax.engine import batching, rollout
+from acslwl_jax.engine.worlds import detour
 from acslwl_jax.model import ddn, env
 
 T_MAX = 40
@@ -16,7 +17,8 @@ T_MAX = 40
 def setup():
     params = rollout.make_rollout_params(env.EnvParams())
     model = ddn.paper_prior()
-    run = jax.jit(lambda k: experiment.blocked(lambda key: rollout.rollout(key, model, params, T_MAX))((k,)))
+    one = batching.blocked(lambda key: rollout.rollout(key, detour.DETOUR, params.env, model, params, T_MAX))
+    run = jax.jit(lambda k: one((k,)))
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(3), i))(jnp.arange(64))
     return params, model, run, keys
 
@@ -44,7 +46,7 @@ def test_masks_after_episode_end(setup):
     """Once the target is reached the remaining steps are inactive and the agent no longer moves."""
     params, model, _, keys = setup
     far = rollout.make_rollout_params(env.make_env_params(barrier=False))
-    tr = jax.device_get(jax.vmap(lambda k: rollout.rollout(k, model, far, T_MAX))(keys[:8]))
+    tr = jax.device_get(jax.vmap(lambda k: rollout.rollout(k, detour.DETOUR, far.env, model, far, T_MAX))(keys[:8]))
     assert tr.reached.any(), "without the fence the MEU agent should reach the target within 40 steps"
     for i in range(8):
         if not tr.reached[i].any():
@@ -62,7 +64,7 @@ def test_seed_alone_equals_seed_in_batch(setup):
     """A seed's block (its LANES-aligned neighbours only) gives the same bits as the batch of 64."""
     params, model, run, keys = setup
     batch = jax.device_get(run(keys))
-    lanes = experiment.LANES
+    lanes = batching.LANES
     alone = jax.device_get(run(keys[lanes:2 * lanes]))
     for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(batch), strict=True):
         np.testing.assert_array_equal(a[17], b[lanes + 17])

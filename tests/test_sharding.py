@@ -3,7 +3,7 @@
 * chunk sizes 7, 64 and all 70 seeds at once: identical ``seeds_table`` frames;
 * 1 vs 4 host devices: a subprocess with ``--xla_force_host_platform_device_count=4`` (appended to
   ``XLA_FLAGS``, so the AVX pin of ``acslwl_jax`` stays) puts the keys and the carry on
-  ``NamedSharding(mesh, P("seeds"))`` of a 1-D mesh and runs ``experiment.make_batched_epoch``
+  ``NamedSharding(mesh, P("seeds"))`` of a 1-D mesh and runs ``batching.make_batched_epoch``
   (a) as is (GSPMD propagates the sharding) and (b) inside ``jax.shard_map`` (each device runs
   its own blocks of seeds); both tables equal the unsharded one exactly. When
   ``experiment.run_phase2`` implements ``experiment.shard`` the config path is checked too.
@@ -42,7 +42,7 @@ import acslwl_jax  # noqa: F401  (keeps the AVX pin: XLA_FLAGS already holds it)
 import jax, jax.numpy as jnp, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from acslwl_jax.model import ddn
-from acslwl_jax.engine import experiment
+from acslwl_jax.engine import batching, epoch, experiment
 from acslwl_jax.output import tables
 from acslwl_jax.config import load_config
 from acslwl_jax import params as acslwl_params
@@ -54,7 +54,7 @@ mesh = Mesh(np.array(jax.devices()), ("seeds",))
 seeds, replicated = NamedSharding(mesh, P("seeds")), NamedSharding(mesh, P())
 static = acslwl_params.phase2_static(cfg)
 prior = ddn.paper_prior(cfg.agent.p)
-lanes = getattr(experiment, "LANES", 1)
+lanes = batching.LANES
 n_pad = -(-n // (lanes * n_dev)) * lanes * n_dev  # whole blocks of seeds on every device
 n_traced = min(cfg.output.trace_seeds, n)
 info = {"n_devices": n_dev, "n_pad": n_pad, "xla_flags": __import__("os").environ["XLA_FLAGS"]}
@@ -62,8 +62,8 @@ info = {"n_devices": n_dev, "n_pad": n_pad, "xla_flags": __import__("os").enviro
 
 def run(fn):
     """run_phase2's epoch loop for one chunk of n_pad seeds, inputs sharded over the mesh."""
-    keys = jax.device_put(experiment.seed_keys(cfg.experiment.seed, 0, n_pad), seeds)
-    carry = jax.jit(jax.vmap(lambda _: experiment.init_carry(prior, static)))(jnp.arange(n_pad))
+    keys = jax.device_put(batching.seed_keys(cfg.experiment.seed, 0, n_pad), seeds)
+    carry = jax.jit(jax.vmap(lambda _: epoch.init_carry(prior, static)))(jnp.arange(n_pad))
     carry = jax.device_put(carry, seeds)
     params = jax.device_put(acslwl_params.phase2_params(cfg), replicated)
     summaries, traces = [], []
@@ -83,7 +83,7 @@ for mode in modes:
         batch = experiment.run_phase2(*acslwl_params.phase2_inputs(cfg_shard), prior=prior)
         table, sharding = tables.seeds_table(batch), None
     else:
-        batched = experiment.make_batched_epoch(static)
+        batched = batching.make_batched_epoch(static)
         if mode == "shard_map":
             batched = jax.jit(jax.shard_map(batched, mesh=mesh, check_vma=False,
                                             in_specs=(P("seeds"), P("seeds"), P(), P(), P()),

@@ -1,4 +1,4 @@
-"""The model world (acslwl_jax.engine.world): a ground truth for the surprise tests and EM.
+"""The model world (acslwl_jax.engine.worlds.model_world): a ground truth for the surprise tests and EM.
 
 Statistical checks use fixed keys and state their tolerances: binomial counts within 4 standard
 deviations of their exact expectation; sample means within 4 standard errors.
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from acslwl_jax import config, params
-from acslwl_jax.engine import experiment, rollout
-from acslwl_jax.engine import world as W
+from acslwl_jax.engine import epoch, rollout
+from acslwl_jax.engine.worlds import model_world as W
 from acslwl_jax.model import ddn, detection, em, env, surprise
 
 PRIOR = ddn.paper_prior(0.2)
@@ -24,9 +24,14 @@ H0 = W.world_from_settings(0.0)
 
 @functools.cache
 def batched_rollout(t_max: int, episodic: bool = True):
-    """jit(vmap over seeds) of world_rollout_with_latent: (keys, model, world) -> (trace, L)."""
-    fn = functools.partial(W.world_rollout_with_latent, params=RP, t_max=t_max, episodic=episodic)
-    return jax.jit(jax.vmap(lambda k, m, w: fn(k, m, w), in_axes=(0, None, None)))
+    """jit(vmap over seeds) of the rollout in the model world: (keys, model, world) -> (trace, L)."""
+    world = W.ModelWorld(episodic=episodic)
+
+    def fn(k, m, w):
+        trace = rollout.rollout(k, world, w, m, RP, t_max)
+        return trace, trace.world_latent
+
+    return jax.jit(jax.vmap(fn, in_axes=(0, None, None)))
 
 
 def keys(seed: int, n: int):
@@ -180,7 +185,7 @@ def strong_latent_run(switch: str):
     params = em.EMParams(jnp.asarray(1.0), jnp.asarray(1e-6))
 
     def fit(key, tr):
-        return em.fit(key, PRIOR, experiment.trace_transitions(tr), mask, mask, params)[0]
+        return em.fit(key, PRIOR, epoch.trace_transitions(tr), mask, mask, params)[0]
 
     learned = jax.jit(jax.vmap(fit))(keys(5, 300), trace)
     err = jax.vmap(W.child_cpt_error, in_axes=(0, None, None, 0, 0, 0, None))
@@ -245,8 +250,8 @@ def test_jit_vmap_masks_and_finiteness():
     np.testing.assert_array_equal(xn[~act], x[~act])
     assert not np.asarray(trace.latent)[~act].any() and not np.asarray(latent_l)[~act].any()
     assert not np.asarray(trace.bumped).any() and not np.asarray(trace.pos).any()
-    # jit(vmap) equals the plain function on one seed, and world_rollout is the same trace.
-    one = W.world_rollout(ks[3], PRIOR, w, RP, 30)
+    # jit(vmap) equals the plain function on one seed.
+    one = rollout.rollout(ks[3], W.ModelWorld(), w, PRIOR, RP, 30)
     for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(jax.tree.map(lambda v: v[3], trace)),
                     strict=True):
         np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=1e-6)

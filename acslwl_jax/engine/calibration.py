@@ -43,7 +43,7 @@ import numpy as np
 from scipy.stats import norm as scipy_norm
 
 from acslwl_jax.engine import rollout as rollout_lib
-from acslwl_jax.engine import world as world_lib
+from acslwl_jax.engine.worlds import model_world as world_lib
 from acslwl_jax.model import ddn as ddn_lib
 from acslwl_jax.model import surprise
 
@@ -105,7 +105,8 @@ def _h0_traces(prior: ddn_lib.DDN, params: rollout_lib.RolloutParams, start_x, t
     wp = world_lib.WorldParams(truth=truth, start_x=jnp.asarray(start_x, jnp.int32))
     root = jax.random.PRNGKey(root_seed)
     keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.arange(n, dtype=jnp.uint32))
-    fn = jax.jit(jax.vmap(lambda k, pol: world_lib.world_rollout(k, prior, wp, params, t_max, policy=pol),
+    world = world_lib.ModelWorld()
+    fn = jax.jit(jax.vmap(lambda k, pol: rollout_lib.rollout(k, world, wp, prior, params, t_max, pol),
                           in_axes=(0, None)))
     trace = fn(keys, policy)
     keep = ("c_u", "ip_hv", "c_s", "s", "active")

@@ -1,14 +1,15 @@
-"""One epoch of one agent: a ``lax.scan`` over ``t_max`` steps (SPEC §6.2, paper §5 phase 2 (a)).
+"""One epoch of one agent in any world: a ``lax.scan`` over ``t_max`` steps (SPEC §6.2, paper §5 phase 2 (a)).
 
-Each step: collect evidence x_t, choose the MEU action a* (eq:MEU), draw its continuous value,
-act through the restrictors, observe x_{t+1}, and compute the surprises of the outcome against the
-prediction made before acting: per observation variable the surprise coefficient C_S and the
-signed standardised information s (eq:surprise_coefficient, eq:hypothesis test), and for the
-utility C_U (eq:Utility_surprise) and the probability of influence IP_HV
-(eq:probability_influence_HV). Steps after the episode ended (target reached) are masked
+Each step: the evidence x_t (the observation the world returned last), the MEU action a* (eq:MEU)
+looked up in the model's policy, one step of the world (:mod:`acslwl_jax.engine.worlds`: it draws
+the continuous action inside the categories and returns x_{t+1}), and the surprises of the outcome
+against the prediction made before acting: per observation variable the surprise coefficient C_S
+and the signed standardised information s (eq:surprise_coefficient, eq:hypothesis test), and for
+the utility C_U (eq:Utility_surprise) and the probability of influence IP_HV
+(eq:probability_influence_HV). Steps after the episode ended (the world's ``done``) are masked
 (``active = False``) and leave the state unchanged.
 
-The function is of ONE seed; batches are ``jax.vmap`` over seed keys (see ``experiment.py``).
+The function is of ONE seed; batches are ``jax.vmap`` over seed keys (see :mod:`acslwl_jax.engine.batching`).
 """
 
 from __future__ import annotations
@@ -18,11 +19,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from acslwl_jax.engine.worlds import World
 from acslwl_jax.model import ddn as ddn_lib
-from acslwl_jax.model import detection, spaces, surprise, utility
+from acslwl_jax.model import detection, surprise, utility
 from acslwl_jax.model import env as env_lib
 from acslwl_jax.types import Array
-from acslwl_jax.vocab import OBS_NAMES  # noqa: F401
 
 
 class RolloutParams(NamedTuple):
@@ -90,6 +91,7 @@ class Trace(NamedTuple):
     p_u_obs: Array  # float[T]      P_U of the observed utility value before any floor
     active: Array  # bool[T]       step executed before the episode ended
     reached: Array  # bool[T]       target reached at the end of this step
+    world_latent: Array  # bool[T]  the world's true latent L at active steps (model world; False in the detour)
 
 
 class StepSurprises(NamedTuple):
@@ -159,17 +161,19 @@ def step_surprises_from_tables(tables: ddn_lib.StepTables, x, action, x_next, me
     )
 
 
-def rollout(key: Array, model: ddn_lib.DDN, params: RolloutParams, t_max: int,
+def rollout(key: Array, world: World, world_params, model: ddn_lib.DDN, params: RolloutParams, t_max: int,
             policy: ddn_lib.Policy | None = None) -> Trace:
-    """Run one epoch of one agent from the start state.
+    """Run one epoch of one agent in ``world`` from its start.
 
     The model is fixed during the epoch, so the MEU decision of each of the 220 states x_t is
     computed once (:func:`~acslwl_jax.model.ddn.policy_table`) and each step looks its row up.
 
     Args:
-      key: PRNG key of this (seed, epoch); step t uses ``fold_in(key, t)``.
+      key: PRNG key of this (seed, epoch); step t gives ``fold_in(key, t)`` to the world.
+      world: a :class:`~acslwl_jax.engine.worlds.World` (static), e.g. ``worlds.detour.DETOUR``.
+      world_params: its numeric parameters (``EnvParams`` for the detour, ``WorldParams`` for the model world).
       model: the agent's DDN (fixed during the epoch).
-      params: rollout parameters.
+      params: rollout parameters (floors, alpha, thresholds, utility weights).
       t_max: static number of steps.
       policy: the model's :class:`~acslwl_jax.model.ddn.Policy` under ``params.utility`` when the
         caller has it already (the phase-2 loop carries it); None computes it.
@@ -177,30 +181,27 @@ def rollout(key: Array, model: ddn_lib.DDN, params: RolloutParams, t_max: int,
     Returns:
       the epoch's :class:`Trace`, each field with leading axis ``t_max``.
     """
-    env_params = params.env
-    state0 = env_lib.reset(key, env_params)
+    x0, state0 = world.reset(key, world_params)
     tables = ddn_lib.step_tables(model, params.utility)  # the model is fixed during the epoch
     if policy is None:
         policy = ddn_lib.policy_table(tables, params.utility)
 
-    def body(state, t):
-        key_act, key_env = jax.random.split(jax.random.fold_in(key, t))
+    def body(carry, t):
+        x, state = carry
         active = jnp.logical_not(state.done)
-        x = spaces.discretize_observation(env_lib.observe(state, env_params), env_params)
         action, meu = ddn_lib.lookup(policy, x)
-        value = spaces.action_to_continuous(key_act, action)
-        new_state, info = env_lib.step(key_env, state, value, env_params)
-        x_next = spaces.discretize_observation(env_lib.observe(new_state, env_params), env_params)
+        pos = world.position(state)
+        x_next, new_state, info = world.step(jax.random.fold_in(key, t), state, action, world_params)
         stats = step_surprises_from_tables(tables, x, action, x_next, meu, params)
         out = Trace(
-            pos=state.pos, pos_next=new_state.pos, x=x, x_next=x_next, action=action,
-            action_value=value, bumped=info.bumped & active, utility=stats.utility, meu=meu,
+            pos=pos, pos_next=world.position(new_state), x=x, x_next=x_next, action=action,
+            action_value=info.action_value, bumped=info.bumped & active, utility=stats.utility, meu=meu,
             c_u=stats.c_u, ip_hv=stats.ip_hv, hv_prob=tables.hv[x[0], x[1], x[2], x[3]],
             c_s=stats.c_s, s=stats.s, p_value=stats.p_value,
             reject=stats.reject & active, latent=stats.latent & active, active=active,
-            reached=new_state.done, p_obs=stats.p_obs, p_u_obs=stats.p_u_obs,
+            reached=info.done, p_obs=stats.p_obs, p_u_obs=stats.p_u_obs, world_latent=info.latent & active,
         )
-        return new_state, out
+        return (x_next, new_state), out
 
-    _, trace = jax.lax.scan(body, state0, jnp.arange(t_max))
+    _, trace = jax.lax.scan(body, (x0, state0), jnp.arange(t_max))
     return trace

@@ -1,6 +1,6 @@
 """Model-world runs (``env.kind=model_world``) scored against the known truth (SPEC §7).
 
-In the model world (``engine/world.py``) the next observation is sampled from a known DDN, the
+In the model world (``engine/worlds/model_world.py``) the next observation is sampled from a known DDN, the
 world's truth, with an injected binary latent L (``world.*``): its children (= parents) and its
 table ``P(L=1 | x_t)`` are known, and with ``world.effect = 0`` there is no latent at all. The detour
 claims (bumps, the fence, {BT, D}) do not apply there; instead :func:`evaluate` scores how well the
@@ -61,7 +61,7 @@ class WorldTruth(NamedTuple):
 
 
 def from_world(world, alpha: float) -> WorldTruth:
-    """The :class:`WorldTruth` of an :class:`acslwl_jax.engine.world.WorldParams`."""
+    """The :class:`WorldTruth` of an :class:`acslwl_jax.engine.worlds.model_world.WorldParams`."""
     truth = world.truth
     return WorldTruth(np.asarray(truth.children, bool), np.asarray(truth.hv, np.float64), float(alpha))
 

@@ -34,24 +34,26 @@ exactly); with ``world.effect > 0`` a latent is injected:
 * ``effect = 0`` (or ``latent_rate = 0``, or no children) means no latent: the truth *is* the
   prior (``hv = 0``, both masks False).
 
-:func:`world_rollout` is the drop-in replacement of :func:`acslwl_jax.engine.rollout.rollout`: same
-:class:`~acslwl_jax.engine.rollout.Trace`, same surprise statistics (``rollout.step_surprises`` under the
-agent's own model), the same masking. There are no positions: ``pos = pos_next = 0``,
-``bumped = False``; ``action_value`` is drawn inside the chosen categories as in the detour rollout
-(for the record only). The episode ends (``reached``) when the sampled observation has ``D' = 0``
-and ``TVF' = 1`` (the target in view at the closest depth); later steps are masked
-(``active = False``) and keep the observation unchanged.
+:class:`ModelWorld` is a :mod:`world <acslwl_jax.engine.worlds>`: the rollout
+(:func:`acslwl_jax.engine.rollout.rollout`) runs the agent in it exactly as in the detour (the same
+policy, the same surprise statistics under the agent's own model, the same masking). There are no
+positions (``pos = pos_next = 0``) and no bumps; ``action_value`` is drawn inside the chosen
+categories as in the detour (for the record only). The episode ends (``reached``) when the sampled
+observation has ``D' = 0`` and ``TVF' = 1`` (the target in view at the closest depth); later steps
+are masked (``active = False``) and keep the observation unchanged.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from acslwl_jax.engine import rollout as rollout_lib
+from acslwl_jax.engine.worlds import detour
+from acslwl_jax.engine.worlds.protocol import StepInfo
 from acslwl_jax.model import ddn as ddn_lib
 from acslwl_jax.model import detection, spaces, surprise, utility
 from acslwl_jax.model import env as env_lib
@@ -205,8 +207,7 @@ def start_observation(env_params: env_lib.EnvParams | None = None) -> Array:
     (0 and 0 for the default geometry).
     """
     env_params = env_lib.EnvParams() if env_params is None else env_params
-    state = env_lib.reset(jax.random.PRNGKey(0), env_params)
-    x = spaces.discretize_observation(env_lib.observe(state, env_params), env_params)
+    x, _ = detour.DETOUR.reset(jax.random.PRNGKey(0), env_params)
     return jnp.asarray(x, jnp.int32)
 
 
@@ -240,7 +241,7 @@ def world_from_settings(effect: float, parents=("BT", "D"), children=("BT", "D")
 
 
 # --------------------------------------------------------------------------------------------
-# Rollout (jit / vmap-able)
+# The world (jit / vmap-able)
 # --------------------------------------------------------------------------------------------
 
 
@@ -265,75 +266,48 @@ def sample_transition(key: Array, truth: ddn_lib.DDN, x: Array, action: Array):
     return jnp.stack(x_next).astype(jnp.int32), latent
 
 
-def world_rollout_with_latent(key: Array, model: ddn_lib.DDN, world: WorldParams,
-                              params: rollout_lib.RolloutParams, t_max: int, *,
-                              episodic: bool = True, policy: ddn_lib.Policy | None = None):
-    """:func:`world_rollout` that also returns the true latent of every step.
+@dataclasses.dataclass(frozen=True)
+class ModelWorld:
+    """The model world as a :mod:`world <acslwl_jax.engine.worlds>`; ``params`` is :class:`WorldParams`,
+    ``state`` a :class:`WorldState`. ``episodic=False`` never ends an episode (every step active: a
+    fixed number of steps, for checks of the pooled statistic that must not depend on a stopping rule).
 
-    Returns:
-      ``(trace, latent_L)``: the :class:`~acslwl_jax.engine.rollout.Trace` and bool[t_max], the sampled
-      L_t at active steps (False after the episode ended).
+    A step (keys ``key_act, key_world = split(key)``) draws the continuous action inside the chosen
+    categories (``spaces.action_to_continuous``, for the record only), samples L_t and x_{t+1} from
+    ``params.truth`` (:func:`sample_transition`) and ends the episode at ``D' = 0`` and ``TVF' = 1``;
+    after the end x stays and L is False.
     """
-    truth = world.truth
-    x0 = jnp.asarray(world.start_x, jnp.int32)
-    done0 = jnp.zeros((), bool)
-    dtype = jnp.result_type(float)
-    tables = ddn_lib.step_tables(model, params.utility)  # the model is fixed during the epoch
-    if policy is None:
-        policy = ddn_lib.policy_table(tables, params.utility)
 
-    def body(carry, t):
-        x, done = carry
-        key_act, key_world = jax.random.split(jax.random.fold_in(key, t))
-        active = jnp.logical_not(done)
-        action, meu = ddn_lib.lookup(policy, x)
+    episodic: bool = True
+
+    def reset(self, key: Array, params: WorldParams) -> tuple[Array, WorldState]:
+        """``(start_x, state)``: the episode starts at ``params.start_x``."""
+        del key
+        x0 = jnp.asarray(params.start_x, jnp.int32)
+        return x0, WorldState(x0, jnp.zeros((), bool))
+
+    def step(self, key: Array, state: WorldState, action: Array, params: WorldParams):
+        """``(x_next int32[4], state, StepInfo)``; a no-op once the episode ended."""
+        key_act, key_world = jax.random.split(key)
+        active = jnp.logical_not(state.done)
         value = spaces.action_to_continuous(key_act, action)
-        sampled, latent = sample_transition(key_world, truth, x, action)
-        x_next = jnp.where(active, sampled, x)
-        reached = active & (x_next[0] == 0) & (x_next[3] == 1) & episodic
-        new_done = done | reached
-        stats = rollout_lib.step_surprises_from_tables(tables, x, action, x_next, meu, params)
-        zeros2 = jnp.zeros((2,), dtype)
-        out = rollout_lib.Trace(
-            pos=zeros2, pos_next=zeros2, x=x, x_next=x_next, action=action,
-            action_value=value, bumped=jnp.zeros((), bool), utility=stats.utility, meu=meu,
-            c_u=stats.c_u, ip_hv=stats.ip_hv, hv_prob=tables.hv[x[0], x[1], x[2], x[3]],
-            c_s=stats.c_s, s=stats.s, p_value=stats.p_value,
-            reject=stats.reject & active, latent=stats.latent & active, active=active,
-            reached=new_done, p_obs=stats.p_obs, p_u_obs=stats.p_u_obs,
-        )
-        return (x_next, new_done), (out, latent & active)
+        sampled, latent = sample_transition(key_world, params.truth, state.x, action)
+        x_next = jnp.where(active, sampled, state.x)
+        reached = active & (x_next[0] == 0) & (x_next[3] == 1) & self.episodic
+        done = state.done | reached
+        info = StepInfo(done=done, bumped=jnp.zeros((), bool), action_value=value, latent=latent & active)
+        return x_next, WorldState(x_next, done), info
 
-    _, (trace, latent_l) = jax.lax.scan(body, (x0, done0), jnp.arange(t_max))
-    return trace, latent_l
+    def position(self, state: WorldState) -> Array:
+        """No positions in the model world: float[2] zeros."""
+        return jnp.zeros((2,), jnp.result_type(float))
 
 
-def world_rollout(key: Array, model: ddn_lib.DDN, world: WorldParams,
-                  params: rollout_lib.RolloutParams, t_max: int, *,
-                  episodic: bool = True, policy: ddn_lib.Policy | None = None) -> rollout_lib.Trace:
-    """One epoch of one agent in the model world (drop-in for :func:`acslwl_jax.engine.rollout.rollout`).
+class WorldState(NamedTuple):
+    """What changes every step in the model world."""
 
-    Each step t (key ``fold_in(key, t)``, split into ``key_act, key_world``): x_t from the
-    carried observation (``world.start_x`` at t = 0); the MEU action of the agent's ``model``
-    (its :class:`~acslwl_jax.model.ddn.Policy`, ``policy`` when given); its continuous value
-    (``spaces.action_to_continuous``, for the record only); L_t and x_{t+1} sampled from
-    ``world.truth`` (:func:`sample_transition`); the surprise statistics of the outcome under
-    ``model`` (``rollout.step_surprises_from_tables``). The episode
-    ends when ``D' = 0`` and ``TVF' = 1``; later steps are masked and keep x.
-
-    Args:
-      key: PRNG key of this (seed, epoch).
-      model: the agent's DDN (fixed during the epoch).
-      world: :class:`WorldParams`.
-      params: rollout parameters (``params.env`` is not used).
-      t_max: static number of steps.
-      episodic: static; False never ends the episode (every step active: a fixed number of
-        steps, for checks of the pooled statistic that must not depend on a stopping rule).
-    Returns:
-      the epoch's :class:`~acslwl_jax.engine.rollout.Trace` (leading axis t_max); ``pos``,
-      ``pos_next`` are zeros and ``bumped`` is False.
-    """
-    return world_rollout_with_latent(key, model, world, params, t_max, episodic=episodic, policy=policy)[0]
+    x: Array  # int32[4]: the current observation
+    done: Array  # bool: the episode has ended
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,0 +1,425 @@
+"""One seed's epoch of phase 2: MEU interaction, detection, XM structure and EM (SPEC §6).
+
+One seed's epoch is a pure function (:func:`epoch_step`); every seed's randomness comes from
+``fold_in(PRNGKey(experiment.seed), global_seed_index)``, then ``fold_in(., epoch)``, so its
+results do not depend on which seeds share its batch.
+
+Per seed and epoch e:
+
+1. roll out one epoch with the current model (``rollout.rollout``);
+2. latent events and the related variables of the epoch (``detection``);
+3. the first epoch whose latent events relate at least one variable switches the hidden variable on
+   with the XM structure (parents = children = related variables; §5.1.4); the structure is then
+   kept (the paper's step "repeat (a) and (b), skipping (b.i)");
+4. while the HV is on, EM re-estimates its CPTs from the prior on the data of ``em.data``
+   (``epoch``: this epoch; ``cumulative``: every epoch so far, a buffer of ``t_max * max_epochs``
+   transitions per seed; ``posterior``: this epoch, with the previous fits' counts in the prior);
+5. a seed **converges** (``experiment.stop``, SPEC §6) when, after a fit made with the HV already
+   on, ``stable`` (default): the MEU action of every state visited in this or the previous epoch is
+   the same under both fits **and** the visit-weighted mean TV distance between the two fits over
+   the columns visited in either epoch (``em.visited_tv(..., either=True)``) is below
+   ``experiment.epoch_tol``; ``policy``: the first condition alone; ``visited_tv``: the TV over the
+   columns visited in both epochs alone (it leaves out an action tried for the first time);
+   ``max_change``: the largest CPT entry change is below ``epoch_tol``. A converged seed's later
+   epochs are still simulated in lock-step with its final model but marked inactive and change
+   nothing; a seed that reaches ``max_epochs`` without converging is *not converged*.
+
+Batched (:func:`acslwl_jax.engine.batching.make_batched_epoch`), steps 1-3 run for every seed in
+blocks of ``batching.LANES``; step 4 runs only for the seeds that fit this epoch, gathered into
+blocks, and writes their new model and policy (``ddn.Policy``, the MEU decision of every state,
+looked up by the next rollout) back in place; step 5 is elementwise. Every seed gets the bits of
+the per-seed definition :func:`epoch_step` (tested). The host loop over chunks and epochs is
+:func:`acslwl_jax.engine.experiment.run_phase2`.
+
+The no-fence control (``experiment.control = no_fence``, claim 0 of SPEC §7) plays epoch 0 of the
+same seeds (same keys) with ``env.barrier = false``: the same compiled epoch with other numeric
+parameters, so it costs one epoch and no compilation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from acslwl_jax.engine import rollout, summary, worlds
+from acslwl_jax.engine.worlds import model_world
+from acslwl_jax.model import ddn as ddn_lib
+from acslwl_jax.model import detection, em, planning, utility
+from acslwl_jax.types import Array
+from acslwl_jax.vocab import N_SA, OBS_CARDS
+
+
+@dataclasses.dataclass(frozen=True)
+class Static:
+    """Everything that sets a shape or selects code: fixed before tracing."""
+
+    t_max: int
+    max_epochs: int
+    test: str
+    min_rejections: int
+    em_method: str
+    em_init: str
+    em_max_iters: int
+    em_update_hv0: bool
+    em_data: str
+    em_steps: int
+    em_learning_rate: float
+    env_kind: str = "detour"  # detour | model_world (observations sampled from a known DDN)
+    em_hv_estimator: str = "map"  # map | mle (SPEC §5)
+    stop: str = "stable"  # stable | policy | visited_tv | max_change (SPEC §6)
+    em_tying: str = "none"  # none | shared | hierarchical (SPEC §5, em.tying)
+    em_tie_steps: int = 30  # L-BFGS iterations of a tied M-step (em.tie_steps)
+    horizon: int = 1  # planning horizon H of every policy table (agent.horizon; 1 = MEU)
+
+    @property
+    def n_data(self) -> int:
+        """Transitions in the EM buffer: ``t_max * max_epochs`` for cumulative, else ``t_max``."""
+        return self.t_max * (self.max_epochs if self.em_data == "cumulative" else 1)
+
+
+class PhaseParams(NamedTuple):
+    """Numeric parameters of phase 2 (a pytree)."""
+
+    rollout: rollout.RolloutParams
+    em: em.EMParams
+    epoch_tol: Array
+    world: model_world.WorldParams  # the model world (built for every kind, so the pytree is the same)
+    gamma: Array = 0.9  # float: discount of the planning backups (agent.gamma; unused when horizon = 1)
+
+
+class SeedCarry(NamedTuple):
+    """What one seed carries from epoch to epoch.
+
+    EM's prior (the initial DDN) is not part of it: it never changes, so it is an argument of the
+    epoch, shared by all seeds (one copy) or given per seed (``priors_per_seed``).
+    """
+
+    model: ddn_lib.DDN  # the current DDN
+    policy: ddn_lib.Policy  # the decision of every state under ``model`` (the next epoch's policy)
+    hv_on: Array  # bool: the hidden variable has been added
+    detect_epoch: Array  # int32: epoch whose detection added the HV (-1: none yet)
+    related: Array  # bool[4]: the HV's parents = children (XM)
+    stopped: Array  # bool: CPTs converged between epochs; later epochs change nothing
+    data: em.Transitions  # EM data buffer (n_data transitions)
+    stop_epoch: Array  # int32: epoch at whose end the seed stopped (-1: not stopped)
+    visits: em.Visits  # visit counts of the last epoch played (visited_tv, policy)
+    counts: em.Counts | None  # em.data=posterior: the previous fits' weighted counts (else None)
+    em_visits: Array  # float[5, 11, 2, 2]: transitions per state x_t in the data of the last fit
+
+
+class EpochSummary(NamedTuple):
+    """One row per (seed, epoch); every field a scalar or a short vector per seed."""
+
+    epoch_active: Array  # bool: the seed was still learning at the start of this epoch
+    hv_active: Array  # bool: the epoch was played with the HV in the model
+    steps: Array  # int32: executed steps
+    reached: Array  # bool: target reached
+    bumps: Array  # int32: BarrierImpact activations
+    right_share: Array  # float: share of executed steps with Step Aside to the right (SA > 5)
+    aside_share: Array  # float: share of executed steps with any Step Aside (SA != 5)
+    mean_forward: Array  # float: mean SF category
+    n_latent: Array  # int32: latent events
+    first_latent_step: Array  # int32: step of the first latent event (-1: none)
+    detected: Array  # bool: at least one latent event
+    related: Array  # bool[4]: variables related at this epoch's latent events
+    reject_at_latent: Array  # int32[4]: per-step rejections at latent events
+    pooled_z: Array  # float[4]: pooled statistic over the latent events
+    n_reject: Array  # int32[4]: per-step rejections at all executed steps
+    mean_cs: Array  # float[4]: mean C_S over executed steps
+    mean_abs_cu: Array  # float: mean |C_U| over executed steps
+    mean_cu: Array  # float: mean C_U over executed steps
+    hv_added: Array  # bool: the HV was switched on at the end of this epoch
+    em_ran: Array  # bool: EM ran at the end of this epoch
+    em_iterations: Array  # int32
+    em_loglik: Array  # float: final weighted complete-data log-likelihood
+    em_marginal_loglik: Array  # float: weighted marginal log-likelihood (HV summed out)
+    cpt_change: Array  # float: largest CPT change made at the end of this epoch
+    stopped: Array  # bool: the seed stopped learning at the end of this epoch (or before)
+    visited_tv: Array  # float: em.visited_tv of this epoch's fit against the previous (-1: no fit)
+    policy_change: Array  # float: share of states visited in this/previous epoch whose MEU action changed (-1: no fit)
+    stop_metric: Array  # float: the metric of experiment.stop (-1: no fit)
+    fence_steps: Array  # int32: executed steps with the agent still left of the fence (x < fence x)
+    reject_share: Array  # float[5]: share of executed steps whose test rejects (D, HA, BT, TVF, |C_U|)
+    n_impossible: Array  # int32[5]: executed steps whose outcome had model probability 0 (before floors)
+    cs_median: Array  # float[5]: median C_S (|C_U|) over executed steps with a possible outcome
+    cs_trimmed: Array  # float[5]: 10 % trimmed mean of the same
+    visited_tv_either: Array  # float: em.visited_tv(either=True) of this epoch's fit against the previous (-1: no fit)
+    surprisal: Array  # float[5]: mean -log p of the observed outcome over executed steps with p > 0 (SPEC §7)
+
+
+#: Integer type of the categories (at most 11) held in the cumulative EM buffer: 18 B instead of 40 B
+#: of a transition's x, x' and action (widened back to int32 before EM reads them).
+BUFFER_INT = jnp.int8
+
+
+def empty_transitions(n: int) -> em.Transitions:
+    """An all-invalid EM data buffer of n transitions (categories as :data:`BUFFER_INT`)."""
+    return em.Transitions(
+        x=jnp.zeros((n, 4), BUFFER_INT), x_next=jnp.zeros((n, 4), BUFFER_INT),
+        action=jnp.zeros((n, 2), BUFFER_INT), ip_hv=jnp.zeros((n,), float),
+        utility=jnp.zeros((n,), float), valid=jnp.zeros((n,), bool), first=jnp.zeros((n,), bool),
+    )
+
+
+def trace_transitions(trace: rollout.Trace) -> em.Transitions:
+    """The EM data of one epoch's trace (T transitions, first one flagged)."""
+    first = jnp.zeros(trace.active.shape, bool).at[0].set(True)
+    return em.Transitions(trace.x, trace.x_next, trace.action, trace.ip_hv, trace.utility,
+                          trace.active, first)
+
+
+def policy_of(model: ddn_lib.DDN, params: PhaseParams, static: Static) -> ddn_lib.Policy:
+    """The policy table of a model: MEU (``static.horizon = 1``) or ``static.horizon`` finite-horizon
+    backups with discount ``params.gamma`` (:func:`acslwl_jax.model.planning.policy_of`, SPEC §5)."""
+    return planning.policy_of(model, params.rollout.utility, static.horizon, params.gamma)
+
+
+def init_carry(prior: ddn_lib.DDN, static: Static, w: utility.Utility = utility.PAPER_UTILITY,
+               policy: ddn_lib.Policy | None = None) -> SeedCarry:
+    """The carry of one seed before its first epoch: the model is ``prior``, its policy ``policy``
+    (:func:`policy_of`; the caller computes it, once for all seeds when they share the prior), or
+    without one the MEU policy under the utility weights ``w`` (only with ``static.horizon = 1``)."""
+    dtype = prior.hv.dtype
+    visits = em.visit_counts(empty_transitions(1), dtype)
+    counts = em.zero_counts(dtype) if static.em_data == "posterior" else None
+    if policy is None and static.horizon != 1:
+        raise ValueError("init_carry needs the policy of the prior when agent.horizon > 1 (experiment.policy_of)")
+    policy = ddn_lib.policy_of(prior, w) if policy is None else policy
+    return SeedCarry(prior, policy, jnp.array(False), jnp.array(-1, jnp.int32), jnp.zeros(4, bool),
+                     jnp.array(False), empty_transitions(static.n_data), jnp.array(-1, jnp.int32),
+                     visits, counts, jnp.zeros(OBS_CARDS, dtype))
+
+
+def policy_actions(policy: ddn_lib.Policy) -> Array:
+    """MEU action (flat index sf * 11 + sa) of every state x_t of a :class:`~acslwl_jax.model.ddn.Policy`.
+    int32[5, 11, 2, 2]."""
+    return policy.action[..., 0] * N_SA + policy.action[..., 1]
+
+
+def policy_change(new: ddn_lib.Policy, old: ddn_lib.Policy, visited: Array) -> Array:
+    """Share of the ``visited`` states (bool[5, 11, 2, 2]) whose MEU action differs between two policies."""
+    changed = (policy_actions(new) != policy_actions(old)) & visited
+    return jnp.sum(changed) / jnp.maximum(jnp.sum(visited), 1)
+
+
+class Pending(NamedTuple):
+    """One seed's epoch after the rollout and before EM (:func:`observe_epoch`)."""
+
+    key_em: Array  # PRNG key of this epoch's fit
+    learning: Array  # bool: the seed had not stopped at the start of the epoch
+    add: Array  # bool: this epoch adds the HV
+    hv_on: Array  # bool: the HV is on after this epoch's structure step
+    mask: Array  # bool[4]: the HV's parents = children (XM)
+    run_em: Array  # bool: EM runs at the end of this epoch (learning and HV on)
+    new: em.Transitions  # this epoch's transitions (t_max)
+    visits: em.Visits  # visit counts of this epoch's transitions
+
+
+class FitOutcome(NamedTuple):
+    """What EM at the end of an epoch gives one seed (:func:`fit_epoch`; :func:`no_fit` without EM)."""
+
+    model: ddn_lib.DDN  # the fitted DDN (the current one without EM)
+    policy: ddn_lib.Policy  # its MEU decisions
+    iterations: Array  # int32: EM iterations (0 without EM)
+    loglik: Array  # float: final weighted complete-data log-likelihood (0 without EM)
+    marginal_loglik: Array  # float: weighted marginal log-likelihood (0 without EM)
+    change: Array  # float: largest CPT change (0 without EM)
+    visited_tv: Array  # float: em.visited_tv against the current model (-1 without EM)
+    policy_change: Array  # float: share of visited states whose MEU action changed (-1 without EM)
+    counts: em.Counts | None  # em.data=posterior: the counts with this fit's joined
+    em_visits: Array  # float[5, 11, 2, 2]: transitions per state x_t in the data of the last fit
+    visited_tv_either: Array  # float: em.visited_tv(either=True) against the current model (-1 without EM)
+
+
+def world_of(static: Static, params: PhaseParams):
+    """The world of ``static.env_kind`` and its parameters: ``(world, world_params)``."""
+    if static.env_kind == "model_world":
+        return worlds.world_of("model_world"), params.world
+    return worlds.world_of(static.env_kind), params.rollout.env
+
+
+def observe_epoch(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, static: Static):
+    """Steps 1-3 of one seed's epoch: rollout with the carried policy, detection, structure, EM data.
+
+    Returns:
+      ``(trace, stats, pending)``: the epoch's trace, its summary columns (a dict of scalars and
+      short vectors) and the :class:`Pending` state that :func:`fit_epoch` and
+      :func:`finish_epoch` take.
+    """
+    key_epoch = jax.random.fold_in(key, epoch)
+    key_roll, key_em = jax.random.split(key_epoch)
+    world, world_params = world_of(static, params)
+    trace = rollout.rollout(key_roll, world, world_params, carry.model, params.rollout, static.t_max, carry.policy)
+    related = detection.related_variables(trace.reject, trace.s, trace.latent, params.rollout.alpha,
+                                          test=static.test, min_rejections=static.min_rejections,
+                                          pooled_critical=params.rollout.pooled_critical)
+    fence_x = jnp.mean(params.rollout.env.spike_centres[:, 0])
+    stats = summary.summarise(trace, related, params.rollout.alpha, fence_x)
+    learning = ~carry.stopped
+
+    # Structure (§5.1.4): the first epoch whose latent events relate a variable adds the HV.
+    add = learning & ~carry.hv_on & jnp.any(related)
+    hv_on = carry.hv_on | add
+    mask = jnp.where(add, related, carry.related)
+
+    new = trace_transitions(trace)
+    visits = em.visit_counts(new, carry.model.hv.dtype)
+    pending = Pending(key_em, learning, add, hv_on, mask, learning & hv_on, new, visits)
+    return trace, stats, pending
+
+
+def epoch_data(buffer: em.Transitions, new: em.Transitions, epoch: Array, static: Static) -> em.Transitions:
+    """EM's data after an epoch (``em.data``): this epoch's ``new`` transitions (``epoch``,
+    ``posterior``), or the ``cumulative`` buffer of every epoch so far (``new`` written at
+    ``epoch * t_max``). Leaves [n_data, ...]."""
+    if static.em_data != "cumulative":
+        return new
+    start = epoch * static.t_max
+    return jax.tree.map(lambda buf, d: jax.lax.dynamic_update_slice_in_dim(buf, d.astype(buf.dtype), start, 0),
+                        buffer, new)
+
+
+def widen(data: em.Transitions) -> em.Transitions:
+    """EM data with int32 categories (the buffer stores them as :data:`BUFFER_INT`)."""
+    return data._replace(x=data.x.astype(jnp.int32), x_next=data.x_next.astype(jnp.int32),
+                         action=data.action.astype(jnp.int32))
+
+
+def fit_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, prior: ddn_lib.DDN,
+              params: PhaseParams, static: Static) -> FitOutcome:
+    """Step 4 of one seed's epoch, as if EM runs: EM from ``prior`` on ``data`` (:func:`epoch_data`),
+    the new policy, and the convergence metrics against the current model (SPEC §5-§6)."""
+    mask = pending.mask
+    data = widen(data)
+    fitted, result = em.fit(pending.key_em, prior, data, mask, mask, params.em, method=static.em_method,
+                            init=static.em_init, max_iters=static.em_max_iters,
+                            update_hv0=static.em_update_hv0, steps=static.em_steps,
+                            learning_rate=static.em_learning_rate, track_objective=False,
+                            extra=carry.counts, hv_estimator=static.em_hv_estimator,
+                            tying=static.em_tying, tie_steps=static.em_tie_steps)
+    dtype = fitted.hv.dtype
+    counts = carry.counts
+    fit_visits = em.visit_counts(data, dtype).hv  # the states the fit saw (claim 3)
+    if static.em_data == "posterior":
+        # This fit's counts under its final imputation join the prior of the next fit.
+        weights = em.transition_weights(data.utility, data.valid, data.first).astype(dtype)
+        fit_counts = em.sufficient_counts(data, weights, result.hv_assign, dtype)
+        counts = jax.tree.map(lambda c, f: c + f, carry.counts, fit_counts)
+        fit_visits = fit_visits + carry.counts.hv_total
+    policy = policy_of(fitted, params, static)
+    metrics = convergence_metrics(fitted, policy, carry.model, carry.policy, carry.visits, pending.visits)
+    return FitOutcome(
+        model=fitted, policy=policy, iterations=result.iterations.astype(jnp.int32),
+        loglik=result.final_loglik, marginal_loglik=result.marginal_loglik,
+        change=metrics["change"], visited_tv=metrics["visited_tv"], policy_change=metrics["policy_change"],
+        counts=counts, em_visits=fit_visits, visited_tv_either=metrics["visited_tv_either"],
+    )
+
+
+def convergence_metrics(new: ddn_lib.DDN, new_policy: ddn_lib.Policy, old: ddn_lib.DDN,
+                        old_policy: ddn_lib.Policy, visits_prev: em.Visits, visits_now: em.Visits) -> dict:
+    """The metrics of ``experiment.stop`` between two fits (SPEC §6), as float scalars.
+
+    ``change``: the largest CPT entry change (``em.max_parameter_change``); ``visited_tv`` /
+    ``visited_tv_either``: the visit-weighted TV over the columns visited in both / either of the two
+    epochs (``em.visited_tv``); ``policy_change``: the share of the states visited in either epoch whose
+    MEU action differs between the two policies (:func:`policy_change`).
+
+    Args:
+      new, new_policy: this epoch's fit and its MEU decisions; old, old_policy: the previous ones.
+      visits_prev, visits_now: :class:`~acslwl_jax.model.em.Visits` of the previous epoch and this one.
+    """
+    visited_states = (visits_prev.hv > 0) | (visits_now.hv > 0)
+    return dict(change=em.max_parameter_change(new, old),
+                visited_tv=em.visited_tv(new, old, visits_prev, visits_now),
+                visited_tv_either=em.visited_tv(new, old, visits_prev, visits_now, either=True),
+                policy_change=policy_change(new_policy, old_policy, visited_states).astype(new.hv.dtype))
+
+
+def stop_rule(stop: str, metrics, epoch_tol) -> tuple[Array, Array]:
+    """``(metric, converged)`` of the ``experiment.stop`` rule ``stop`` on :func:`convergence_metrics`
+    (a dict or a :class:`FitOutcome`; SPEC §6):
+
+    * ``stable`` (default): ``policy_change == 0`` **and** ``visited_tv_either < epoch_tol`` (metric: the TV);
+    * ``policy``: ``policy_change == 0`` (metric: policy_change);
+    * ``visited_tv``: ``visited_tv < epoch_tol``; ``max_change``: ``change < epoch_tol``.
+    """
+    get = metrics.get if isinstance(metrics, dict) else lambda k: getattr(metrics, k)
+    if stop == "stable":
+        return get("visited_tv_either"), (get("policy_change") <= 0.0) & (get("visited_tv_either") < epoch_tol)
+    if stop == "visited_tv":
+        return get("visited_tv"), get("visited_tv") < epoch_tol
+    if stop == "max_change":
+        return get("change"), get("change") < epoch_tol
+    if stop == "policy":
+        return get("policy_change"), get("policy_change") <= 0.0
+    raise ValueError(f"experiment.stop must be stable, policy, visited_tv or max_change, got {stop!r}")
+
+
+def no_fit(carry: SeedCarry) -> FitOutcome:
+    """The :class:`FitOutcome` of a seed without EM this epoch: nothing changes."""
+    dtype = carry.model.hv.dtype
+    zero = jnp.zeros((), dtype)
+    return FitOutcome(carry.model, carry.policy, jnp.zeros((), jnp.int32), zero, zero, zero,
+                      jnp.full((), -1.0, dtype), jnp.full((), -1.0, dtype), carry.counts, carry.em_visits,
+                      jnp.full((), -1.0, dtype))
+
+
+def finish_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, fit: FitOutcome, stats: dict,
+                 epoch: Array, params: PhaseParams, static: Static):
+    """Step 5 of one seed's epoch: the stopping rule (SPEC §6), the next carry and the summary row.
+
+    Elementwise selections only (no arithmetic that could round differently under another
+    batching), so the batched epoch applies it with a plain ``vmap``.
+
+    Returns:
+      ``(carry, summary)``: the next :class:`SeedCarry` and the :class:`EpochSummary`.
+    """
+    run_em = pending.run_em
+    metric, converged = stop_rule(static.stop, fit, params.epoch_tol)
+    metric = jnp.where(run_em, metric, -1.0)
+    # A seed stops after a fit made with the HV already on (the first fit compares with no HV).
+    stop_now = pending.learning & carry.hv_on & run_em & converged
+    stopped = carry.stopped | stop_now
+
+    row = EpochSummary(
+        epoch_active=pending.learning, hv_active=carry.hv_on, hv_added=pending.add, em_ran=run_em,
+        em_iterations=fit.iterations, em_loglik=fit.loglik, em_marginal_loglik=fit.marginal_loglik,
+        cpt_change=fit.change, stopped=stopped, visited_tv=fit.visited_tv, policy_change=fit.policy_change,
+        stop_metric=metric, visited_tv_either=fit.visited_tv_either, **stats,
+    )
+    new_carry = SeedCarry(fit.model, fit.policy, pending.hv_on,
+                          jnp.where(pending.add, epoch, carry.detect_epoch).astype(jnp.int32), pending.mask,
+                          stopped, data if static.em_data == "cumulative" else carry.data,
+                          jnp.where(stop_now, epoch, carry.stop_epoch).astype(jnp.int32), pending.visits,
+                          fit.counts, fit.em_visits)
+    return new_carry, row
+
+
+def epoch_step(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, static: Static,
+               prior: ddn_lib.DDN):
+    """One epoch of one seed: rollout, detection, structure, EM, stopping (steps 1-5 above).
+
+    The per-seed definition: EM is computed and selected by ``run_em``. The batched epoch
+    (:func:`make_batched_epoch`) gives every seed the same numbers but runs EM only for the seeds
+    that need it (:func:`compacted`).
+
+    Args:
+      carry: the seed's :class:`SeedCarry`.
+      key: the seed's PRNG key; this epoch uses ``fold_in(key, epoch)``.
+      epoch: int32 scalar epoch index.
+      params: numeric parameters; static: the static configuration.
+      prior: EM's prior, the seed's initial DDN.
+
+    Returns:
+      ``(carry, summary, trace)``: the next carry, an :class:`EpochSummary` and the epoch's trace.
+    """
+    trace, stats, pending = observe_epoch(carry, key, epoch, params, static)
+    data = epoch_data(carry.data, pending.new, epoch, static)
+    fit = jax.tree.map(lambda a, b: jnp.where(pending.run_em, a, b),
+                       fit_epoch(carry, pending, data, prior, params, static), no_fit(carry))
+    new_carry, row = finish_epoch(carry, pending, data, fit, stats, epoch, params, static)
+    return new_carry, row, trace

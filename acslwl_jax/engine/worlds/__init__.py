@@ -1,0 +1,40 @@
+"""The worlds an agent can meet, behind one protocol (gymnax style), and the registry of ``env.kind``.
+
+A world is a frozen (hashable, static) object with three pure methods of ONE agent::
+
+    reset(key, params)                  -> (x_0, state)             x_0: int32[4] observation (D, HA, BT, TVF)
+    step(key, state, action, params)    -> (x_next, state, info)    action: int32[2] categories (SF, SA)
+    position(state)                     -> float[2]                 the agent centre (zeros without positions)
+
+``params`` is the world's numeric pytree (traced), ``state`` what changes every step (a pytree with
+a bool field ``done``), ``info`` a :class:`StepInfo`. A world ends its episode itself (``info.done``) and from then on leaves its state
+unchanged, so a rollout can run every agent for ``t_max`` steps in lock-step and mask the steps
+after the end. The agent (its policy and the surprise of what it observes) is not part of a world:
+:func:`acslwl_jax.engine.rollout.rollout` runs any world with any agent.
+
+=================  ===========================================================  ===================
+``env.kind``       world                                                        params
+=================  ===========================================================  ===================
+``detour``         :class:`~acslwl_jax.engine.worlds.detour.Detour`: the fence   ``EnvParams``
+                   and the restrictors of SPEC §1, observations discretised
+``model_world``    :class:`~acslwl_jax.engine.worlds.model_world.ModelWorld`:   ``WorldParams``
+                   next observations sampled from a known DDN (validity studies)
+=================  ===========================================================  ===================
+"""
+
+from __future__ import annotations
+
+from acslwl_jax.engine.worlds import detour, model_world
+from acslwl_jax.engine.worlds.protocol import StepInfo, World
+
+
+def world_of(kind: str, episodic: bool = True) -> World:
+    """The world of ``env.kind`` (``episodic=False``: the model world never ends an episode)."""
+    if kind == "detour":
+        return detour.DETOUR
+    if kind == "model_world":
+        return model_world.ModelWorld(episodic=episodic)
+    raise ValueError(f"env.kind must be detour or model_world, got {kind!r}")
+
+
+__all__ = ["StepInfo", "World", "detour", "model_world", "world_of"]
