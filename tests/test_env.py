@@ -558,3 +558,26 @@ def test_one_box_only_when_the_boxes_overlap():
     assert not env.make_env_params(spike_gap=0.75).one_box  # touching boxes leave a slit
     assert not env.make_env_params(spike_gap=1.0, agent_side=0.75).one_box
     assert env.make_env_params(spike_gap=2.0, barrier_start=(4.5, 1.5), barrier_end=(4.5, 2.0)).one_box
+
+
+@pytest.mark.parametrize("geometry", [
+    {},  # the paper's vertical fence, 28 spikes
+    {"barrier_start": (1.0, 9.0), "barrier_end": (8.7, 9.0), "spike_gap": 0.37},  # horizontal, gap not in binary
+    {"barrier_start": (4.5, 14.0), "barrier_end": (4.5, 2.3), "spike_gap": 0.61},  # spaced downwards
+])
+def test_closed_form_tactile_distance_equals_the_distance_to_every_spike(geometry):
+    """BT's closed form for a straight fence (env.tactile_distance) equals the minimum over the K spike
+    centres (env.spike_distances) bit for bit, on positions all over and just around the fence."""
+    params = env.make_env_params(**geometry)
+    assert params.fence_axis == (0 if "barrier_start" in geometry and geometry["barrier_start"][1] ==
+                                 geometry["barrier_end"][1] else 1)
+    rng = np.random.default_rng(3)
+    c = np.asarray(params.spike_centres)
+    near = c[rng.integers(0, len(c), 20_000)] + rng.normal(scale=0.4, size=(20_000, 2))
+    pos = np.concatenate([rng.uniform([-1, -1], [11, 16], size=(20_000, 2)), near]).astype(np.float32)
+    closed = jax.jit(jax.vmap(lambda p: env.tactile_distance(p, params)))(pos)
+    every = jax.jit(jax.vmap(lambda p: jnp.min(env.spike_distances(p, params))))(pos)
+    np.testing.assert_array_equal(np.asarray(closed), np.asarray(every))
+    general = dataclasses.replace(params, fence_axis=-1)
+    np.testing.assert_array_equal(np.asarray(jax.jit(jax.vmap(lambda p: env.tactile_distance(p, general)))(pos)),
+                                  np.asarray(every))

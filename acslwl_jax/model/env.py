@@ -54,8 +54,10 @@ __all__ = [
     "observe",
     "reset",
     "spike_boxes",
+    "spike_distances",
     "spike_geometry",
     "step",
+    "tactile_distance",
     "wrap_angle",
 ]
 
@@ -172,6 +174,10 @@ class EnvParams:
     # Static (not a leaf): the spikes' Minkowski boxes overlap, so BarrierImpact tests their union,
     # one box (see fence_is_one_box). Set by make_env_params; True for the paper's world.
     one_box: bool = dataclasses.field(default=True, metadata=dict(static=True))
+    # Static: the axis along which the spike centres are evenly spaced (1: a vertical fence, the
+    # paper's; 0: a horizontal one), so BT's nearest centre is found in closed form
+    # (tactile_distance); -1: any other set of centres (the distance to each of them).
+    fence_axis: int = dataclasses.field(default=1, metadata=dict(static=True))
 
     @property
     def num_spikes(self) -> int:
@@ -230,6 +236,7 @@ def make_env_params(
             raise ValueError(f"{key} must be a finite number > 0, got {value!r}")
     return EnvParams(
         one_box=fence_is_one_box(spikes, spike_gap, agent_side),
+        fence_axis=1 if float(barrier_start[0]) == float(barrier_end[0]) else 0,
         width=_farr(width),
         height=_farr(height),
         target=_farr(target),
@@ -537,6 +544,35 @@ def step(key: Array, state: EnvState, action: Array, params: EnvParams
     return new_state, info
 
 
+def spike_distances(pos: Array, params: EnvParams) -> Array:
+    """``||pos - c_k||_inf`` to every spike centre (float[2] -> float[K]): the general BT distance."""
+    return jnp.max(jnp.abs(pos[None, :] - params.spike_centres), axis=-1)
+
+
+def tactile_distance(pos: Array, params: EnvParams) -> Array:
+    """``min_k ||pos - c_k||_inf``, the distance BT compares with ``tactile_range`` (float[2] -> float[]).
+
+    For a straight fence (``params.fence_axis`` = a, the axis along which the K centres are evenly
+    spaced; every centre has the same coordinate across it) the minimum over k of
+    ``max(|p_across - c_across|, |p_a - c_{k,a}|)`` is ``max(|p_across - c_across|, min_k |p_a - c_{k,a}|)``
+    (max is monotone), and the nearest centre along the fence is the rounded index
+    ``k* = round((p_a - c_{0,a}) / gap)`` or a neighbour: three distances instead of K, the same
+    number bit for bit (every candidate's distance is the one the K-centre minimum takes;
+    ``tests/test_env.py`` checks it against :func:`spike_distances` on random positions).
+    """
+    c = params.spike_centres
+    k_count = c.shape[-2]
+    if params.fence_axis < 0 or k_count < 2:
+        return jnp.min(spike_distances(pos, params))
+    a = params.fence_axis
+    across = jnp.abs(pos[1 - a] - c[0, 1 - a])
+    gap = c[1, a] - c[0, a]
+    k = jnp.round((pos[a] - c[0, a]) / gap).astype(jnp.int32)
+    cand = jnp.clip(k + jnp.arange(-1, 2), 0, k_count - 1)
+    along = jnp.min(jnp.abs(pos[a] - c[cand, a]))
+    return jnp.maximum(across, along)
+
+
 def observe(state: EnvState, params: EnvParams) -> Observation:
     """Observations of the true state (SPEC §1, "Observations"; paper §3.3).
 
@@ -557,8 +593,7 @@ def observe(state: EnvState, params: EnvParams) -> Observation:
     delta = params.target - pos
     depth = _norm2(delta)
     heading = wrap_angle(jnp.arctan2(delta[1], delta[0]) - params.orientation)
-    cheb = jnp.max(jnp.abs(pos[None, :] - params.spike_centres), axis=-1)  # (K,)
-    tactile = (params.barrier > 0.5) & (jnp.min(cheb) <= params.tactile_range)
+    tactile = (params.barrier > 0.5) & (tactile_distance(pos, params) <= params.tactile_range)
     visual = (depth <= params.visual_range) & (jnp.abs(heading) <= 0.5 * math.pi)
     return Observation(
         depth=depth,
