@@ -560,6 +560,9 @@ def expected_utility(model: DDN, x, w: _u.Utility = _u.PAPER_UTILITY) -> Array:
 def argmax_action(eu) -> tuple:
     """MEU decision from an EU table: ``a* = argmax EU``, ties to the lowest flat index sf*11+sa.
 
+    Computed as the maximum, then the lowest index holding it (two plain reductions; the same
+    result as ``jnp.argmax``, whose index-carrying reduction XLA:CPU does not vectorise).
+
     Args:
       eu: float[..., 5, 11], ``EU[sf, sa]``.
     Returns:
@@ -567,9 +570,10 @@ def argmax_action(eu) -> tuple:
     """
     eu = jnp.asarray(eu)
     flat = eu.reshape(eu.shape[:-2] + (N_ACTIONS,))
-    idx = jnp.argmax(flat, axis=-1)  # first maximal index
+    meu = jnp.max(flat, axis=-1)
+    index = jnp.arange(N_ACTIONS, dtype=jnp.int32)
+    idx = jnp.min(jnp.where(flat == meu[..., None], index, N_ACTIONS), axis=-1)  # first maximal index
     action = jnp.stack([idx // N_SA, idx % N_SA], axis=-1).astype(jnp.int32)
-    meu = jnp.take_along_axis(flat, idx[..., None], axis=-1)[..., 0]
     return action, meu
 
 
@@ -592,13 +596,16 @@ def eu_table(tables: StepTables, w: _u.Utility = _u.PAPER_UTILITY) -> Array:
     """``EU_1[x_t, a]`` of every state and action, float[5, 11, 2, 2, 5, 11] (d, ha, bt, tvf, sf, sa):
     each row the EU table :func:`expected_utility_from_tables` gives for that x_t (same bits)."""
     # The EU rows of all 220 states at once, by broadcasting over x_t = (d, ha, bt, tvf) the same
-    # elementwise operations, in the same order, as expected_utility_from_tables (same bits).
-    good = (tables.depth[:, None, None, None] + tables.heading[None, :, None, None]
-            + (w.tvf * tables.tvf1)[None, None, None, :])  # [5, 11, 1, 2, 5, 11, 2]
-    p_bt0 = tables.bt0[None, None, :, None]  # [1, 1, 2, 1, 5, 11, 2]
-    eu_h = p_bt0 * good + (1.0 - p_bt0) * w.bump  # [5, 11, 2, 2, 5, 11, 2]
+    # elementwise operations, in the same order, as expected_utility_from_tables (same bits), one
+    # HV value at a time (contiguous slices).
+    def eu_given(h):
+        good = (tables.depth[:, None, None, None, ..., h] + tables.heading[None, :, None, None, ..., h]
+                + (w.tvf * tables.tvf1[..., h])[None, None, None, :])  # [5, 11, 1, 2, 5, 11]
+        p_bt0 = tables.bt0[None, None, :, None, ..., h]  # [1, 1, 2, 1, 5, 11]
+        return p_bt0 * good + (1.0 - p_bt0) * w.bump  # [5, 11, 2, 2, 5, 11]
+
     ph = tables.hv[..., None, None]
-    eu = eu_h[..., 0] * (1.0 - ph) + eu_h[..., 1] * ph
+    eu = eu_given(0) * (1.0 - ph) + eu_given(1) * ph
     return eu - jnp.asarray(w.tables().energy, dtype=eu.dtype)
 
 
