@@ -40,7 +40,7 @@ def main() -> None:
     # A chunk without traced seeds; a fresh jitted epoch (make_batched_epoch is memoised).
     batched = batching.make_batched_epoch(static, with_trace=False, fresh=True)
     keys = batching.seed_keys(cfg.experiment.seed, 0, n)
-    carry = jax.jit(jax.vmap(lambda _: epoch.init_carry(prior, static)))(jnp.arange(n))
+    carry = jax.jit(jax.vmap(lambda _: epoch.init_carry(prior, static, params.rollout)))(jnp.arange(n))
     jax.block_until_ready(carry)
     print("initial carry", rss())
     lowered = batched.lower(carry, keys, jnp.int32(0), params, prior)

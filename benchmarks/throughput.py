@@ -193,7 +193,8 @@ def bench_step(sizes, t_max: int, reps: int, layout_names=None) -> list[dict]:
         keys = batching.seed_keys(0, 0, n)
         models = per_seed(model, n)
         # The engine's step reads the MEU table carried from the last fit: built outside the timing.
-        args = (keys, models) + ((jax.jit(jax.vmap(ddn.policy_of))(models),) if carried else ())
+        args = (keys, models) + ((jax.jit(jax.vmap(lambda m: rollout.agent_of(m, params)))(models),)
+                                 if carried else ())
         for layout in layout_names or layouts():
             if layout == "blocked" and n % lanes:
                 continue
@@ -283,7 +284,7 @@ def bench_pipeline(n_seeds: int, smoke: bool) -> dict:
     cfg = load_config(overrides=over)
     static, params = acslwl_params.phase2_static(cfg), acslwl_params.phase2_params(cfg)
     prior = ddn.paper_prior(cfg.agent.p)
-    carry = jax.jit(jax.vmap(lambda _: epoch.init_carry(prior, static)))(jnp.arange(n_seeds))
+    carry = jax.jit(jax.vmap(lambda _: epoch.init_carry(prior, static, params.rollout)))(jnp.arange(n_seeds))
     keys = batching.seed_keys(cfg.experiment.seed, 0, n_seeds)
     # A fresh jitted epoch (make_batched_epoch is memoised): this row measures the compile.
     batched = batching.make_batched_epoch(static, fresh=True)

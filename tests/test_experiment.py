@@ -143,11 +143,11 @@ def test_batched_epoch_runs_em_only_where_needed_and_equals_the_per_seed_epoch(p
 
         priors = [ddn.paper_prior(float(p)) for p in np.linspace(0.1, 0.3, n)]
         prior_arg = jax.tree.map(lambda *a: jnp.stack(a), *priors)
-        init = jax.jit(jax.vmap(lambda q: epoch.init_carry(q, static)))
+        init = jax.jit(jax.vmap(lambda q: epoch.init_carry(q, static, phase.rollout)))
         carry_a, carry_b = init(prior_arg), init(prior_arg)
     else:
         prior_arg = prior
-        init = jax.jit(jax.vmap(lambda _: epoch.init_carry(prior, static)))
+        init = jax.jit(jax.vmap(lambda _: epoch.init_carry(prior, static, phase.rollout)))
         carry_a, carry_b = init(jnp.arange(n)), init(jnp.arange(n))
     batched = batching.make_batched_epoch(static, prior_per_seed=per_seed)
     step = batching.blocked(lambda c, k, q, e, p: epoch.epoch_step(c, k, e, p, static, q))

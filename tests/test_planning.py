@@ -17,7 +17,7 @@ import pytest
 
 from acslwl_jax import params
 from acslwl_jax.config import ConfigError, load_config
-from acslwl_jax.engine import epoch, experiment
+from acslwl_jax.engine import epoch, experiment, rollout
 from acslwl_jax.model import ddn, em, planning
 from acslwl_jax.model import utility as u
 from acslwl_jax.reference import numpy_reference as ref
@@ -177,7 +177,7 @@ def test_the_policy_after_a_fit_is_the_planned_policy_of_the_fitted_model():
                                  "agent.gamma": 0.8})
     static, phase, _ = params.phase2_inputs(cfg)
     prior = params.paper_prior(cfg)
-    carry = epoch.init_carry(prior, static, W, POLICY(prior, W, 3, 0.8))
+    carry = epoch.init_carry(prior, static, phase.rollout, rollout.agent_of(prior, phase.rollout, POLICY(prior, W, 3, 0.8)))
     r = np.random.default_rng(0)
     n = static.n_data
     x = np.stack([r.integers(1, 4, n), r.integers(0, 11, n), r.integers(0, 2, n), np.zeros(n, int)], 1)
@@ -193,7 +193,7 @@ def test_the_policy_after_a_fit_is_the_planned_policy_of_the_fitted_model():
                                  jnp.array(True), data, visits)
     fit = jax.jit(lambda c, p, d: epoch.fit_epoch(c, p, d, prior, phase, static))(carry, pending, data)
     want = POLICY(fit.model, W, 3, 0.8)
-    np.testing.assert_array_equal(np.asarray(fit.policy.action), np.asarray(want.action))
-    np.testing.assert_allclose(np.asarray(fit.policy.meu), np.asarray(want.meu), rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(fit.agent.policy.action), np.asarray(want.action))
+    np.testing.assert_allclose(np.asarray(fit.agent.policy.meu), np.asarray(want.meu), rtol=1e-6)
     meu_policy = jax.jit(ddn.policy_of)(fit.model)
     assert not np.array_equal(np.asarray(meu_policy.action), np.asarray(want.action))

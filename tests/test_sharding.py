@@ -63,16 +63,16 @@ info = {"n_devices": n_dev, "n_pad": n_pad, "xla_flags": __import__("os").enviro
 def run(fn):
     """run_phase2's epoch loop for one chunk of n_pad seeds, inputs sharded over the mesh."""
     keys = jax.device_put(batching.seed_keys(cfg.experiment.seed, 0, n_pad), seeds)
-    carry = jax.jit(jax.vmap(lambda _: epoch.init_carry(prior, static)))(jnp.arange(n_pad))
-    carry = jax.device_put(carry, seeds)
     params = jax.device_put(acslwl_params.phase2_params(cfg), replicated)
+    carry = jax.jit(jax.vmap(lambda _: epoch.init_carry(prior, static, params.rollout)))(jnp.arange(n_pad))
+    carry = jax.device_put(carry, seeds)
     summaries, traces = [], []
     for e in range(static.max_epochs):
         carry, summary, trace = fn(carry, keys, jnp.asarray(e, jnp.int32), params, prior)
         summaries.append(jax.device_get(jax.tree.map(lambda a: a[:n], summary)))
         traces.append(jax.device_get(jax.tree.map(lambda a: a[:n_traced], trace)))
     stack = lambda xs: jax.tree.map(lambda *a: np.stack(a, axis=1), *xs)  # noqa: E731
-    final = jax.device_get(jax.tree.map(lambda a: a[:n], carry._replace(data=None, policy=None)))
+    final = jax.device_get(jax.tree.map(lambda a: a[:n], carry._replace(data=None, agent=None)))
     batch = experiment.BatchResult(stack(summaries), final, stack(traces), {})
     return tables.seeds_table(batch), summary.steps.sharding
 

@@ -123,11 +123,12 @@ def make_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None = None, *,
 def _build_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None, prior_per_seed: bool,
                          with_trace: bool) -> Callable:
     """A new jitted epoch (:func:`make_batched_epoch`)."""
-    observe = blocked(lambda carry, key, epoch, params: epoch_lib.observe_epoch(carry, key, epoch, params, static))
+    observe = blocked(lambda carry, key, epoch, params: epoch_lib.observe_epoch(carry, key, epoch, params, static,
+                                                                                  full=with_trace))
 
     def fit_one(current, carry, pending, data, prior, params):
         # The seed's current model, policy and counts come from the loop state (see compacted).
-        carry = carry._replace(model=current.model, policy=current.policy, counts=current.counts,
+        carry = carry._replace(model=current.model, agent=current.agent, counts=current.counts,
                                em_visits=current.em_visits)
         return epoch_lib.fit_epoch(carry, pending, data, prior, params, static)
 
@@ -136,7 +137,7 @@ def _build_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None, prior_p
         # The EM buffer is updated in place (the carry is donated), not copied through the blocks.
         data = jax.vmap(lambda buf, new: epoch_lib.epoch_data(buf, new, epoch, static))(carry.data, pending.new)
         default = jax.vmap(epoch_lib.no_fit)(carry)
-        rest = carry._replace(model=None, policy=None, counts=None, em_visits=None, data=None)
+        rest = carry._replace(model=None, agent=None, counts=None, em_visits=None, data=None)
         if prior_per_seed:
             fit = compacted(fit_one, pending.run_em, (rest, pending, data, prior), params, default=default)
         else:

@@ -106,7 +106,7 @@ def _h0_traces(prior: ddn_lib.DDN, params: rollout_lib.RolloutParams, start_x, t
     root = jax.random.PRNGKey(root_seed)
     keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.arange(n, dtype=jnp.uint32))
     world = world_lib.ModelWorld()
-    fn = jax.jit(jax.vmap(lambda k, pol: rollout_lib.rollout(k, world, wp, prior, params, t_max, pol),
+    fn = jax.jit(jax.vmap(lambda k, pol: rollout_lib.rollout(k, world, wp, prior, params, t_max, policy=pol),
                           in_axes=(0, None)))
     trace = fn(keys, policy)
     keep = ("c_u", "ip_hv", "c_s", "s", "active")

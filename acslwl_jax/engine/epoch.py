@@ -47,7 +47,8 @@ import jax.numpy as jnp
 from acslwl_jax.engine import rollout, summary, worlds
 from acslwl_jax.engine.worlds import model_world
 from acslwl_jax.model import ddn as ddn_lib
-from acslwl_jax.model import detection, em, planning, utility
+from acslwl_jax.model import detection, em, planning
+from acslwl_jax.model import tables as tables_lib
 from acslwl_jax.types import Array
 from acslwl_jax.vocab import N_SA, OBS_CARDS
 
@@ -98,7 +99,7 @@ class SeedCarry(NamedTuple):
     """
 
     model: ddn_lib.DDN  # the current DDN
-    policy: ddn_lib.Policy  # the decision of every state under ``model`` (the next epoch's policy)
+    agent: tables_lib.AgentTables  # its MEU decision and surprise tables (what the next epoch looks up)
     hv_on: Array  # bool: the hidden variable has been added
     detect_epoch: Array  # int32: epoch whose detection added the HV (-1: none yet)
     related: Array  # bool[4]: the HV's parents = children (XM)
@@ -177,18 +178,26 @@ def policy_of(model: ddn_lib.DDN, params: PhaseParams, static: Static) -> ddn_li
     return planning.policy_of(model, params.rollout.utility, static.horizon, params.gamma)
 
 
-def init_carry(prior: ddn_lib.DDN, static: Static, w: utility.Utility = utility.PAPER_UTILITY,
-               policy: ddn_lib.Policy | None = None) -> SeedCarry:
-    """The carry of one seed before its first epoch: the model is ``prior``, its policy ``policy``
-    (:func:`policy_of`; the caller computes it, once for all seeds when they share the prior), or
-    without one the MEU policy under the utility weights ``w`` (only with ``static.horizon = 1``)."""
+def agent_of(model: ddn_lib.DDN, params: PhaseParams, static: Static) -> tables_lib.AgentTables:
+    """The agent's tables of a model (:func:`acslwl_jax.engine.rollout.agent_of`) for its policy
+    :func:`policy_of` (MEU, or the planned policy with ``agent.horizon > 1``)."""
+    return rollout.agent_of(model, params.rollout, policy_of(model, params, static))
+
+
+def init_carry(prior: ddn_lib.DDN, static: Static, params: rollout.RolloutParams | None = None,
+               agent: tables_lib.AgentTables | None = None) -> SeedCarry:
+    """The carry of one seed before its first epoch: the model is ``prior``, its tables ``agent``
+    (:func:`agent_of`; the caller builds them, once for all seeds when they share the prior), or
+    without them the MEU tables under the rollout's utility weights and floors ``params`` (only with
+    ``static.horizon = 1``)."""
     dtype = prior.hv.dtype
     visits = em.visit_counts(empty_transitions(1), dtype)
     counts = em.zero_counts(dtype) if static.em_data == "posterior" else None
-    if policy is None and static.horizon != 1:
-        raise ValueError("init_carry needs the policy of the prior when agent.horizon > 1 (experiment.policy_of)")
-    policy = ddn_lib.policy_of(prior, w) if policy is None else policy
-    return SeedCarry(prior, policy, jnp.array(False), jnp.array(-1, jnp.int32), jnp.zeros(4, bool),
+    if agent is None and (static.horizon != 1 or params is None):
+        raise ValueError("init_carry needs the agent tables of the prior (epoch.agent_of) when agent.horizon > 1 "
+                         "or without the rollout parameters")
+    agent = rollout.agent_of(prior, params) if agent is None else agent
+    return SeedCarry(prior, agent, jnp.array(False), jnp.array(-1, jnp.int32), jnp.zeros(4, bool),
                      jnp.array(False), empty_transitions(static.n_data), jnp.array(-1, jnp.int32),
                      visits, counts, jnp.zeros(OBS_CARDS, dtype))
 
@@ -222,7 +231,7 @@ class FitOutcome(NamedTuple):
     """What EM at the end of an epoch gives one seed (:func:`fit_epoch`; :func:`no_fit` without EM)."""
 
     model: ddn_lib.DDN  # the fitted DDN (the current one without EM)
-    policy: ddn_lib.Policy  # its MEU decisions
+    agent: tables_lib.AgentTables  # its MEU decisions and surprise tables
     iterations: Array  # int32: EM iterations (0 without EM)
     loglik: Array  # float: final weighted complete-data log-likelihood (0 without EM)
     marginal_loglik: Array  # float: weighted marginal log-likelihood (0 without EM)
@@ -241,8 +250,12 @@ def world_of(static: Static, params: PhaseParams):
     return worlds.world_of(static.env_kind), params.rollout.env
 
 
-def observe_epoch(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, static: Static):
-    """Steps 1-3 of one seed's epoch: rollout with the carried policy, detection, structure, EM data.
+def observe_epoch(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, static: Static,
+                  full: bool = False):
+    """Steps 1-3 of one seed's epoch: rollout with the carried tables, detection, structure, EM data.
+
+    ``full`` (static): record the positions too (the trace of a traced seed); without it the
+    trace's positions, action values and bumps are zeros (a chunk without traced seeds drops it).
 
     Returns:
       ``(trace, stats, pending)``: the epoch's trace, its summary columns (a dict of scalars and
@@ -252,12 +265,13 @@ def observe_epoch(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParam
     key_epoch = jax.random.fold_in(key, epoch)
     key_roll, key_em = jax.random.split(key_epoch)
     world, world_params = world_of(static, params)
-    trace = rollout.rollout(key_roll, world, world_params, carry.model, params.rollout, static.t_max, carry.policy)
+    fence_x = jnp.mean(params.rollout.env.spike_centres[:, 0])
+    rec = rollout.record(key_roll, world, world_params, carry.agent, static.t_max, fence_x, full)
+    trace = rollout.expand(rec, carry.agent, carry.model, params.rollout)
     related = detection.related_variables(trace.reject, trace.s, trace.latent, params.rollout.alpha,
                                           test=static.test, min_rejections=static.min_rejections,
                                           pooled_critical=params.rollout.pooled_critical)
-    fence_x = jnp.mean(params.rollout.env.spike_centres[:, 0])
-    stats = summary.summarise(trace, related, params.rollout.alpha, fence_x)
+    stats = summary.summarise(trace, rec, related, params.rollout.alpha)
     learning = ~carry.stopped
 
     # Structure (§5.1.4): the first epoch whose latent events relate a variable adds the HV.
@@ -309,10 +323,10 @@ def fit_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, prior: d
         fit_counts = em.sufficient_counts(data, weights, result.hv_assign, dtype)
         counts = jax.tree.map(lambda c, f: c + f, carry.counts, fit_counts)
         fit_visits = fit_visits + carry.counts.hv_total
-    policy = policy_of(fitted, params, static)
-    metrics = convergence_metrics(fitted, policy, carry.model, carry.policy, carry.visits, pending.visits)
+    agent = agent_of(fitted, params, static)
+    metrics = convergence_metrics(fitted, agent.policy, carry.model, carry.agent.policy, carry.visits, pending.visits)
     return FitOutcome(
-        model=fitted, policy=policy, iterations=result.iterations.astype(jnp.int32),
+        model=fitted, agent=agent, iterations=result.iterations.astype(jnp.int32),
         loglik=result.final_loglik, marginal_loglik=result.marginal_loglik,
         change=metrics["change"], visited_tv=metrics["visited_tv"], policy_change=metrics["policy_change"],
         counts=counts, em_visits=fit_visits, visited_tv_either=metrics["visited_tv_either"],
@@ -363,7 +377,7 @@ def no_fit(carry: SeedCarry) -> FitOutcome:
     """The :class:`FitOutcome` of a seed without EM this epoch: nothing changes."""
     dtype = carry.model.hv.dtype
     zero = jnp.zeros((), dtype)
-    return FitOutcome(carry.model, carry.policy, jnp.zeros((), jnp.int32), zero, zero, zero,
+    return FitOutcome(carry.model, carry.agent, jnp.zeros((), jnp.int32), zero, zero, zero,
                       jnp.full((), -1.0, dtype), jnp.full((), -1.0, dtype), carry.counts, carry.em_visits,
                       jnp.full((), -1.0, dtype))
 
@@ -391,7 +405,7 @@ def finish_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, fit: 
         cpt_change=fit.change, stopped=stopped, visited_tv=fit.visited_tv, policy_change=fit.policy_change,
         stop_metric=metric, visited_tv_either=fit.visited_tv_either, **stats,
     )
-    new_carry = SeedCarry(fit.model, fit.policy, pending.hv_on,
+    new_carry = SeedCarry(fit.model, fit.agent, pending.hv_on,
                           jnp.where(pending.add, epoch, carry.detect_epoch).astype(jnp.int32), pending.mask,
                           stopped, data if static.em_data == "cumulative" else carry.data,
                           jnp.where(stop_now, epoch, carry.stop_epoch).astype(jnp.int32), pending.visits,
@@ -417,7 +431,7 @@ def epoch_step(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, 
     Returns:
       ``(carry, summary, trace)``: the next carry, an :class:`EpochSummary` and the epoch's trace.
     """
-    trace, stats, pending = observe_epoch(carry, key, epoch, params, static)
+    trace, stats, pending = observe_epoch(carry, key, epoch, params, static, full=True)
     data = epoch_data(carry.data, pending.new, epoch, static)
     fit = jax.tree.map(lambda a, b: jnp.where(pending.run_em, a, b),
                        fit_epoch(carry, pending, data, prior, params, static), no_fit(carry))

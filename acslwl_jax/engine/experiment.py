@@ -9,6 +9,7 @@ compiled epoch with other numeric parameters, so it costs one epoch and no compi
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -20,7 +21,7 @@ import numpy as np
 from acslwl_jax.engine import rollout
 from acslwl_jax.engine.batch import BatchSpec
 from acslwl_jax.engine.batching import LANES, make_batched_epoch, padded_size, seed_keys, seed_mesh
-from acslwl_jax.engine.epoch import EpochSummary, PhaseParams, SeedCarry, Static, init_carry, policy_of
+from acslwl_jax.engine.epoch import EpochSummary, PhaseParams, SeedCarry, Static, agent_of, init_carry
 from acslwl_jax.model import ddn as ddn_lib
 
 
@@ -55,11 +56,72 @@ class BatchResult(NamedTuple):
     """Host-side (numpy) results of a batch; leading axes (n_seeds, max_epochs)."""
 
     summary: EpochSummary  # each field [n_seeds, max_epochs, ...]
-    final: SeedCarry  # the final carry per seed, [n_seeds, ...] (data, policy and counts are None)
+    final: SeedCarry  # the final carry per seed, [n_seeds, ...] (data, agent and counts are None)
     traces: rollout.Trace  # [n_traced, max_epochs, t_max, ...] of the first trace_seeds seeds
     timings: Phase2Timings | None  # None in the per-chunk results given to a sink
     seed_start: int = 0  # global index of row 0 (``experiment.seed_start``)
     control: EpochSummary | None = None  # experiment.control=no_fence: epoch 0 without the fence, [n_seeds, 1, ...]
+
+
+class ChunkPlan(NamedTuple):
+    """How :func:`run_phase2` lays the run's seeds out in chunks (plain Python values).
+
+    Global seed indices: the run holds ``[start, start + n_seeds)``. Blocks of LANES seeds start at
+    multiples of LANES (a seed's lane is its global index % LANES, see ``batching.blocked``), so the
+    chunks start at ``base`` = start rounded down and the ``pre`` < LANES seeds before ``start`` are
+    simulated and dropped: a shard's rows are bit-identical to the same seeds of one run. The last
+    chunk is padded to the chunk size (seeds past the run are simulated and dropped), so every chunk
+    reuses the one compiled function.
+    """
+
+    base: int  # global index of local seed 0
+    pre: int  # seeds simulated before the run's first (local [0, pre))
+    total: int  # local seeds [0, total) = global [base, start + n_seeds)
+    chunk: int  # seeds per jitted call
+    n_chunks: int
+    n_traced: int  # the run's first n_traced seeds keep their traces
+
+    @classmethod
+    def of(cls, batch: BatchSpec, n_devices: int) -> ChunkPlan:
+        start = batch.seed_start
+        pre = start % LANES
+        chunk = padded_size(batch.chunk_size or (batch.n_seeds + pre), LANES * n_devices)
+        total = pre + batch.n_seeds
+        return cls(start - pre, pre, total, chunk, -(-total // chunk), min(batch.trace_seeds, batch.n_seeds))
+
+    def rows(self, c: int) -> tuple[int, int, int, int, int]:
+        """Chunk c: ``(lo, hi, a, b, tb)``: local seeds [lo, hi), its kept rows [a, b) and traced rows [a, tb)."""
+        lo, hi = c * self.chunk, min((c + 1) * self.chunk, self.total)
+        a = max(self.pre - lo, 0)
+        return lo, hi, a, hi - lo, min(self.pre + self.n_traced, hi) - lo
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def _prior_agent(prior, params: PhaseParams, static: Static):
+    """The shared prior's tables (its policy: MEU or planned, :func:`~acslwl_jax.engine.epoch.agent_of`),
+    built once for all seeds."""
+    return agent_of(prior, params, static)
+
+
+@functools.partial(jax.jit, static_argnames=("static", "n"))
+def _shared_carries(prior, agent, params, static: Static, n: int) -> SeedCarry:
+    """n initial carries of one shared prior, built inside jit (every leaf its own buffer: the carry is
+    donated to the epoch)."""
+    return jax.vmap(lambda _: init_carry(prior, static, params, agent))(jnp.arange(n))
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def _seed_carries(priors, params: PhaseParams, static: Static) -> SeedCarry:
+    """The initial carries of per-seed priors (leading axis n), each with its own tables."""
+    return jax.vmap(lambda q: init_carry(q, static, params.rollout, agent_of(q, params, static)))(priors)
+
+
+def _stack(parts: list, axis: int):
+    """Leaves of ``parts`` (pytrees of NumPy arrays) stacked (axis 1: epochs) or concatenated (axis 0: chunks)."""
+    if not parts:
+        return None
+    join = (lambda *a: np.stack(a, axis=1)) if axis == 1 else (lambda *a: np.concatenate(a, axis=0))
+    return jax.tree.map(join, *parts)
 
 
 def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn_lib.DDN | None = None,
@@ -92,124 +154,103 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
     if (prior is None) == (priors_per_seed is None):
         raise ValueError("run_phase2 needs exactly one of prior and priors_per_seed (the initial DDN "
                          "is chosen by acslwl_jax.api)")
-    n_seeds = batch.n_seeds
     mesh = seed_mesh() if batch.shard and jax.device_count() > 1 else None
-    with_control = control_params is not None
-    n_dev = 1 if mesh is None else mesh.size
-    chunk = padded_size(batch.chunk_size or (n_seeds + batch.seed_start % LANES),
-                        LANES * n_dev)
-    n_traced = min(batch.trace_seeds, n_seeds)
-    shared_prior = priors_per_seed is None
-    # Chunks holding traced seeds return the epoch's trace; the others do not (no per-step arrays).
-    batched = make_batched_epoch(static, mesh, prior_per_seed=not shared_prior, with_trace=False)
-    batched_traced = (make_batched_epoch(static, mesh, prior_per_seed=not shared_prior, with_trace=True)
-                      if n_traced else batched)
-    if mesh is not None:
-        from jax.sharding import NamedSharding
-        from jax.sharding import PartitionSpec as P
+    plan = ChunkPlan.of(batch, 1 if mesh is None else mesh.size)
+    loop = _ChunkLoop(static, params, control_params, batch, plan, mesh, prior, priors_per_seed, progress)
+    kept, t0 = [], time.perf_counter()
+    for c in range(plan.n_chunks):
+        result = loop.run(c)
+        if sink is None:
+            kept.append(result)
+            continue
+        sink(result)
+        # On CPU the host arrays are views of the device buffers: drop them before the next chunk
+        # allocates its carry, and give the freed heap back.
+        del result
+        release_host_memory()
+    timings = Phase2Timings(wall_s=time.perf_counter() - t0, first_call_s=loop.compile_s or 0.0,
+                            n_chunks=plan.n_chunks, chunk_size=plan.chunk,
+                            simulated_seed_steps=plan.n_chunks * plan.chunk * static.max_epochs * static.t_max)
+    if sink is not None:
+        return BatchResult(None, None, None, timings, batch.seed_start, None)
+    parts = lambda name: [getattr(r, name) for r in kept if getattr(r, name) is not None]  # noqa: E731
+    return BatchResult(_stack(parts("summary"), 0), _stack(parts("final"), 0), _stack(parts("traces"), 0),
+                       timings, batch.seed_start, _stack(parts("control"), 0))
 
-        params = jax.device_put(params, NamedSharding(mesh, P()))
-        if with_control:
-            control_params = jax.device_put(control_params, NamedSharding(mesh, P()))
-        put = lambda tree: jax.device_put(tree, NamedSharding(mesh, P("seeds")))  # noqa: E731
-        put_shared = lambda tree: jax.device_put(tree, NamedSharding(mesh, P()))  # noqa: E731
-    else:
-        put = put_shared = lambda tree: tree  # noqa: E731
-    w = params.rollout.utility
-    if shared_prior:
-        # One prior for all seeds (EM's prior is an argument of the epoch, not per-seed state) and
-        # its policy, computed once.
-        prior_policy = jax.jit(lambda q, prm: policy_of(q, prm, static))(prior, params)
-        prior_arg = put_shared(prior)
-        # Built inside jit: every leaf its own buffer (the carry is donated to the epoch).
-        init_chunk = jax.jit(jax.vmap(lambda _: init_carry(prior, static, w, prior_policy)))
-    else:
-        init_chunk = jax.jit(jax.vmap(lambda q: init_carry(q, static, w, policy_of(q, params, static))))
 
-    # Global seed indices: the run holds [start, start + n_seeds). Blocks of LANES seeds must start
-    # at multiples of LANES (a seed's lane is its global index % LANES, see ``blocked``), so the
-    # chunks start at ``base`` = start rounded down and the ``pre`` < LANES seeds before ``start``
-    # are simulated and dropped: a shard's rows are bit-identical to the same seeds of one run.
-    start = batch.seed_start
-    base = start - start % LANES
-    pre = start - base
-    total = pre + n_seeds  # local indices [0, total) = global [base, start + n_seeds)
+class _ChunkLoop:
+    """The epochs of one chunk of seeds at a time (:func:`run_phase2`): keys, initial carries, the jitted
+    epoch (with or without traces), the control epoch, the rows kept."""
 
-    summaries, finals, traces, controls = [], [], [], []
-    compile_s, t0 = None, time.perf_counter()
-    n_chunks = -(-total // chunk)
-    total_units = n_chunks * static.max_epochs
-    for c in range(n_chunks):
-        # The last chunk is padded to the chunk size (seeds past the run are simulated and dropped),
-        # so every chunk reuses the one compiled function. Rows kept: local [a, b) of the chunk.
-        lo, hi = c * chunk, min((c + 1) * chunk, total)
-        a, b = max(pre - lo, 0), hi - lo
-        keys = seed_keys(batch.seed, base + lo, base + lo + chunk)
-        if not shared_prior:
-            idx = np.clip(np.arange(lo, lo + chunk) - pre, 0, n_seeds - 1)
-            chunk_prior = put(jax.tree.map(lambda a, idx=idx: a[idx], priors_per_seed))
-            prior_arg = chunk_prior
-            new_carry = lambda q=chunk_prior: put(init_chunk(q))  # noqa: E731
+    def __init__(self, static: Static, params: PhaseParams, control_params, batch: BatchSpec, plan: ChunkPlan,
+                 mesh, prior, priors_per_seed, progress):
+        self.static, self.batch, self.plan, self.progress, self.priors = static, batch, plan, progress, priors_per_seed
+        per_seed = priors_per_seed is not None
+        # Chunks holding traced seeds return the epoch's trace; the others do not (no per-step arrays).
+        self.epoch_fns = {traced: make_batched_epoch(static, mesh, prior_per_seed=per_seed, with_trace=traced)
+                          for traced in {False, plan.n_traced > 0}}
+        if mesh is not None:
+            from jax.sharding import NamedSharding
+            from jax.sharding import PartitionSpec as P
+
+            self.put = lambda tree: jax.device_put(tree, NamedSharding(mesh, P("seeds")))
+            put_shared = lambda tree: jax.device_put(tree, NamedSharding(mesh, P()))  # noqa: E731
         else:
-            new_carry = lambda: put(init_chunk(jnp.arange(chunk)))  # noqa: E731
-        keys = put(keys)
-        # Traced seeds: the run's first n_traced, local [pre, pre + n_traced).
-        ta, tb = a, min(pre + n_traced, hi) - lo
-        epoch_fn = batched_traced if tb > ta else batched
-        chunk_control = None
-        if with_control:
+            self.put = put_shared = lambda tree: tree  # noqa: E731
+        self.params = put_shared(params)
+        self.control_params = None if control_params is None else put_shared(control_params)
+        # One prior for all seeds (EM's prior is an argument of the epoch, not per-seed state) and its
+        # tables, built once.
+        self.prior = None if per_seed else put_shared(prior)
+        self.prior_agent = None if per_seed else _prior_agent(prior, params, static)
+        self.compile_s = None
+
+    def _call(self, fn, *args):
+        t_call = time.perf_counter()
+        out = fn(*args)
+        if self.compile_s is None:
+            self.compile_s = time.perf_counter() - t_call
+        return out
+
+    def _initial(self, prior_arg):
+        """A fresh initial carry of the chunk (the epoch consumes the one it is given)."""
+        rp = self.params.rollout
+        if self.priors is None:
+            return self.put(_shared_carries(self.prior, self.prior_agent, rp, self.static, self.plan.chunk))
+        return self.put(_seed_carries(prior_arg, self.params, self.static))
+
+    def run(self, c: int) -> BatchResult:
+        """Every epoch of chunk c: the chunk's kept rows as a :class:`BatchResult` of NumPy arrays."""
+        static, plan = self.static, self.plan
+        lo, hi, a, b, tb = plan.rows(c)
+        first = plan.base + lo
+        keys = self.put(seed_keys(self.batch.seed, first, first + plan.chunk))
+        if self.priors is None:
+            prior_arg = self.prior
+        else:
+            idx = np.clip(np.arange(lo, lo + plan.chunk) - plan.pre, 0, self.batch.n_seeds - 1)
+            prior_arg = self.put(jax.tree.map(lambda q: q[idx], self.priors))
+        epoch_fn = self.epoch_fns[tb > a]
+        control = None
+        if self.control_params is not None:
             # Epoch 0 of the same seeds (same keys, same initial carry) without the fence, first: the
             # jitted epoch consumes (donates) its carry, so the control gets its own initial carry and
             # the chunk never holds two.
-            t_call = time.perf_counter()
-            _, ctrl, _ = epoch_fn(new_carry(), keys, jnp.asarray(0, jnp.int32), control_params, prior_arg)
-            chunk_control = jax.device_get(jax.tree.map(lambda x, a=a, b=b: x[a:b, None], ctrl))
-            del ctrl, _
-            if compile_s is None:
-                compile_s = time.perf_counter() - t_call
-        carry = new_carry()
-        per_epoch, trace_epochs = [], []
+            _, row, _ = self._call(epoch_fn, self._initial(prior_arg), keys, jnp.int32(0), self.control_params,
+                                   prior_arg)
+            control = jax.device_get(jax.tree.map(lambda x: x[a:b, None], row))
+            del row
+        carry = self._initial(prior_arg)
+        rows, traces = [], []
         for e in range(static.max_epochs):
-            t_call = time.perf_counter()
-            carry, summary, trace = epoch_fn(carry, keys, jnp.asarray(e, jnp.int32), params, prior_arg)
-            summary = jax.device_get(jax.tree.map(lambda x, a=a, b=b: x[a:b], summary))
-            if compile_s is None:
-                compile_s = time.perf_counter() - t_call
-            per_epoch.append(summary)
-            if tb > ta:
-                trace_epochs.append(jax.device_get(jax.tree.map(lambda x, a=ta, b=tb: x[a:b], trace)))
-            if progress is not None:
-                progress(c * static.max_epochs + e + 1, total_units,
-                         f"seeds {base + lo + a}-{base + hi - 1} epoch {e + 1}/{static.max_epochs}")
-        chunk_summary = jax.tree.map(lambda *x: np.stack(x, axis=1), *per_epoch)
-        # The final carry without the data buffer, the policy and the posterior counts.
-        chunk_final = jax.device_get(jax.tree.map(lambda x, a=a, b=b: x[a:b],
-                                                  carry._replace(data=None, policy=None, counts=None)))
-        chunk_trace = jax.tree.map(lambda *x: np.stack(x, axis=1), *trace_epochs) if trace_epochs else None
-        del carry, per_epoch, trace_epochs, trace, summary
-        if not shared_prior:
-            del chunk_prior, prior_arg
-        if sink is not None:
-            sink(BatchResult(chunk_summary, chunk_final, chunk_trace, None, base + lo + a, chunk_control))
-            # On CPU the host arrays are views of the device buffers: drop them before the next
-            # chunk allocates its carry.
-            del chunk_summary, chunk_final, chunk_trace, chunk_control
-            release_host_memory()
-            continue
-        summaries.append(chunk_summary)
-        finals.append(chunk_final)
-        if chunk_trace is not None:
-            traces.append(chunk_trace)
-        if chunk_control is not None:
-            controls.append(chunk_control)
-    wall = time.perf_counter() - t0
-    if sink is None:
-        summary = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *summaries)
-        final = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *finals)
-        trace = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *traces) if traces else None
-    else:
-        summary = final = trace = None
-    timings = Phase2Timings(wall_s=wall, first_call_s=compile_s or 0.0, n_chunks=n_chunks, chunk_size=chunk,
-                            simulated_seed_steps=n_chunks * chunk * static.max_epochs * static.t_max)
-    control = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *controls) if controls else None
-    return BatchResult(summary, final, trace, timings, start, control)
+            carry, row, trace = self._call(epoch_fn, carry, keys, jnp.int32(e), self.params, prior_arg)
+            rows.append(jax.device_get(jax.tree.map(lambda x: x[a:b], row)))
+            if tb > a:
+                traces.append(jax.device_get(jax.tree.map(lambda x: x[a:tb], trace)))
+            del row, trace
+            if self.progress is not None:
+                self.progress(c * static.max_epochs + e + 1, plan.n_chunks * static.max_epochs,
+                              f"seeds {first + a}-{plan.base + hi - 1} epoch {e + 1}/{static.max_epochs}")
+        # The final carry without the data buffer, the tables and the posterior counts.
+        final = jax.device_get(jax.tree.map(lambda x: x[a:b], carry._replace(data=None, agent=None, counts=None)))
+        return BatchResult(_stack(rows, 1), final, _stack(traces, 1), None, first + a, control)

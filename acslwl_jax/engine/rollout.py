@@ -1,15 +1,23 @@
 """One epoch of one agent in any world: a ``lax.scan`` over ``t_max`` steps (SPEC §6.2, paper §5 phase 2 (a)).
 
-Each step: the evidence x_t (the observation the world returned last), the MEU action a* (eq:MEU)
-looked up in the model's policy, one step of the world (:mod:`acslwl_jax.engine.worlds`: it draws
-the continuous action inside the categories and returns x_{t+1}), and the surprises of the outcome
-against the prediction made before acting: per observation variable the surprise coefficient C_S
-and the signed standardised information s (eq:surprise_coefficient, eq:hypothesis test), and for
-the utility C_U (eq:Utility_surprise) and the probability of influence IP_HV
-(eq:probability_influence_HV). Steps after the episode ended (the world's ``done``) are masked
-(``active = False``) and leave the state unchanged.
+Each step: the evidence x_t (the observation the world returned last), the MEU action a* (eq:MEU),
+one step of the world (:mod:`acslwl_jax.engine.worlds`: it draws the continuous action inside the
+categories and returns x_{t+1}), and the surprises of the outcome against the prediction made
+before acting: per observation variable the surprise coefficient C_S and the signed standardised
+information s (eq:surprise_coefficient, eq:hypothesis test), and for the utility C_U
+(eq:Utility_surprise) and the probability of influence IP_HV (eq:probability_influence_HV). Steps
+after the episode ended (the world's ``done``) are masked (``active = False``) and leave the state
+unchanged.
 
-The function is of ONE seed; batches are ``jax.vmap`` over seed keys (see :mod:`acslwl_jax.engine.batching`).
+The model is fixed during an epoch, so the decision and every surprise of an outcome are entries
+of the agent's tables (:class:`~acslwl_jax.model.tables.AgentTables`, built once per fit). The scan
+(:func:`record`) therefore keeps only what the world did: the visited states (one byte a step), the
+number of executed steps and two counts, and, for traced seeds, the positions; the per-step
+surprises are gathered from the tables afterwards (:func:`expand`), for every step at once. The
+per-transition definitions (:func:`step_surprises`) are the reference the tables are tested
+against (``tests/test_tables.py``).
+
+The functions are of ONE seed; batches are ``jax.vmap`` over seed keys (:mod:`acslwl_jax.engine.batching`).
 """
 
 from __future__ import annotations
@@ -23,7 +31,9 @@ from acslwl_jax.engine.worlds import World
 from acslwl_jax.model import ddn as ddn_lib
 from acslwl_jax.model import detection, surprise, utility
 from acslwl_jax.model import env as env_lib
+from acslwl_jax.model import tables as tables_lib
 from acslwl_jax.types import Array
+from acslwl_jax.vocab import N_STATES
 
 
 class RolloutParams(NamedTuple):
@@ -161,12 +171,134 @@ def step_surprises_from_tables(tables: ddn_lib.StepTables, x, action, x_next, me
     )
 
 
-def rollout(key: Array, world: World, world_params, model: ddn_lib.DDN, params: RolloutParams, t_max: int,
-            policy: ddn_lib.Policy | None = None) -> Trace:
-    """Run one epoch of one agent in ``world`` from its start.
+class Path(NamedTuple):
+    """The world's side of each step, kept for traced seeds only (``record(..., full=True)``)."""
 
-    The model is fixed during the epoch, so the MEU decision of each of the 220 states x_t is
-    computed once (:func:`~acslwl_jax.model.ddn.policy_table`) and each step looks its row up.
+    pos: Array  # float[T, 2]   agent centre before the step
+    pos_next: Array  # float[T, 2]   agent centre after the step
+    action_value: Array  # float[T, 2]   continuous values sent to the world
+    bumped: Array  # bool[T]       a restrictor shortened the move (at an executed step)
+    world_latent: Array  # bool[T]  the world's true latent at an executed step
+
+
+class Record(NamedTuple):
+    """What the scan of one epoch keeps (:func:`record`); everything else follows from it and the tables."""
+
+    states: Array  # uint8[T + 1]: flat index (tables.state_index) of x_0 .. x_T (x_{t+1} = x_t after the end)
+    n_active: Array  # int32: executed steps (steps t < n_active ran before the episode ended)
+    done: Array  # bool: the episode ended within the epoch (target reached)
+    bumps: Array  # int32: executed steps with a bump
+    fence_steps: Array  # int32: executed steps starting left of the fence (position x < fence_x)
+    path: Path | None  # per-step positions, action values, bumps, true latent (full=True), else None
+
+
+def agent_of(model: ddn_lib.DDN, params: RolloutParams, policy: ddn_lib.Policy | None = None) -> tables_lib.AgentTables:
+    """The :class:`~acslwl_jax.model.tables.AgentTables` of a model under the rollout's utility and floors,
+    for ``policy`` (e.g. a planned one, ``agent.horizon > 1``; None: the MEU policy ``ddn.policy_of``)."""
+    policy = ddn_lib.policy_of(model, params.utility) if policy is None else policy
+    return tables_lib.agent_tables(model, policy, params.p_floor, params.v_floor, params.utility)
+
+
+def record(key: Array, world: World, world_params, agent: tables_lib.AgentTables, t_max: int,
+           fence_x=0.0, full: bool = False) -> Record:
+    """Run one epoch of one agent in ``world`` and keep its :class:`Record`.
+
+    Step t (key ``fold_in(key, t)`` for the world): the action of x_t from the agent's policy, the
+    world's step, the index of x_{t+1}.
+
+    Args:
+      key: PRNG key of this (seed, epoch).
+      world: a :class:`~acslwl_jax.engine.worlds.World` (static); world_params: its parameters.
+      agent: the agent's tables (only its policy is read here).
+      t_max: static number of steps.
+      fence_x: float scalar, the x position of the fence (for ``fence_steps``).
+      full: static; also keep the per-step :class:`Path` (traced seeds).
+    Returns:
+      the :class:`Record` (leading axis ``t_max + 1`` for ``states``, ``t_max`` for ``path``).
+    """
+    actions = agent.actions  # [220, 2]
+    x0, state0 = world.reset(key, world_params)
+    zero = jnp.zeros((), jnp.int32)
+
+    def body(carry, t):
+        xi, state, n_active, bumps, fence = carry
+        active = jnp.logical_not(state.done)
+        pos = world.position(state)
+        x_next, new_state, info = world.step(jax.random.fold_in(key, t), state, actions[xi], world_params)
+        xi_next = tables_lib.state_index(x_next)
+        bumped = info.bumped & active
+        count = lambda flag: flag.astype(jnp.int32)  # noqa: E731
+        carry = (xi_next, new_state, n_active + count(active), bumps + count(bumped),
+                 fence + count(active & (pos[0] < fence_x)))
+        out = xi_next.astype(jnp.uint8)
+        if full:
+            out = (out, Path(pos, world.position(new_state), info.action_value, bumped, info.latent & active))
+        return carry, out
+
+    xi0 = tables_lib.state_index(x0)
+    (_, last, n_active, bumps, fence), out = jax.lax.scan(body, (xi0, state0, zero, zero, zero), jnp.arange(t_max))
+    nexts, path = out if full else (out, None)
+    states = jnp.concatenate([xi0.astype(jnp.uint8)[None], nexts])
+    # The executed steps are the first n_active: the end of an episode is absorbing.
+    return Record(states, n_active, last.done, bumps, fence, path)
+
+
+def expand(rec: Record, agent: tables_lib.AgentTables, model: ddn_lib.DDN, params: RolloutParams) -> Trace:
+    """The per-step :class:`Trace` of an epoch: its :class:`Record` with every surprise gathered from the tables.
+
+    Step t's outcome is (x_t, a*(x_t), x_{t+1}); its C_S and s are the entries of x_{t+1}'s values in
+    the row of x_t; its utility ``U(x_{t+1}, a)`` (eq:utility_function) picks the utility value g,
+    whose C_S gives ``|C_U|``, signed by ``U >= MEU(x_t)`` (eq:Utility_surprise); ``IP_HV = Phi(-C_U)``;
+    the per-step test rejects at ``C_S >= z_{1-alpha/2}`` (or the calibrated critical values); a
+    latent event is ``C_U < 0`` and ``IP_HV >= threshold`` (or ``C_U <= -cu_critical``), at executed
+    steps (SPEC §3-4). Without a :class:`Path` the positions, action values, bumps and the world's
+    latent are zeros.
+
+    Args:
+      rec: the epoch's record; agent: the tables it ran with; model: the DDN behind them (``hv_prob``);
+      params: floors, alpha, thresholds, utility weights.
+    Returns:
+      the :class:`Trace`, leading axis ``t_max``.
+    """
+    w = params.utility
+    t_max = rec.states.shape[0] - 1
+    xi = rec.states[:-1].astype(jnp.int32)
+    xi_next = rec.states[1:].astype(jnp.int32)
+    states = jnp.asarray(tables_lib.STATES)
+    x, x_next = states[xi], states[xi_next]  # int32[T, 4]
+    action, meu = agent.actions[xi], agent.meus[xi]
+    cols = tables_lib.outcome_columns(x_next)  # [T, 4]
+    s = jnp.take_along_axis(agent.s[xi], cols, axis=1)
+    p_obs = jnp.take_along_axis(agent.p[xi], cols, axis=1)
+    c_s = jnp.abs(s)
+    u = utility.utility(x_next, action, w)
+    group = utility.utility_group(x_next, w)
+    cs_u = agent.cs_u[xi, group]
+    c_u = jnp.where(u >= meu, cs_u, -cs_u)
+    ip = surprise.influence_probability(c_u)
+    reject = surprise.reject(c_s, params.alpha) if params.critical is None else c_s >= params.critical
+    latent = (detection.latent_events(c_u, ip, True, params.detect_threshold) if params.cu_critical is None
+              else (c_u < 0) & (c_u <= -params.cu_critical))
+    t = jnp.arange(t_max)
+    active = t < rec.n_active
+    reached = rec.done & (t >= rec.n_active - 1)
+    dtype = c_s.dtype
+    if rec.path is None:
+        zeros2 = jnp.zeros((t_max, 2), dtype)
+        path = Path(zeros2, zeros2, zeros2, jnp.zeros(t_max, bool), jnp.zeros(t_max, bool))
+    else:
+        path = rec.path
+    return Trace(
+        pos=path.pos, pos_next=path.pos_next, x=x, x_next=x_next, action=action, action_value=path.action_value,
+        bumped=path.bumped, utility=u, meu=meu, c_u=c_u, ip_hv=ip, hv_prob=model.hv.reshape(N_STATES)[xi],
+        c_s=c_s, s=s, p_value=surprise.p_value(c_s), reject=reject & active[:, None], latent=latent & active,
+        p_obs=p_obs, p_u_obs=agent.p_u[xi, group], active=active, reached=reached, world_latent=path.world_latent,
+    )
+
+
+def rollout(key: Array, world: World, world_params, model: ddn_lib.DDN, params: RolloutParams, t_max: int,
+            agent: tables_lib.AgentTables | None = None, policy: ddn_lib.Policy | None = None) -> Trace:
+    """One epoch of one agent in ``world``, every step in full: :func:`record` with the path, then :func:`expand`.
 
     Args:
       key: PRNG key of this (seed, epoch); step t gives ``fold_in(key, t)`` to the world.
@@ -175,33 +307,12 @@ def rollout(key: Array, world: World, world_params, model: ddn_lib.DDN, params: 
       model: the agent's DDN (fixed during the epoch).
       params: rollout parameters (floors, alpha, thresholds, utility weights).
       t_max: static number of steps.
-      policy: the model's :class:`~acslwl_jax.model.ddn.Policy` under ``params.utility`` when the
-        caller has it already (the phase-2 loop carries it); None computes it.
+      agent: the model's tables under ``params`` when the caller has them (the phase-2 loop carries
+        them from the last fit); None builds them (:func:`agent_of`) for ``policy``.
+      policy: the agent's policy table when ``agent`` is None (None: MEU; see :func:`agent_of`).
 
     Returns:
       the epoch's :class:`Trace`, each field with leading axis ``t_max``.
     """
-    x0, state0 = world.reset(key, world_params)
-    tables = ddn_lib.step_tables(model, params.utility)  # the model is fixed during the epoch
-    if policy is None:
-        policy = ddn_lib.policy_table(tables, params.utility)
-
-    def body(carry, t):
-        x, state = carry
-        active = jnp.logical_not(state.done)
-        action, meu = ddn_lib.lookup(policy, x)
-        pos = world.position(state)
-        x_next, new_state, info = world.step(jax.random.fold_in(key, t), state, action, world_params)
-        stats = step_surprises_from_tables(tables, x, action, x_next, meu, params)
-        out = Trace(
-            pos=pos, pos_next=world.position(new_state), x=x, x_next=x_next, action=action,
-            action_value=info.action_value, bumped=info.bumped & active, utility=stats.utility, meu=meu,
-            c_u=stats.c_u, ip_hv=stats.ip_hv, hv_prob=tables.hv[x[0], x[1], x[2], x[3]],
-            c_s=stats.c_s, s=stats.s, p_value=stats.p_value,
-            reject=stats.reject & active, latent=stats.latent & active, active=active,
-            reached=info.done, p_obs=stats.p_obs, p_u_obs=stats.p_u_obs, world_latent=info.latent & active,
-        )
-        return (x_next, new_state), out
-
-    _, trace = jax.lax.scan(body, (x0, state0), jnp.arange(t_max))
-    return trace
+    agent = agent_of(model, params, policy) if agent is None else agent
+    return expand(record(key, world, world_params, agent, t_max, full=True), agent, model, params)

@@ -74,16 +74,15 @@ def mean_surprisal(probs: Array, possible: Array) -> Array:
     return jnp.sum(jnp.where(possible, info, 0.0), axis=0) / jnp.maximum(jnp.sum(possible, axis=0), 1)
 
 
-def summarise(trace: rollout.Trace, related: Array, alpha=0.05, fence_x=4.5) -> dict:
-    """Epoch statistics of one trace (the behavioural and surprise columns of a row)."""
+def summarise(trace: rollout.Trace, rec: rollout.Record, related: Array, alpha=0.05) -> dict:
+    """Epoch statistics of one trace and its record's counts (the behavioural and surprise columns of a row)."""
     act = trace.active
     n = jnp.maximum(jnp.sum(act), 1)
     sa = trace.action[:, 1]
     events = trace.latent
     idx = jnp.arange(act.shape[0])
     return dict(
-        steps=jnp.sum(act).astype(jnp.int32), reached=jnp.any(trace.reached),
-        bumps=jnp.sum(trace.bumped & act).astype(jnp.int32),
+        steps=rec.n_active, reached=rec.done, bumps=rec.bumps,
         right_share=jnp.sum((sa > SA_STRAIGHT) & act) / n,
         aside_share=jnp.sum((sa != SA_STRAIGHT) & act) / n,
         mean_forward=jnp.sum(jnp.where(act, trace.action[:, 0], 0)) / n,
@@ -96,6 +95,6 @@ def summarise(trace: rollout.Trace, related: Array, alpha=0.05, fence_x=4.5) -> 
         mean_cs=_masked_mean(trace.c_s, act[:, None]),
         mean_abs_cu=_masked_mean(jnp.abs(trace.c_u), act),
         mean_cu=_masked_mean(trace.c_u, act),
-        fence_steps=jnp.sum(act & (trace.pos[:, 0] < fence_x)).astype(jnp.int32),
+        fence_steps=rec.fence_steps,
         **floor_invariant(trace, alpha),
     )

@@ -45,6 +45,7 @@ from jax.scipy.special import erf, erfc, ndtri
 
 __all__ = [
     "SurpriseParams",
+    "ordered_sum",
     "safe_log",
     "entropy",
     "information_dispersion",
@@ -104,11 +105,25 @@ def _centred_log(p: jax.Array, p_floor) -> jax.Array:
     return lp - jax.lax.stop_gradient(jnp.max(lp, axis=-1, keepdims=True))
 
 
+def ordered_sum(x: jax.Array) -> jax.Array:
+    """``sum_j x[..., j]`` added left to right, ``((x_0 + x_1) + x_2) + ...``: (..., k) -> (...).
+
+    Written as k - 1 elementwise additions, so it rounds alike whatever the leading shape: XLA:CPU
+    reduces the last axis in another order for some shapes (e.g. a table of all 220 states at
+    once), while an elementwise addition rounds the same in any batch. For the small distributions
+    of a step it is what ``jnp.sum`` computes there (the step's own sums are left to right).
+    """
+    acc = x[..., 0]
+    for j in range(1, x.shape[-1]):
+        acc = acc + x[..., j]
+    return acc
+
+
 def _centred_moments(p: jax.Array, p_floor) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Centred logs c (..., k), their P-mean cbar (...) and V_I = Var_P[c] (...)."""
     c = _centred_log(p, p_floor)
-    cbar = jnp.sum(p * c, axis=-1)
-    v = jnp.maximum(jnp.sum(p * jnp.square(c - cbar[..., None]), axis=-1), 0.0)
+    cbar = ordered_sum(p * c)
+    v = jnp.maximum(ordered_sum(p * jnp.square(c - cbar[..., None])), 0.0)
     return c, cbar, v
 
 

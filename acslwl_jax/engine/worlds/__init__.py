@@ -7,10 +7,11 @@ A world is a frozen (hashable, static) object with three pure methods of ONE age
     position(state)                     -> float[2]                 the agent centre (zeros without positions)
 
 ``params`` is the world's numeric pytree (traced), ``state`` what changes every step (a pytree with
-a bool field ``done``), ``info`` a :class:`StepInfo`. A world ends its episode itself (``info.done``) and from then on leaves its state
-unchanged, so a rollout can run every agent for ``t_max`` steps in lock-step and mask the steps
-after the end. The agent (its policy and the surprise of what it observes) is not part of a world:
-:func:`acslwl_jax.engine.rollout.rollout` runs any world with any agent.
+a bool field ``done``), ``info`` a :class:`StepInfo`. A world ends its episode itself (``info.done``)
+and from then on leaves its state unchanged, so a rollout can run every agent for ``t_max`` steps
+in lock-step and mask the steps after the end. The agent (its policy and the surprise of what it
+observes) is not part of a world: :func:`acslwl_jax.engine.rollout.record` runs any world with any
+agent.
 
 =================  ===========================================================  ===================
 ``env.kind``       world                                                        params
