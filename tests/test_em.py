@@ -535,3 +535,63 @@ def test_untracked_objective_gives_the_same_fit(scripted, prior, hard_fit):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(result.loglik), np.asarray(ref_result.loglik), rtol=1e-5)
     assert int(result.iterations) == int(ref_result.iterations)
+
+
+def _steps_reference(key, prior, data, mask, p, max_iters=100):
+    """fit_hard(track_objective=False) written out from the public steps, as it was computed before the
+    scores were carried: every E-step and log-likelihood from the model's own scores."""
+    kappa, tol = p.kappa, p.tol
+    w = em.transition_weights(data.utility, data.valid, data.first)
+    z = em.initial_assignment(key, data.ip_hv, data.valid)
+    model = em.m_step(prior, data, w, z, mask, mask, kappa)
+    ll = em.complete_loglik(model, data, w, z)
+
+    def body(c):
+        model, z, it, change, ll, running = c
+        z_new = em.e_step(model, data)
+        new = em.m_step(prior, data, w, z_new, mask, mask, kappa)
+        ch = em.max_parameter_change(new, model)
+        out = (new, z_new, it + 1, ch, em.complete_loglik(new, data, w, z_new), (ch > tol) & (it + 1 < max_iters))
+        return jax.tree.map(lambda a, b: jnp.where(running, a, b), out, c)
+
+    c = (model, z, jnp.int32(0), jnp.float32(jnp.inf), ll, jnp.asarray(True))
+    model, z, it, change, ll, _ = jax.lax.while_loop(lambda c: c[-1], body, c)
+    return model, it, ll, em.marginal_loglik(model, data, w)
+
+
+def test_fit_reads_only_the_written_prefix_and_reuses_each_models_scores(prior):
+    """em.Prefix (em.data=cumulative: the epochs played so far) gives the fit of the whole buffer bit for
+    bit, and the carried per-transition scores give what the E-step and log-likelihoods computed
+    from each model give (the loop written out from the public steps). Vmapped over 8 data sets, as
+    the engine fits its seeds (unbatched, XLA may compile the whole-buffer scatters differently)."""
+    sets = []
+    for seed in range(8):
+        d, _ = make_scripted(seed, n=600, ep=50)
+        valid = d["valid"].copy()
+        valid[250:] = False  # five chunks of 50 played, the rest of the buffer empty
+        d = {**d, "valid": valid}
+        for k in ("x", "x_next", "action"):
+            d[k][250:] = 0
+        sets.append(to_transitions(d))
+    data = jax.tree.map(lambda *a: jnp.stack(a), *sets)
+    mask = jnp.asarray([True, False, True, False])
+    p = params(1.0)
+    key = jax.random.key(3)
+
+    def fit(d, prefix):
+        return em.fit_hard(key, prior, d, mask, mask, p, track_objective=False, prefix=prefix)
+
+    whole = jax.jit(jax.vmap(lambda d: fit(d, None)))(data)
+    part = jax.jit(jax.vmap(lambda d, n: fit(d, em.Prefix(n, 50)), in_axes=(0, None)))(data, jnp.int32(5))
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(part), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    model, it, ll, marginal = jax.jit(jax.vmap(lambda d: _steps_reference(key, prior, d, mask, p)))(data)
+    for a, b in zip(jax.tree.leaves(whole[0]), jax.tree.leaves(model), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(whole[1].iterations), np.asarray(it))
+    assert np.asarray(it).min() >= 1
+    np.testing.assert_array_equal(np.asarray(whole[1].final_loglik), np.asarray(ll))
+    np.testing.assert_array_equal(np.asarray(whole[1].marginal_loglik), np.asarray(marginal))
+    visits = jax.jit(jax.vmap(lambda d, n: em.visit_counts(d, jnp.float32, em.Prefix(n, 50)).hv,
+                              in_axes=(0, None)))(data, jnp.int32(5))
+    np.testing.assert_array_equal(np.asarray(visits), np.asarray(jax.vmap(lambda d: em.visit_counts(d).hv)(data)))

@@ -126,11 +126,11 @@ def _build_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None, prior_p
     observe = blocked(lambda carry, key, epoch, params: epoch_lib.observe_epoch(carry, key, epoch, params, static,
                                                                                   full=with_trace))
 
-    def fit_one(current, carry, pending, data, prior, params):
-        # The seed's current model, policy and counts come from the loop state (see compacted).
+    def fit_one(current, carry, pending, data, prior, params, epoch):
+        # The seed's current model, tables and counts come from the loop state (see compacted).
         carry = carry._replace(model=current.model, agent=current.agent, counts=current.counts,
                                em_visits=current.em_visits)
-        return epoch_lib.fit_epoch(carry, pending, data, prior, params, static)
+        return epoch_lib.fit_epoch(carry, pending, data, prior, params, static, epoch)
 
     def fn(carry, keys, epoch, params, prior):
         trace, stats, pending = observe((carry, keys), epoch, params)
@@ -139,10 +139,10 @@ def _build_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None, prior_p
         default = jax.vmap(epoch_lib.no_fit)(carry)
         rest = carry._replace(model=None, agent=None, counts=None, em_visits=None, data=None)
         if prior_per_seed:
-            fit = compacted(fit_one, pending.run_em, (rest, pending, data, prior), params, default=default)
+            fit = compacted(fit_one, pending.run_em, (rest, pending, data, prior), params, epoch, default=default)
         else:
-            fit = compacted(lambda cur, c, p, d, q, prm: fit_one(cur, c, p, d, q, prm), pending.run_em,
-                            (rest, pending, data), prior, params, default=default)
+            fit = compacted(lambda cur, c, p, d, q, prm, e: fit_one(cur, c, p, d, q, prm, e), pending.run_em,
+                            (rest, pending, data), prior, params, epoch, default=default)
         finish = functools.partial(epoch_lib.finish_epoch, epoch=epoch, params=params, static=static)
         new_carry, summary = jax.vmap(finish)(carry, pending, data, fit, stats)
         return new_carry, summary, (trace if with_trace else None)

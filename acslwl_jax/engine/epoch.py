@@ -303,20 +303,24 @@ def widen(data: em.Transitions) -> em.Transitions:
 
 
 def fit_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, prior: ddn_lib.DDN,
-              params: PhaseParams, static: Static) -> FitOutcome:
+              params: PhaseParams, static: Static, epoch: Array) -> FitOutcome:
     """Step 4 of one seed's epoch, as if EM runs: EM from ``prior`` on ``data`` (:func:`epoch_data`),
-    the new policy, and the convergence metrics against the current model (SPEC §5-§6)."""
+    the new tables, and the convergence metrics against the current model (SPEC §5-§6).
+
+    With ``em.data=cumulative`` EM reads the epochs played so far (``epoch + 1`` chunks of
+    ``t_max`` transitions, :class:`~acslwl_jax.model.em.Prefix`): the rest of the buffer is empty."""
     mask = pending.mask
     data = widen(data)
+    prefix = em.Prefix(epoch + 1, static.t_max) if static.em_data == "cumulative" else None
     fitted, result = em.fit(pending.key_em, prior, data, mask, mask, params.em, method=static.em_method,
                             init=static.em_init, max_iters=static.em_max_iters,
                             update_hv0=static.em_update_hv0, steps=static.em_steps,
                             learning_rate=static.em_learning_rate, track_objective=False,
                             extra=carry.counts, hv_estimator=static.em_hv_estimator,
-                            tying=static.em_tying, tie_steps=static.em_tie_steps)
+                            tying=static.em_tying, tie_steps=static.em_tie_steps, prefix=prefix)
     dtype = fitted.hv.dtype
     counts = carry.counts
-    fit_visits = em.visit_counts(data, dtype).hv  # the states the fit saw (claim 3)
+    fit_visits = em.visit_counts(data, dtype, prefix).hv  # the states the fit saw (claim 3)
     if static.em_data == "posterior":
         # This fit's counts under its final imputation join the prior of the next fit.
         weights = em.transition_weights(data.utility, data.valid, data.first).astype(dtype)
@@ -434,6 +438,6 @@ def epoch_step(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, 
     trace, stats, pending = observe_epoch(carry, key, epoch, params, static, full=True)
     data = epoch_data(carry.data, pending.new, epoch, static)
     fit = jax.tree.map(lambda a, b: jnp.where(pending.run_em, a, b),
-                       fit_epoch(carry, pending, data, prior, params, static), no_fit(carry))
+                       fit_epoch(carry, pending, data, prior, params, static, epoch), no_fit(carry))
     new_carry, row = finish_epoch(carry, pending, data, fit, stats, epoch, params, static)
     return new_carry, row, trace

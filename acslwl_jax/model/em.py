@@ -211,6 +211,52 @@ def _log(p):
     return jnp.log(jnp.maximum(p, P_FLOOR))
 
 
+class Prefix(NamedTuple):
+    """Only the first ``chunks * size`` transitions of the data can be valid (``em.data=cumulative``:
+    the epochs played so far, ``size = t_max``); the functions that take it read those, one chunk of
+    ``size`` at a time, and treat the rest as the invalid (zero-weight) transitions they are.
+
+    The numbers are those of the whole data set: a per-transition quantity is the same elementwise
+    computation on fewer rows, a scatter-add of the rest would add zeros, and the sums over
+    transitions still run over all N (the unread rows contribute 0, as their weight 0 did).
+    """
+
+    chunks: Array  # int32 scalar: chunks that hold valid transitions
+    size: int  # static: transitions per chunk
+
+
+def _slice(tree, start, size):
+    return jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, start, size), tree)
+
+
+def _per_transition(fn, data, prefix: Prefix | None, shape_dtype):
+    """``fn(rows)`` for every transition ([N, ...]): all at once, or chunk by chunk over ``prefix``
+    (zeros beyond it)."""
+    if prefix is None:
+        return fn(data)
+    n = jax.tree.leaves(data)[0].shape[0]
+    out = jnp.zeros((n,) + shape_dtype.shape, shape_dtype.dtype)
+
+    def body(i, buf):
+        return jax.lax.dynamic_update_slice_in_dim(buf, fn(_slice(data, i * prefix.size, prefix.size)),
+                                                   i * prefix.size, 0)
+
+    return jax.lax.fori_loop(0, prefix.chunks, body, out)
+
+
+def _scatter_add(table, index_fn, rows, values, prefix: Prefix | None):
+    """``table.at[index_fn(rows)].add(values)``, rows in order; over ``prefix`` chunk by chunk (the same
+    additions in the same order: the rows past it add zeros)."""
+    if prefix is None:
+        return table.at[index_fn(rows)].add(values)
+
+    def body(i, t):
+        start = i * prefix.size
+        return t.at[index_fn(_slice(rows, start, prefix.size))].add(_slice(values, start, prefix.size))
+
+    return jax.lax.fori_loop(0, prefix.chunks, body, table)
+
+
 def _float_dtype(model: DDN):
     return model.hv.dtype
 
@@ -231,13 +277,12 @@ def _replication(mask, dtype):
     return jnp.prod(jnp.where(mask, jnp.ones_like(cards), cards))
 
 
-def _hv_raw_counts(data: Transitions, weights, hv_assign, dtype):
+def _hv_raw_counts(data: Transitions, weights, hv_assign, dtype, prefix: Prefix | None = None):
     """Weighted counts over the full joint of x_t: ``(total, ones)``, each float[5, 11, 2, 2]."""
-    x = data.x
     w = weights.astype(dtype)
-    idx = (x[:, 0], x[:, 1], x[:, 2], x[:, 3])
-    total = jnp.zeros(OBS_CARDS, dtype).at[idx].add(w)
-    ones = jnp.zeros(OBS_CARDS, dtype).at[idx].add(w * hv_assign.astype(dtype))
+    idx = lambda x: (x[:, 0], x[:, 1], x[:, 2], x[:, 3])  # noqa: E731
+    total = _scatter_add(jnp.zeros(OBS_CARDS, dtype), idx, data.x, w, prefix)
+    ones = _scatter_add(jnp.zeros(OBS_CARDS, dtype), idx, data.x, w * hv_assign.astype(dtype), prefix)
     return total, ones
 
 
@@ -254,18 +299,23 @@ def _hv_cell_counts(data: Transitions, weights, hv_assign, parents, dtype):
     return _pool_unmasked(total, parents), _pool_unmasked(ones, parents)
 
 
-def _child_counts(data: Transitions, weights, hv_assign, c: int, dtype):
+def _child_counts(data: Transitions, weights, hv_assign, c: int, dtype, prefix: Prefix | None = None):
     """``n_c[x', x, sf, sa, h] = sum_i w_i 1[x'_{i,c}=x', x_{i,c}=x, a_i=(sf,sa), HV_i=h]``."""
     k = OBS_CARDS[c]
-    idx = (data.x_next[:, c], data.x[:, c], data.action[:, 0], data.action[:, 1], hv_assign)
-    return jnp.zeros((k, k, N_SF, N_SA, 2), dtype).at[idx].add(weights.astype(dtype))
+
+    def idx(rows):
+        d, z = rows
+        return d.x_next[:, c], d.x[:, c], d.action[:, 0], d.action[:, 1], z
+
+    return _scatter_add(jnp.zeros((k, k, N_SF, N_SA, 2), dtype), idx, (data, hv_assign), weights.astype(dtype),
+                        prefix)
 
 
-def _column_weight(data: Transitions, weights, c: int, dtype):
+def _column_weight(data: Transitions, weights, c: int, dtype, prefix: Prefix | None = None):
     """``sum_i w_i 1[x_{i,c} = x, a_i = (sf, sa)]``, float[|X_c|, 5, 11] (any h)."""
     k = OBS_CARDS[c]
-    idx = (data.x[:, c], data.action[:, 0], data.action[:, 1])
-    return jnp.zeros((k, N_SF, N_SA), dtype).at[idx].add(weights.astype(dtype))
+    idx = lambda d: (d.x[:, c], d.action[:, 0], d.action[:, 1])  # noqa: E731
+    return _scatter_add(jnp.zeros((k, N_SF, N_SA), dtype), idx, data, weights.astype(dtype), prefix)
 
 
 def _log_tables(model: DDN):
@@ -284,19 +334,22 @@ def _scores_from_logs(log_hv0, log_hv1, log_cpts, children, data: Transitions):
     return s
 
 
-def _scores(model: DDN, data: Transitions):
-    """Per-transition log joint of (HV = h, children's outcomes), float[N, 2].
+def _scores(model: DDN, data: Transitions, prefix: Prefix | None = None):
+    """Per-transition log joint of (HV = h, children's outcomes), float[N, 2] (0 past ``prefix``).
 
     The same numbers as ``_scores_from_logs(*_log_tables(model), ...)``, but the entries are
     gathered before the log, so a call costs O(N) logs instead of one per table entry.
     """
-    x, xn, sf, sa = data.x, data.x_next, data.action[:, 0], data.action[:, 1]
-    p1 = model.hv[x[:, 0], x[:, 1], x[:, 2], x[:, 3]]
-    s = jnp.stack([_log(1.0 - p1), _log(p1)], axis=-1)  # (N, 2)
-    for c, t in enumerate(model.cpts):
-        col = _log(t[xn[:, c], x[:, c], sf, sa, :])  # (N, 2)
-        s = s + jnp.where(model.children[c], col, jnp.zeros_like(col))
-    return s
+    def rows(d):
+        x, xn, sf, sa = d.x, d.x_next, d.action[:, 0], d.action[:, 1]
+        p1 = model.hv[x[:, 0], x[:, 1], x[:, 2], x[:, 3]]
+        s = jnp.stack([_log(1.0 - p1), _log(p1)], axis=-1)  # (N, 2)
+        for c, t in enumerate(model.cpts):
+            col = _log(t[xn[:, c], x[:, c], sf, sa, :])  # (N, 2)
+            s = s + jnp.where(model.children[c], col, jnp.zeros_like(col))
+        return s
+
+    return _per_transition(rows, data, prefix, jax.ShapeDtypeStruct((2,), model.hv.dtype))
 
 
 def _log_prior_from_logs(log_hv0, log_hv1, log_cpts, prior: DDN, parents, children, kappa,
@@ -379,7 +432,7 @@ def initial_assignment(key, ip_hv, valid, init: str = "threshold") -> Array:
 
 def m_step(prior: DDN, data: Transitions, weights, hv_assign, parents, children, kappa,
            update_hv0=False, extra: Counts | None = None, hv_estimator: str = "map",
-           tying: str = "none", tie_l2=1.0, tie_lr=1.0, tie_steps: int = 30) -> DDN:
+           tying: str = "none", tie_l2=1.0, tie_lr=1.0, tie_steps: int = 30, prefix: Prefix | None = None) -> DDN:
     """M-step of Algorithm 1: weighted counts and MAP blend (SPEC §5).
 
     HV CPT over the joint of the masked parents (unmasked axes summed out, broadcast back to
@@ -413,6 +466,7 @@ def m_step(prior: DDN, data: Transitions, weights, hv_assign, parents, children,
       hv_estimator: static, ``"map"`` (blend with kappa) | ``"mle"`` (``n_1 / n`` for the HV table).
       tying: static ``"none"`` | ``"shared"`` | ``"hierarchical"`` (``em.tying``); tie_l2, tie_lr:
         float scalars (``em.tie_l2``, ``em.tie_lr``); tie_steps: static int (``em.tie_steps``).
+      prefix: optional :class:`Prefix` (the rows that can be valid).
     Returns:
       DDN with the learned hv, cpts and masks ``(parents, children)``.
     """
@@ -424,7 +478,7 @@ def m_step(prior: DDN, data: Transitions, weights, hv_assign, parents, children,
 
     if hv_estimator not in HV_ESTIMATORS:
         raise ValueError(f"em.hv_estimator must be one of {HV_ESTIMATORS}, got {hv_estimator!r}")
-    raw_total, raw_ones = _hv_raw_counts(data, weights, hv_assign, dtype)
+    raw_total, raw_ones = _hv_raw_counts(data, weights, hv_assign, dtype, prefix)
     if extra is not None:
         raw_total, raw_ones = raw_total + extra.hv_total, raw_ones + extra.hv_ones
     total, ones = _pool_unmasked(raw_total, parents), _pool_unmasked(raw_ones, parents)
@@ -435,7 +489,7 @@ def m_step(prior: DDN, data: Transitions, weights, hv_assign, parents, children,
 
     counts = []
     for c in range(4):
-        n = _child_counts(data, weights, hv_assign, c, dtype)
+        n = _child_counts(data, weights, hv_assign, c, dtype, prefix)
         if extra is not None:
             n = n + extra.child[c]
         counts.append(n)
@@ -461,23 +515,28 @@ def m_step(prior: DDN, data: Transitions, weights, hv_assign, parents, children,
     return prior._replace(cpts=tuple(cpts), hv=hv, parents=parents, children=children)
 
 
-def e_step(model: DDN, data: Transitions) -> Array:
+def e_step(model: DDN, data: Transitions, prefix: Prefix | None = None) -> Array:
     """E-step t of Algorithm 1 (SPEC §5): the most probable HV of each transition.
 
     ``HV_i = argmax_h [log P(HV=h | pa_i) + sum_{c child} log T_c[x'_{i,c}, x_{i,c}, a_i, h]]``
     (logs floored at 1e-12; ties -> 0; invalid transitions -> 0).
 
     Args:
-      model: DDN (its ``children`` mask selects the children); data: Transitions [N].
+      model: DDN (its ``children`` mask selects the children); data: Transitions [N];
+      prefix: optional :class:`Prefix`.
     Returns:
       int32[N].
     """
-    s = _scores(model, data)
+    return _assign(_scores(model, data, prefix), data)
+
+
+def _assign(s, data: Transitions) -> Array:
+    """The hard imputation of per-transition scores [N, 2]: 1 where ``s[:, 1] > s[:, 0]`` at valid rows."""
     z = (s[:, 1] > s[:, 0]) & jnp.asarray(data.valid, bool)
     return z.astype(jnp.int32)
 
 
-def complete_loglik(model: DDN, data: Transitions, weights, hv_assign) -> Array:
+def complete_loglik(model: DDN, data: Transitions, weights, hv_assign, prefix: Prefix | None = None) -> Array:
     """Weighted complete-data log-likelihood of the hidden-variable part of the model.
 
     ``sum_i w_i [log P(HV_i | pa_i) + sum_{c child} log T_c[x'_{i,c}, x_{i,c}, a_i, HV_i]]``
@@ -486,13 +545,17 @@ def complete_loglik(model: DDN, data: Transitions, weights, hv_assign) -> Array:
     Returns:
       float scalar.
     """
-    s = _scores(model, data)
+    return _picked_sum(_scores(model, data, prefix), weights, hv_assign)
+
+
+def _picked_sum(s, weights, hv_assign) -> Array:
+    """``sum_i w_i s[i, HV_i]`` of per-transition scores [N, 2]."""
     z = jnp.asarray(hv_assign, jnp.int32)
     picked = jnp.take_along_axis(s, z[:, None], axis=1)[:, 0]
     return jnp.sum(weights.astype(s.dtype) * picked)
 
 
-def marginal_loglik(model: DDN, data: Transitions, weights) -> Array:
+def marginal_loglik(model: DDN, data: Transitions, weights, prefix: Prefix | None = None) -> Array:
     """Weighted marginal log-likelihood, HV summed out.
 
     ``sum_i w_i log sum_h P(HV=h | pa_i) prod_{c child} T_c[x'_{i,c}, x_{i,c}, a_i, h]``.
@@ -500,7 +563,7 @@ def marginal_loglik(model: DDN, data: Transitions, weights) -> Array:
     Returns:
       float scalar.
     """
-    s = _scores(model, data)
+    s = _scores(model, data, prefix)
     return jnp.sum(weights.astype(s.dtype) * jax.nn.logsumexp(s, axis=1))
 
 
@@ -545,6 +608,7 @@ def max_parameter_change(a: DDN, b: DDN) -> Array:
 
 class _HardCarry(NamedTuple):
     model: DDN
+    scores: Array  # float[N, 2]: the per-transition scores of ``model`` (its E-step and log-likelihoods)
     hv_assign: Array  # int32[N]
     iterations: Array  # int32
     change: Array  # float
@@ -554,20 +618,21 @@ class _HardCarry(NamedTuple):
 
 
 def _start(key, prior, data, parents, children, kappa, init, update_hv0, extra=None,
-           hv_estimator="map", tie: dict | None = None):
+           hv_estimator="map", tie: dict | None = None, prefix: Prefix | None = None):
     """Weights, E-step 0 and M-step 0 (shared by both methods; ``tie``: the tying keywords of
     :func:`m_step`)."""
     weights = transition_weights(data.utility, data.valid, data.first).astype(_float_dtype(prior))
     z0 = initial_assignment(key, data.ip_hv, data.valid, init)
     m0 = m_step(prior, data, weights, z0, parents, children, kappa, update_hv0, extra, hv_estimator,
-                **(tie or {}))
+                **(tie or {}), prefix=prefix)
     return weights, z0, m0
 
 
 def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMParams, *,
              init: str = "threshold", max_iters: int = 100, update_hv0=False,
              track_objective: bool = True, extra: Counts | None = None,
-             hv_estimator: str = "map", tying: str = "none", tie_steps: int = 30):
+             hv_estimator: str = "map", tying: str = "none", tie_steps: int = 30,
+             prefix: Prefix | None = None):
     """Hard weighted EM (Algorithm 1, SPEC §5) in one ``lax.while_loop``.
 
     E-step 0 from IP_HV (``init``), M-step 0; then, while the largest absolute parameter change of
@@ -590,6 +655,8 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
         M-step's HV = 1 child columns (:func:`m_step`), with ``params.tie_l2``, ``params.tie_lr``
         and the static ``tie_steps``; the E-step uses the tied CPTs. With tying the objective has
         no pseudo-count form here: ``EMResult.objective`` equals ``loglik``.
+      prefix: optional :class:`Prefix`: only the rows before it can be valid (the same result,
+        without reading the rest).
     Returns:
       ``(model, EMResult)``; ``EMResult.loglik`` / ``objective`` are float[max_iters + 1].
     """
@@ -608,13 +675,17 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
         tying=tying, tie_steps=tie_steps, tie_l2=1.0 if params.tie_l2 is None else params.tie_l2,
         tie_lr=1.0 if params.tie_lr is None else params.tie_lr)
     weights, z0, m0 = _start(key, prior, data, parents, children, kappa, init, update_hv0, extra,
-                             hv_estimator, tie)
-    ll0 = complete_loglik(m0, data, weights, z0)
+                             hv_estimator, tie, prefix)
+    # Each model's per-transition scores are computed once: its log-likelihood, then the next
+    # E-step (and, for the last model, the marginal log-likelihood) read them.
+    s0 = _scores(m0, data, prefix)
+    ll0 = _picked_sum(s0, weights, z0)
     obj0 = ll0 + prior_term(m0)
     steps = jnp.arange(max_iters + 1)
 
     carry = _HardCarry(
         model=m0,
+        scores=s0,
         hv_assign=z0,
         iterations=jnp.zeros((), jnp.int32),
         change=jnp.full((), jnp.inf, dtype),
@@ -624,15 +695,17 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
     )
 
     def body(c: _HardCarry) -> _HardCarry:
-        z = e_step(c.model, data)
+        z = _assign(c.scores, data)  # e_step(c.model, data)
         model = m_step(prior, data, weights, z, parents, children, kappa, update_hv0, extra,
-                       hv_estimator, **tie)
+                       hv_estimator, **tie, prefix=prefix)
         change = max_parameter_change(model, c.model)
         it = c.iterations + 1
-        ll = complete_loglik(model, data, weights, z)
+        scores = _scores(model, data, prefix)
+        ll = _picked_sum(scores, weights, z)  # complete_loglik(model, data, weights, z)
         obj = ll + prior_term(model)
         new = _HardCarry(
             model=model,
+            scores=scores,
             hv_assign=z,
             iterations=it,
             change=change,
@@ -648,7 +721,7 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
         iterations=out.iterations,
         loglik=out.loglik,
         final_loglik=out.loglik[-1],
-        marginal_loglik=marginal_loglik(out.model, data, weights),
+        marginal_loglik=jnp.sum(weights * jax.nn.logsumexp(out.scores, axis=1)),  # of out.model
         converged=out.change <= tol,
         max_change=out.change,
         objective=out.objective,
@@ -790,12 +863,13 @@ def fit(key, prior: DDN, data: Transitions, parents, children, params: EMParams,
         method: str = "hard", init: str = "threshold", max_iters: int = 100, update_hv0=False,
         steps: int = 200, learning_rate=0.05, track_objective: bool = True,
         extra: Counts | None = None, hv_estimator: str = "map", tying: str = "none",
-        tie_steps: int = 30):
+        tie_steps: int = 30, prefix: Prefix | None = None):
     """CPT estimation by the static ``method``: "hard" (fit_hard) | "gradient" (fit_gradient).
 
     ``extra``: previous fits' :class:`Counts` (``em.data = posterior``); ``hv_estimator``:
     ``"map"`` | ``"mle"``; ``tying``, ``tie_steps``: ``em.tying`` (hard EM only, SPEC §5: hard
-    weighted EM stays the outer loop of a tied fit).
+    weighted EM stays the outer loop of a tied fit); ``prefix``: the rows that can be valid
+    (:class:`Prefix`; the gradient method reads every row).
 
     Returns:
       ``(model, EMResult)``.
@@ -806,7 +880,7 @@ def fit(key, prior: DDN, data: Transitions, parents, children, params: EMParams,
         return fit_hard(key, prior, data, parents, children, params, init=init,
                         max_iters=max_iters, update_hv0=update_hv0,
                         track_objective=track_objective, extra=extra, hv_estimator=hv_estimator,
-                        tying=tying, tie_steps=tie_steps)
+                        tying=tying, tie_steps=tie_steps, prefix=prefix)
     if method == "gradient" and tying != "none":
         raise ValueError(f"em.tying={tying} needs em.method=hard (hard weighted EM is the outer loop)")
     if method == "gradient":
@@ -833,12 +907,11 @@ class Visits(NamedTuple):
     child: tuple
 
 
-def visit_counts(data: Transitions, dtype=float) -> Visits:
-    """:class:`Visits` of ``data`` (only ``valid`` transitions count)."""
+def visit_counts(data: Transitions, dtype=float, prefix: Prefix | None = None) -> Visits:
+    """:class:`Visits` of ``data`` (only ``valid`` transitions count; only the rows before ``prefix``)."""
     w = jnp.asarray(data.valid, dtype)
-    x = data.x
-    hv = jnp.zeros(OBS_CARDS, dtype).at[x[:, 0], x[:, 1], x[:, 2], x[:, 3]].add(w)
-    return Visits(hv, tuple(_column_weight(data, w, c, dtype) for c in range(4)))
+    hv = _scatter_add(jnp.zeros(OBS_CARDS, dtype), lambda x: (x[:, 0], x[:, 1], x[:, 2], x[:, 3]), data.x, w, prefix)
+    return Visits(hv, tuple(_column_weight(data, w, c, dtype, prefix) for c in range(4)))
 
 
 def visited_tv(new: DDN, old: DDN, visits_prev: Visits, visits_now: Visits, either: bool = False) -> Array:
