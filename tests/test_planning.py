@@ -177,7 +177,8 @@ def test_the_policy_after_a_fit_is_the_planned_policy_of_the_fitted_model():
                                  "agent.gamma": 0.8})
     static, phase, _ = params.phase2_inputs(cfg)
     prior = params.paper_prior(cfg)
-    carry = epoch.init_carry(prior, static, phase.rollout, rollout.agent_of(prior, phase.rollout, POLICY(prior, W, 3, 0.8)))
+    agent = rollout.agent_of(prior, phase.rollout, POLICY(prior, W, 3, 0.8))
+    carry = epoch.init_carry(prior, static, phase.rollout, agent)
     r = np.random.default_rng(0)
     n = static.n_data
     x = np.stack([r.integers(1, 4, n), r.integers(0, 11, n), r.integers(0, 2, n), np.zeros(n, int)], 1)
@@ -191,7 +192,7 @@ def test_the_policy_after_a_fit_is_the_planned_policy_of_the_fitted_model():
     visits = em.visit_counts(data)
     pending = epoch.Pending(jax.random.PRNGKey(1), jnp.array(True), jnp.array(True), jnp.array(True), mask,
                                  jnp.array(True), data, visits)
-    fit = jax.jit(lambda c, p, d: epoch.fit_epoch(c, p, d, prior, phase, static))(carry, pending, data)
+    fit = jax.jit(lambda c, p, d: epoch.fit_epoch(c, p, d, prior, phase, static, jnp.int32(0)))(carry, pending, data)
     want = POLICY(fit.model, W, 3, 0.8)
     np.testing.assert_array_equal(np.asarray(fit.agent.policy.action), np.asarray(want.action))
     np.testing.assert_allclose(np.asarray(fit.agent.policy.meu), np.asarray(want.meu), rtol=1e-6)
