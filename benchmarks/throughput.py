@@ -179,7 +179,7 @@ def rollout_fn(layout: str, params, t_max: int, carried: bool = False):
 
 def layouts() -> list[str]:
     """The layouts this engine has (``blocked`` since batching.blocked exists)."""
-    return ["vmap"] + (["blocked"] if hasattr(experiment, "blocked") else [])
+    return ["vmap"] + (["blocked"] if hasattr(batching, "blocked") else [])
 
 
 def bench_step(sizes, t_max: int, reps: int, layout_names=None) -> list[dict]:
