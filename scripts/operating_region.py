@@ -103,6 +103,20 @@ def _short(v: str) -> str:
         return v
 
 
+def what_was_learned(s: dict) -> str:
+    """One sentence on what a run's verdicts rest on: who added a hidden variable and what it relates,
+    and how often the target is reached before any learning."""
+    sets = sorted((s.get("structure_sets") or {}).items(), key=lambda kv: -kv[1]["k"])
+    top = ", ".join(f"{{{k.replace('+', ', ')}}} {100 * v['rate']:.1f} %" if k != "none" else
+                    f"no HV {100 * v['rate']:.1f} %" for k, v in sets[:3])
+    reach0 = ((s.get("before") or {}).get("reached") or {}).get("rate")
+    c6 = report.by_id(s.get("claims")).get(6) or {}
+    return (f"The hidden variable is added on {report.rate_text(s.get('hv_added_rate'), counts=False)} of the "
+            f"seeds (final structures: {top}); claims 5-7 pair the {c6.get('n', 0):,} seeds with an HV in their "
+            f"final epoch; the target is reached in epoch 0, before any learning, by "
+            f"{'–' if reach0 is None else f'{100 * reach0:.1f} %'} of the seeds.")
+
+
 def trial_row(t: dict) -> dict:
     """One row of the trials table."""
     sel = t["selection"]
@@ -179,7 +193,7 @@ def render(study_dir: pathlib.Path, runs: pathlib.Path, n_confirm: int, n_trials
         add(f"- Confirmation of `{name}` on {s['n_seeds']:,} fresh seeds (`experiment.seed={CONFIRM_SEED}`): "
             f"learning to detour {'**holds**' if fin and last else '**does not hold**'} "
             f"(claims 6 and 7 on the final model: {'both hold' if fin else 'not both'}; at the last epoch: "
-            f"{'both hold' if last else 'not both'}).")
+            f"{'both hold' if last else 'not both'}). " + what_was_learned(s))
     add("")
 
     # ---- confirmation
