@@ -33,6 +33,7 @@ CALIBRATIONS = ("none", "model_world")
 EM_DATA = ("epoch", "cumulative", "posterior")
 HV_ESTIMATORS = ("map", "mle")
 EM_TYINGS = ("none", "shared", "hierarchical")
+MAX_NOISE = 10.0  # env.sensor_noise (bins) and env.actuator_noise (distance units): beyond this the signal is gone
 MAX_HORIZON = 100  # agent.horizon: backups per fit (each about 5e5 multiply-adds per seed)
 STOP_RULES = ("stable", "policy", "visited_tv", "max_change")
 CONTROLS = ("none", "no_fence")
@@ -69,6 +70,8 @@ class EnvConfig:
     visual_range: float = 2.0  # TVF needs D <= this
     reach_radius: float = 0.5  # episode ends when D <= this
     map_bounds: str = "skip"  # skip (SPEC: a move leaving the arena is not carried out) | clip (variant)
+    sensor_noise: float = 0.0  # SD of Gaussian noise on D and HA before discretisation, in bins (0 = the paper)
+    actuator_noise: float = 0.0  # SD of Gaussian noise on each continuous action value (0 = the paper)
 
 
 @dataclass
@@ -308,6 +311,8 @@ def _point(key, value):
 def _validate_env(env: EnvConfig) -> None:
     _choice("env.kind", env.kind, ENV_KINDS)
     _choice("env.map_bounds", env.map_bounds, MAP_BOUNDS)
+    _interval("env.sensor_noise", env.sensor_noise, 0.0, MAX_NOISE)
+    _interval("env.actuator_noise", env.actuator_noise, 0.0, MAX_NOISE)
     w = _interval("env.width", env.width, 0.0, 1e6, lo_open=True)
     h = _interval("env.height", env.height, 0.0, 1e6, lo_open=True)
     side = _interval("env.agent_side", env.agent_side, 0.0, min(w, h), lo_open=True, hi_open=True)

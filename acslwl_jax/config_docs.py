@@ -97,6 +97,8 @@ ALLOWED: dict[str, Allowed] = {
     "env.visual_range": _interval("[0, 1e6]", [-1.0, 2e6], [0.0, 5.0]),
     "env.reach_radius": _interval("(0, hypot(width, height)]", [0.0, -1.0, 100.0], [0.1, 18.0]),
     "env.map_bounds": choice("MAP_BOUNDS"),
+    "env.sensor_noise": _interval("[0, 10] (SD in bins of D and HA)", [-0.1, 11.0, NAN, "loud"], [0.0, 0.5, 10.0]),
+    "env.actuator_noise": _interval("[0, 10] (SD in distance units)", [-0.1, 11.0, INF], [0.0, 0.25, 10.0]),
     # world
     "world.effect": _interval("[0, 1]", [-0.1, 1.1], [0.0, 1.0]),
     "world.parents": Allowed("distinct names among `D`, `HA`, `BT`, `TVF`",

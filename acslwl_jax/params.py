@@ -99,6 +99,7 @@ def phase2_static(cfg: Config) -> epoch.Static:
         em_steps=cfg.em.gradient_steps, em_learning_rate=cfg.em.learning_rate,
         env_kind=cfg.env.kind, em_hv_estimator=cfg.em.hv_estimator, stop=cfg.experiment.stop,
         em_tying=cfg.em.tying, em_tie_steps=cfg.em.tie_steps, horizon=cfg.agent.horizon,
+        sensor_noise=float(cfg.env.sensor_noise), actuator_noise=float(cfg.env.actuator_noise),
     )
 
 

@@ -74,6 +74,8 @@ class Static:
     em_tying: str = "none"  # none | shared | hierarchical (SPEC §5, em.tying)
     em_tie_steps: int = 30  # L-BFGS iterations of a tied M-step (em.tie_steps)
     horizon: int = 1  # planning horizon H of every policy table (agent.horizon; 1 = MEU)
+    sensor_noise: float = 0.0  # env.sensor_noise (detour world): SD of the D / HA noise in bins
+    actuator_noise: float = 0.0  # env.actuator_noise (detour world): SD of the action-value noise
 
     @property
     def n_data(self) -> int:
@@ -247,7 +249,8 @@ def world_of(static: Static, params: PhaseParams):
     """The world of ``static.env_kind`` and its parameters: ``(world, world_params)``."""
     if static.env_kind == "model_world":
         return worlds.world_of("model_world"), params.world
-    return worlds.world_of(static.env_kind), params.rollout.env
+    return (worlds.world_of(static.env_kind, sensor_noise=static.sensor_noise, actuator_noise=static.actuator_noise),
+            params.rollout.env)
 
 
 def observe_epoch(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, static: Static,

@@ -29,9 +29,12 @@ from acslwl_jax.engine.worlds import detour, model_world
 from acslwl_jax.engine.worlds.protocol import StepInfo, World
 
 
-def world_of(kind: str, episodic: bool = True) -> World:
-    """The world of ``env.kind`` (``episodic=False``: the model world never ends an episode)."""
+def world_of(kind: str, episodic: bool = True, sensor_noise: float = 0.0, actuator_noise: float = 0.0) -> World:
+    """The world of ``env.kind`` (``episodic=False``: the model world never ends an episode; the noise
+    levels ``env.sensor_noise`` / ``env.actuator_noise`` apply to the detour world)."""
     if kind == "detour":
+        if sensor_noise or actuator_noise:
+            return detour.Detour(sensor_noise=float(sensor_noise), actuator_noise=float(actuator_noise))
         return detour.DETOUR
     if kind == "model_world":
         return model_world.ModelWorld(episodic=episodic)
