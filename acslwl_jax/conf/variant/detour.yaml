@@ -3,8 +3,11 @@
 # acslwl-search search=detour_tpe; trial fdee713b07213f5f,
 # docs/operating-region.md): detection, the learned BT marginal, the surprise drop, fewer bumps and
 # the target reached before and after hold on its 512 search seeds (claims 1, 4, 5, 6, 7); the
-# no-fence specificity (0) and the {BT, D} structure (2, hence 3) do not. Confirmed on 4,096 fresh
-# seeds (experiment.seed=1) by scripts/operating_region.py, which lists what holds there.
+# no-fence specificity (0) and the {BT, D} structure (2, hence 3) do not. Those verdicts were
+# scored at the first epoch with the HV. On the final model (SPEC §7 revised) it holds claims 1 and
+# 6 only, on 1,024 fresh seeds: `acslwl-run +variant=detour experiment.seed=1 experiment.n_seeds=1024`
+# (claim 7 falls to 0.319 [0.292, 0.349]: it does not learn to detour). The second search's
+# confirmed learner is +variant=detour_tied (docs/operating-region.md).
 # Values are the search's (rounded to 3 significant digits); every key differs from SPEC:
 #   acslwl-run +variant=detour
 agent:
