@@ -173,7 +173,8 @@ class RunResult:
       control: the no-fence control's rows (``control.parquet``; ``experiment.control=no_fence``),
         else None.
 
-    :attr:`claims` gives the claims' verdicts as a DataFrame, :meth:`cpt` an array of ``cpts`` with named
+    :attr:`claims` gives the claims' verdicts as a DataFrame (:meth:`claims_at` those at the first or last
+    epoch), :meth:`cpt` an array of ``cpts`` with named
     axes (xarray), :attr:`arena` and :attr:`detect_threshold` what the figures need.
     """
 
@@ -212,7 +213,21 @@ class RunResult:
         says which model "after" is). Empty for a run without claims."""
         from acslwl_jax.output import claims as claims_lib
 
-        records = self.summary.get("claims") or []
+        return self.claims_at(claims_lib.FINAL)
+
+    def claims_at(self, after: str = "final") -> pd.DataFrame:
+        """The claims with *after* = ``"final"`` (:attr:`claims`, ``summary["claims"]``), ``"first"`` (the
+        first epoch with the HV, ``summary["claims_first"]``) or ``"last"`` (every seed's last epoch,
+        ``summary["claims_last"]``), as :attr:`claims`' table.
+
+        Raises:
+          ValueError: another ``after``.
+        """
+        from acslwl_jax.output import claims as claims_lib
+
+        if after not in claims_lib.SUMMARY_KEYS:
+            raise ValueError(f"after must be one of {', '.join(claims_lib.AFTER)}, got {after!r}")
+        records = self.summary.get(claims_lib.SUMMARY_KEYS[after]) or []
         df = claims_lib.table(records)
         for extra in ("after",):
             if any(extra in r for r in records):

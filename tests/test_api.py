@@ -78,6 +78,12 @@ def test_claims_and_named_cpt_axes(api_run):
     claims = api_run.claims
     assert list(claims.id) == list(range(8)) and set(claims.verdict) <= {"holds", "fails", "undetermined"}
     assert claims.verdict.tolist() == [c["verdict"] for c in api_run.summary["claims"]]
+    for after, key in (("first", "claims_first"), ("last", "claims_last")):
+        other = api_run.claims_at(after)
+        assert other.verdict.tolist() == [c["verdict"] for c in api_run.summary[key]]
+        assert set(other["after"]) == {after}
+    with pytest.raises(ValueError, match="final, first, last"):
+        api_run.claims_at("best")
     hv = api_run.cpt("hv")
     assert hv.dims == ("seed", "D", "HA", "BT", "TVF") and hv.shape == (5, 5, 11, 2, 2)
     np.testing.assert_array_equal(hv.seed, api_run.cpts["seed"])
