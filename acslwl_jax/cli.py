@@ -418,10 +418,11 @@ def learning_lines(summary: dict, run_info: dict | None = None) -> list[str]:
                      f"{100 * conv['not_converged_share']['rate']:.1f}%; median epochs {conv['median_epochs']:g}")
     sel = conv.get("stop_selection")
     if sel:
-        b, r = sel["bumps"], sel["reached"]
+        from acslwl_jax.output.report import signed_interval
+
         lines.append(f"  stop-epoch selection ({sel['n']} seeds with replays of their final model): replays - "
-                     f"convergence epoch: bumps {b['value']:+.2f} [{b['lo']:+.2f}, {b['hi']:+.2f}], reach "
-                     f"{100 * r['value']:+.1f} pp [{100 * r['lo']:+.1f}, {100 * r['hi']:+.1f}]")
+                     f"convergence epoch: bumps {signed_interval(sel['bumps'])}, reach "
+                     f"{signed_interval(sel['reached'], 100, 1)} pp")
     curve = summary.get("learning_curve") or {}
     if curve.get("epochs"):
         per = ", ".join(f"{e['epoch']}: {e['bumps']['mean']:.2f}/{100 * e['reached']['rate']:.0f}%"

@@ -120,7 +120,7 @@ def what_was_learned(s: dict) -> str:
 def trial_row(t: dict) -> dict:
     """One row of the trials table."""
     sel = t["selection"]
-    gap = "–" if not sel else f"{sel['bumps']['value']:+.2f} [{sel['bumps']['lo']:+.2f}, {sel['bumps']['hi']:+.2f}]"
+    gap = "–" if not sel else report.signed_interval(sel['bumps'])
     row = {"trial": t["trial"]}
     row.update({k.split(".")[1]: _short(t["params"].get(k, "–")) for k in SHOWN})
     row.update({"claims held": t["values"]["claims_held"], "detour margin": f"{t['values']['detour_margin']:.3g}",
@@ -224,9 +224,8 @@ def render(study_dir: pathlib.Path, runs: pathlib.Path, n_confirm: int, n_trials
             sel = conv.get("stop_selection")
             add(f"- `{name}`: converged {report.rate_text(conv.get('converged_share'))}; improved_share "
                 f"{report.rate_text(curve.get('improved_share'))}"
-                + (f"; stop selection over {sel['n']:,} seeds with replays: bumps {sel['bumps']['value']:+.2f} "
-                   f"[{sel['bumps']['lo']:+.2f}, {sel['bumps']['hi']:+.2f}], reach "
-                   f"{100 * sel['reached']['value']:+.1f} pp" if sel else "")
+                + (f"; stop selection over {sel['n']:,} seeds with replays: bumps "
+                   f"{report.signed_interval(sel['bumps'])}, reach {100 * sel['reached']['value']:+.1f} pp" if sel else "")
                 + f"; no-fence detection {report.rate_text((s.get('control_no_fence') or {}).get('detection_rate'))}.")
         add("")
         add("Commands:")

@@ -263,14 +263,22 @@ def learning_curve_table(curve: Mapping) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def signed_interval(m: Mapping, scale: float = 1.0, digits: int = 2) -> str:
+    """``value [lo, hi]`` of a ``{value, lo, hi}`` statistic, signed, times ``scale``; an undefined
+    interval (one seed: ``lo``/``hi`` None in JSON, nan in memory) is written ``(no interval, n = 1)``."""
+    f = lambda v: f"{scale * v:+.{digits}f}"  # noqa: E731
+    if any(m.get(k) is None or m[k] != m[k] for k in ("lo", "hi")):  # None (JSON) or nan
+        return f"{f(m['value'])} (no interval, n = {m.get('n', '?')})"
+    return f"{f(m['value'])} [{f(m['lo'])}, {f(m['hi'])}]"
+
+
 def _selection_text(sel: Mapping | None) -> str:
     """The stop-epoch selection check (``convergence["stop_selection"]``) as one sentence, or ''."""
     if not sel:
         return ""
-    b, r = sel["bumps"], sel["reached"]
     return (f" Over the {sel['n']:,} seeds that converged before the last epoch, the final model's replays "
-            f"minus its convergence epoch: bumps {b['value']:+.2f} [{b['lo']:+.2f}, {b['hi']:+.2f}], reach "
-            f"{100 * r['value']:+.1f} pp [{100 * r['lo']:+.1f}, {100 * r['hi']:+.1f}] (`stop_selection`).")
+            f"minus its convergence epoch: bumps {signed_interval(sel['bumps'])}, reach "
+            f"{signed_interval(sel['reached'], 100, 1)} pp (`stop_selection`).")
 
 
 def _sets_text(sets: Mapping[str, Mapping] | None, most: int = 4) -> str:
