@@ -153,6 +153,7 @@ class EMConfig:
     tie_l2: float = 1.0  # shared/hierarchical: L2 weight of the shared HV offsets theta (SPEC §5)
     tie_steps: int = 30  # shared/hierarchical: L-BFGS iterations per M-step
     tie_lr: float = 1.0  # shared/hierarchical: L-BFGS step size along its direction (1 = the quasi-Newton step)
+    refit_every: int = 0  # refit EM and rebuild the policy every K steps of an epoch with the HV (0: once per epoch)
 
 
 @dataclass
@@ -416,6 +417,8 @@ def _validate(cfg: Config) -> None:
     _check(isinstance(em.tie_steps, int) and not isinstance(em.tie_steps, bool) and 1 <= em.tie_steps <= 1000,
            "em.tie_steps", em.tie_steps, "must be an integer in [1, 1000]")
     _interval("em.tie_lr", em.tie_lr, 0.0, 10.0, lo_open=True)
+    _check(isinstance(em.refit_every, int) and not isinstance(em.refit_every, bool) and 0 <= em.refit_every <= 100_000,
+           "em.refit_every", em.refit_every, "must be an integer in [0, 100000] (0: once per epoch)")
 
     ex = cfg.experiment
     check_name("experiment.name", ex.name)

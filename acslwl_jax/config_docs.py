@@ -158,6 +158,8 @@ ALLOWED: dict[str, Allowed] = {
     "em.tie_l2": _interval("(0, 1e6]", [0.0, -1.0, 2e6, NAN], [1e-3, 1.0, 1e6]),
     "em.tie_steps": Allowed("an integer in [1, 1000]", bad=(0, 1001, 2.5), good=(1, 30, 1000)),
     "em.tie_lr": _interval("(0, 10]", [0.0, -1.0, 11.0], [0.1, 1.0, 10.0]),
+    "em.refit_every": Allowed("an integer in [0, 100000] (0: once per epoch)", bad=(-1, 100_001, 2.5),
+                              good=(0, 25, 100_000)),
     # experiment
     "experiment.name": Allowed("a plain directory name: 1 to 100 letters, digits and `. _ - + = ,`, not "
                                "starting with `.` (no `/`, no `..`: it names the output directories)",

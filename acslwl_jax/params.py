@@ -100,6 +100,7 @@ def phase2_static(cfg: Config) -> epoch.Static:
         env_kind=cfg.env.kind, em_hv_estimator=cfg.em.hv_estimator, stop=cfg.experiment.stop,
         em_tying=cfg.em.tying, em_tie_steps=cfg.em.tie_steps, horizon=cfg.agent.horizon,
         sensor_noise=float(cfg.env.sensor_noise), actuator_noise=float(cfg.env.actuator_noise),
+        refit_every=cfg.em.refit_every,
     )
 
 

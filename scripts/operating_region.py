@@ -257,7 +257,8 @@ def render(study_dir: pathlib.Path, runs: pathlib.Path, n_confirm: int, n_trials
         f"{n_trials_goal}). The first five are the enqueued points (the paper's learner and the first search's "
         "best, each alone and with `em.tying` + `agent.horizon=5`); then NSGA-II. The space adds `em.tying`, "
         "`em.tie_l2`, `agent.horizon`, `agent.gamma` and `agent.zero_mass` to the first search's; "
-        "`em.refit_every` is not in the engine (issue #25 item 2), so not in the space.")
+        "`em.refit_every` entered the engine after this search had run, so it is not in its space "
+        "(its effect is measured apart, in the phase diagram `refit_tying` below).")
     add("")
     add("Pareto front (objectives: claims that hold on the final model, max; detour margin of claims 6 "
         "and 7, max; no-fence false detection, min): trials "

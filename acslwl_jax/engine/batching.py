@@ -123,8 +123,12 @@ def make_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None = None, *,
 def _build_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None, prior_per_seed: bool,
                          with_trace: bool) -> Callable:
     """A new jitted epoch (:func:`make_batched_epoch`)."""
-    observe = blocked(lambda carry, key, epoch, params: epoch_lib.observe_epoch(carry, key, epoch, params, static,
-                                                                                  full=with_trace))
+    # EM's prior reaches the rollout only with em.refit_every > 0 (the refits within an epoch).
+    refits = epoch_lib.n_segments(static) > 1
+    observe_mapped = blocked(lambda carry, key, prior, epoch, params: epoch_lib.observe_epoch(
+        carry, key, epoch, params, static, full=with_trace, prior=prior))
+    observe_shared = blocked(lambda carry, key, epoch, params, prior: epoch_lib.observe_epoch(
+        carry, key, epoch, params, static, full=with_trace, prior=prior if refits else None))
 
     def fit_one(current, carry, pending, data, prior, params, epoch):
         # The seed's current model, tables and counts come from the loop state (see compacted).
@@ -133,7 +137,10 @@ def _build_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None, prior_p
         return epoch_lib.fit_epoch(carry, pending, data, prior, params, static, epoch)
 
     def fn(carry, keys, epoch, params, prior):
-        trace, stats, pending = observe((carry, keys), epoch, params)
+        if prior_per_seed and refits:
+            trace, stats, pending = observe_mapped((carry, keys, prior), epoch, params)
+        else:
+            trace, stats, pending = observe_shared((carry, keys), epoch, params, prior if refits else None)
         # The EM buffer is updated in place (the carry is donated), not copied through the blocks.
         data = jax.vmap(lambda buf, new: epoch_lib.epoch_data(buf, new, epoch, static))(carry.data, pending.new)
         default = jax.vmap(epoch_lib.no_fit)(carry)

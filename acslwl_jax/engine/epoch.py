@@ -76,6 +76,7 @@ class Static:
     horizon: int = 1  # planning horizon H of every policy table (agent.horizon; 1 = MEU)
     sensor_noise: float = 0.0  # env.sensor_noise (detour world): SD of the D / HA noise in bins
     actuator_noise: float = 0.0  # env.actuator_noise (detour world): SD of the action-value noise
+    refit_every: int = 0  # em.refit_every: refit and rebuild the tables every K executed steps (0: once per epoch)
 
     @property
     def n_data(self) -> int:
@@ -254,11 +255,14 @@ def world_of(static: Static, params: PhaseParams):
 
 
 def observe_epoch(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, static: Static,
-                  full: bool = False):
+                  full: bool = False, prior: ddn_lib.DDN | None = None):
     """Steps 1-3 of one seed's epoch: rollout with the carried tables, detection, structure, EM data.
 
     ``full`` (static): record the positions too (the trace of a traced seed); without it the
     trace's positions, action values and bumps are zeros (a chunk without traced seeds drops it).
+    With ``static.refit_every = K`` in ``(0, t_max)`` the rollout is :func:`refit_rollout` (the
+    model refitted from ``prior`` every K steps of an epoch played with the HV; ``prior`` is then
+    required); ``K = 0`` or ``K >= t_max`` (one segment: no refit within the epoch) is the plain epoch.
 
     Returns:
       ``(trace, stats, pending)``: the epoch's trace, its summary columns (a dict of scalars and
@@ -269,13 +273,19 @@ def observe_epoch(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParam
     key_roll, key_em = jax.random.split(key_epoch)
     world, world_params = world_of(static, params)
     fence_x = jnp.mean(params.rollout.env.spike_centres[:, 0])
-    rec = rollout.record(key_roll, world, world_params, carry.agent, static.t_max, fence_x, full)
-    trace = rollout.expand(rec, carry.agent, carry.model, params.rollout)
+    learning = ~carry.stopped
+    if n_segments(static) > 1:
+        if prior is None:
+            raise ValueError("observe_epoch with em.refit_every > 0 needs EM's prior")
+        rec, trace = refit_rollout(carry, key_roll, key_em, epoch, world, world_params, fence_x, params, static,
+                                   prior, full)
+    else:
+        rec = rollout.record(key_roll, world, world_params, carry.agent, static.t_max, fence_x, full)
+        trace = rollout.expand(rec, carry.agent, carry.model, params.rollout)
     related = detection.related_variables(trace.reject, trace.s, trace.latent, params.rollout.alpha,
                                           test=static.test, min_rejections=static.min_rejections,
                                           pooled_critical=params.rollout.pooled_critical)
     stats = summary.summarise(trace, rec, related, params.rollout.alpha)
-    learning = ~carry.stopped
 
     # Structure (§5.1.4): the first epoch whose latent events relate a variable adds the HV.
     add = learning & ~carry.hv_on & jnp.any(related)
@@ -286,6 +296,80 @@ def observe_epoch(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParam
     visits = em.visit_counts(new, carry.model.hv.dtype)
     pending = Pending(key_em, learning, add, hv_on, mask, learning & hv_on, new, visits)
     return trace, stats, pending
+
+
+def n_segments(static: Static) -> int:
+    """Segments of ``em.refit_every`` steps in an epoch: ``ceil(t_max / refit_every)`` (1 without refits)."""
+    k = static.refit_every
+    return 1 if k <= 0 else -(-static.t_max // k)
+
+
+def refit_rollout(carry: SeedCarry, key_roll: Array, key_em: Array, epoch: Array, world, world_params, fence_x,
+                  params: PhaseParams, static: Static, prior: ddn_lib.DDN, full: bool = False):
+    """One epoch in segments of K = ``em.refit_every`` steps, the model refitted after each (issue #25).
+
+    The epoch is one ``lax.scan`` over ``n_segments`` segments; segment j plays steps
+    ``[jK, (j+1)K)`` (with the step keys of :func:`rollout.record`, so the world's randomness is that
+    of the unsegmented epoch) under the model of segment j, and its steps' surprises are scored
+    against that model. After every segment but the last, a seed that plays this epoch with the HV
+    (``carry.hv_on``) and still learns refits EM from ``prior`` on the data of ``em.data`` as if the
+    epoch ended after the steps played so far (:func:`fit_epoch`, key ``fold_in(key_em, j + 1)``) and
+    the next segment uses the new tables; a seed without the HV keeps its model. The end-of-epoch fit
+    (step 4) is unchanged: from the prior on the whole epoch's data, and compared by the stop rule
+    with the model the epoch started with. With one segment (``refit_every >= t_max``) there is no
+    refit, and :func:`observe_epoch` plays the plain epoch instead.
+
+    Returns:
+      ``(record, trace)``: the epoch's :class:`~acslwl_jax.engine.rollout.Record` and
+      :class:`~acslwl_jax.engine.rollout.Trace` (leading axis ``t_max``).
+    """
+    k, t_max = static.refit_every, static.t_max
+    n_seg = n_segments(static)
+    padded = n_seg * k
+    rp = params.rollout
+    init = rollout.start(key_roll, world, world_params)
+    states = jnp.zeros((padded + 1,), jnp.uint8).at[0].set(init.xi.astype(jnp.uint8))
+    empty = jax.eval_shape(lambda: rollout.expand(rollout.Record(states, init.n_active, init.state.done, init.bumps,
+                                                                 init.fence, None), carry.agent, carry.model, rp))
+    trace0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), empty)
+    refits = carry.hv_on & ~carry.stopped
+    t = jnp.arange(padded)
+
+    def segment(c, j):
+        w, states, trace, model, agent = c
+        steps = j * k + jnp.arange(k)
+        w, out = rollout.walk(key_roll, world, world_params, agent.actions, steps, w, fence_x, full, t_max)
+        nexts, path = out if full else (out, None)
+        states = jax.lax.dynamic_update_slice_in_dim(states, nexts, j * k + 1, 0)
+        rec = rollout.Record(states, w.n_active, w.state.done, w.bumps, w.fence, None)
+        seg = rollout.expand(rec, agent, model, rp)  # every step scored; this segment's rows are kept
+        here = (t >= j * k) & (t < (j + 1) * k)
+        trace = jax.tree.map(lambda old, new: jnp.where(here.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
+                             trace, seg)
+
+        def refit(_):
+            played = jax.tree.map(lambda a: a[:t_max], trace)
+            new = trace_transitions(played)
+            data = epoch_data(carry.data, new, epoch, static)
+            pend = Pending(jax.random.fold_in(key_em, j + 1), ~carry.stopped, jnp.array(False), carry.hv_on,
+                           carry.related, refits, new, em.visit_counts(new, carry.model.hv.dtype))
+            fit = fit_epoch(carry, pend, data, prior, params, static, epoch)
+            pick = lambda a, b: jnp.where(refits, a, b)  # noqa: E731
+            return jax.tree.map(pick, fit.model, model), jax.tree.map(pick, fit.agent, agent)
+
+        model, agent = jax.lax.cond(j < n_seg - 1, refit, lambda _: (model, agent), None)
+        return (w, states, trace, model, agent), path
+
+    (w, states, trace, _, _), paths = jax.lax.scan(segment, (init, states, trace0, carry.model, carry.agent),
+                                                   jnp.arange(n_seg))
+    path = None
+    if full:
+        path = jax.tree.map(lambda a: a.reshape((padded,) + a.shape[2:])[:t_max], paths)
+        trace = trace._replace(pos=path.pos, pos_next=path.pos_next, action_value=path.action_value,
+                               bumped=path.bumped, world_latent=path.world_latent)
+    rec = rollout.Record(states[: t_max + 1], w.n_active, w.state.done, w.bumps, w.fence, path)
+    trace = jax.tree.map(lambda a: a[:t_max], trace)
+    return rec, trace
 
 
 def epoch_data(buffer: em.Transitions, new: em.Transitions, epoch: Array, static: Static) -> em.Transitions:
@@ -438,7 +522,7 @@ def epoch_step(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParams, 
     Returns:
       ``(carry, summary, trace)``: the next carry, an :class:`EpochSummary` and the epoch's trace.
     """
-    trace, stats, pending = observe_epoch(carry, key, epoch, params, static, full=True)
+    trace, stats, pending = observe_epoch(carry, key, epoch, params, static, full=True, prior=prior)
     data = epoch_data(carry.data, pending.new, epoch, static)
     fit = jax.tree.map(lambda a, b: jnp.where(pending.run_em, a, b),
                        fit_epoch(carry, pending, data, prior, params, static, epoch), no_fit(carry))

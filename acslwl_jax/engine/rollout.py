@@ -199,12 +199,62 @@ def agent_of(model: ddn_lib.DDN, params: RolloutParams, policy: ddn_lib.Policy |
     return tables_lib.agent_tables(model, policy, params.p_floor, params.v_floor, params.utility)
 
 
+class Walk(NamedTuple):
+    """The scan state of a rollout between steps (:func:`walk`)."""
+
+    xi: Array  # int32: flat index of the current observation x_t
+    state: object  # the world's state
+    n_active: Array  # int32: executed steps so far
+    bumps: Array  # int32: executed steps with a bump so far
+    fence: Array  # int32: executed steps starting left of the fence so far
+
+
+def start(key: Array, world: World, world_params) -> Walk:
+    """The :class:`Walk` before step 0: the world's reset with key ``key``."""
+    x0, state0 = world.reset(key, world_params)
+    zero = jnp.zeros((), jnp.int32)
+    return Walk(tables_lib.state_index(x0), state0, zero, zero, zero)
+
+
+def walk(key: Array, world: World, world_params, actions: Array, steps: Array, init: Walk, fence_x=0.0,
+         full: bool = False, t_max: int | None = None):
+    """Steps ``steps`` (int32[K], the global step indices t) of one agent from ``init``.
+
+    Step t: the action of x_t (``actions``, int32[220, 2], the policy of the agent's tables), the
+    world's step with key ``fold_in(key, t)``, the index of x_{t+1}. With ``t_max`` (static), a step
+    t >= t_max is a no-op (the walk stays as it was; a padded last segment of :func:`record`'s
+    segmented callers).
+
+    Returns:
+      ``(walk, out)``: the :class:`Walk` after the steps and per step the uint8 index of x_{t+1}
+      (with ``full``, also its :class:`Path` entry).
+    """
+
+    def body(carry: Walk, t):
+        active = jnp.logical_not(carry.state.done)
+        pos = world.position(carry.state)
+        x_next, new_state, info = world.step(jax.random.fold_in(key, t), carry.state, actions[carry.xi], world_params)
+        xi_next = tables_lib.state_index(x_next)
+        bumped = info.bumped & active
+        count = lambda flag: flag.astype(jnp.int32)  # noqa: E731
+        new = Walk(xi_next, new_state, carry.n_active + count(active), carry.bumps + count(bumped),
+                   carry.fence + count(active & (pos[0] < fence_x)))
+        if t_max is not None:  # a padded step: nothing happens
+            new = jax.tree.map(lambda a, b: jnp.where(t < t_max, a, b), new, carry)
+        out = new.xi.astype(jnp.uint8)
+        if full:
+            out = (out, Path(pos, world.position(new.state), info.action_value, bumped, info.latent & active))
+        return new, out
+
+    return jax.lax.scan(body, init, steps)
+
+
 def record(key: Array, world: World, world_params, agent: tables_lib.AgentTables, t_max: int,
            fence_x=0.0, full: bool = False) -> Record:
     """Run one epoch of one agent in ``world`` and keep its :class:`Record`.
 
     Step t (key ``fold_in(key, t)`` for the world): the action of x_t from the agent's policy, the
-    world's step, the index of x_{t+1}.
+    world's step, the index of x_{t+1} (:func:`walk`).
 
     Args:
       key: PRNG key of this (seed, epoch).
@@ -216,31 +266,12 @@ def record(key: Array, world: World, world_params, agent: tables_lib.AgentTables
     Returns:
       the :class:`Record` (leading axis ``t_max + 1`` for ``states``, ``t_max`` for ``path``).
     """
-    actions = agent.actions  # [220, 2]
-    x0, state0 = world.reset(key, world_params)
-    zero = jnp.zeros((), jnp.int32)
-
-    def body(carry, t):
-        xi, state, n_active, bumps, fence = carry
-        active = jnp.logical_not(state.done)
-        pos = world.position(state)
-        x_next, new_state, info = world.step(jax.random.fold_in(key, t), state, actions[xi], world_params)
-        xi_next = tables_lib.state_index(x_next)
-        bumped = info.bumped & active
-        count = lambda flag: flag.astype(jnp.int32)  # noqa: E731
-        carry = (xi_next, new_state, n_active + count(active), bumps + count(bumped),
-                 fence + count(active & (pos[0] < fence_x)))
-        out = xi_next.astype(jnp.uint8)
-        if full:
-            out = (out, Path(pos, world.position(new_state), info.action_value, bumped, info.latent & active))
-        return carry, out
-
-    xi0 = tables_lib.state_index(x0)
-    (_, last, n_active, bumps, fence), out = jax.lax.scan(body, (xi0, state0, zero, zero, zero), jnp.arange(t_max))
+    init = start(key, world, world_params)
+    last, out = walk(key, world, world_params, agent.actions, jnp.arange(t_max), init, fence_x, full)
     nexts, path = out if full else (out, None)
-    states = jnp.concatenate([xi0.astype(jnp.uint8)[None], nexts])
+    states = jnp.concatenate([init.xi.astype(jnp.uint8)[None], nexts])
     # The executed steps are the first n_active: the end of an episode is absorbing.
-    return Record(states, n_active, last.done, bumps, fence, path)
+    return Record(states, last.n_active, last.state.done, last.bumps, last.fence, path)
 
 
 def expand(rec: Record, agent: tables_lib.AgentTables, model: ddn_lib.DDN, params: RolloutParams) -> Trace:
