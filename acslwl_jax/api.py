@@ -426,7 +426,7 @@ def _run(cfg: Config, overrides: list[str], progress: Any, stream_dir: pathlib.P
     progress = _printer(progress)
     t_start = time.perf_counter()
     # The checkout that runs: read before the (possibly hours-long) run, not after it.
-    revision = _git_revision()
+    revision, dirty = _git_revision(), _git_dirty()
     # a bad agent.cpt_file fails here, before compiling
     prior, priors, learned = initial_ddn(cfg, progress)
     phase1_s = time.perf_counter() - t_start if learned is not None else 0.0
@@ -483,7 +483,7 @@ def _run(cfg: Config, overrides: list[str], progress: Any, stream_dir: pathlib.P
     timings = batch.timings
     info = {
         "config": config_to_dict(cfg), "overrides": list(overrides), "versions": _versions(),
-        "git_revision": revision, "devices": [str(d) for d in jax.devices()],
+        "git_revision": revision, "git_dirty": dirty, "devices": [str(d) for d in jax.devices()],
         "argv": list(sys.argv), "wall_time_s": wall, "phase2_wall_s": timings.wall_s,
         "first_call_s": timings.first_call_s, "phase1_wall_s": phase1_s,
         "n_chunks": timings.n_chunks, "chunk_size": timings.chunk_size,
@@ -526,6 +526,19 @@ def _git_revision() -> str | None:
         return rev.stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         return None
+
+
+def _git_dirty(here: os.PathLike | None = None) -> bool | None:
+    """Whether the checkout of ``here`` (default: this package) has uncommitted changes to tracked
+    files (``git status --porcelain --untracked-files=no``): then ``git_revision`` alone does not say
+    which code ran. None outside a git checkout."""
+    here = pathlib.Path(__file__).resolve().parent if here is None else pathlib.Path(here)
+    try:
+        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                             capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return None if out.returncode != 0 else bool(out.stdout.strip())
 
 
 # ----------------------------------------------------------------------------------------------

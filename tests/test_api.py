@@ -107,6 +107,23 @@ def test_git_revision_is_read_before_the_run(monkeypatch):
     assert ran and result.info["git_revision"] == "before"
 
 
+def test_git_dirty_says_whether_the_checkout_had_uncommitted_changes(tmp_path):
+    """run.json's git_dirty: a revision alone does not name the code when tracked files were edited."""
+    import subprocess
+
+    git = lambda *a: subprocess.run(["git", *a], cwd=tmp_path, check=True, capture_output=True)  # noqa: E731
+    git("init", "-q")
+    (tmp_path / "f.py").write_text("x = 1\n")
+    git("add", "f.py")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "one")
+    assert api._git_dirty(tmp_path) is False
+    (tmp_path / "new.py").write_text("untracked\n")  # untracked files are not the package's code
+    assert api._git_dirty(tmp_path) is False
+    (tmp_path / "f.py").write_text("x = 2\n")
+    assert api._git_dirty(tmp_path) is True
+    assert api._git_dirty(tmp_path.parent / "no-such-dir") is None
+
+
 def test_a_hand_built_invalid_config_gets_the_cli_error():
     cfg = ax.load_config()
     bad = dataclasses.replace(cfg, experiment=dataclasses.replace(cfg.experiment, n_seeds=-5))
