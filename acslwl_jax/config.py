@@ -72,6 +72,9 @@ class EnvConfig:
     map_bounds: str = "skip"  # skip (SPEC: a move leaving the arena is not carried out) | clip (variant)
     sensor_noise: float = 0.0  # SD of Gaussian noise on D and HA before discretisation, in bins (0 = the paper)
     actuator_noise: float = 0.0  # SD of Gaussian noise on each continuous action value (0 = the paper)
+    patch: bool = False  # a second latent cause: forward steps shortened inside patch_box (invisible; off = the paper)
+    patch_box: list[float] = field(default_factory=lambda: [0.5, 5.5, 3.0, 9.5])  # [x0, y0, x1, y1] of the patch
+    patch_factor: float = 0.3  # share of a forward step carried out when the agent's centre starts in the patch
 
 
 @dataclass
@@ -314,6 +317,11 @@ def _validate_env(env: EnvConfig) -> None:
     _choice("env.map_bounds", env.map_bounds, MAP_BOUNDS)
     _interval("env.sensor_noise", env.sensor_noise, 0.0, MAX_NOISE)
     _interval("env.actuator_noise", env.actuator_noise, 0.0, MAX_NOISE)
+    _check(isinstance(env.patch_box, list | tuple) and len(env.patch_box) == 4, "env.patch_box", env.patch_box,
+           "must be [x0, y0, x1, y1]")
+    box = [_finite(f"env.patch_box[{i}]", v) for i, v in enumerate(env.patch_box)]
+    _check(box[0] < box[2] and box[1] < box[3], "env.patch_box", list(box), "must have x0 < x1 and y0 < y1")
+    _interval("env.patch_factor", env.patch_factor, 0.0, 1.0)
     w = _interval("env.width", env.width, 0.0, 1e6, lo_open=True)
     h = _interval("env.height", env.height, 0.0, 1e6, lo_open=True)
     side = _interval("env.agent_side", env.agent_side, 0.0, min(w, h), lo_open=True, hi_open=True)

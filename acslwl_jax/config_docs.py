@@ -97,6 +97,10 @@ ALLOWED: dict[str, Allowed] = {
     "env.visual_range": _interval("[0, 1e6]", [-1.0, 2e6], [0.0, 5.0]),
     "env.reach_radius": _interval("(0, hypot(width, height)]", [0.0, -1.0, 100.0], [0.1, 18.0]),
     "env.map_bounds": choice("MAP_BOUNDS"),
+    "env.patch": ANY_BOOL,
+    "env.patch_box": Allowed("[x0, y0, x1, y1], finite, x0 < x1 and y0 < y1", bad=([1, 2, 3], [3.0, 0.0, 1.0, 1.0], [0, 0, 1, "a"]),
+                             good=([0.5, 5.5, 3.0, 9.5], [-5.0, -5.0, -1.0, -1.0])),
+    "env.patch_factor": _interval("[0, 1]", [-0.1, 1.5, NAN], [0.0, 0.3, 1.0]),
     "env.sensor_noise": _interval("[0, 10] (SD in bins of D and HA)", [-0.1, 11.0, NAN, "loud"], [0.0, 0.5, 10.0]),
     "env.actuator_noise": _interval("[0, 10] (SD in distance units)", [-0.1, 11.0, INF], [0.0, 0.25, 10.0]),
     # world

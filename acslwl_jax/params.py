@@ -101,6 +101,8 @@ def phase2_static(cfg: Config) -> epoch.Static:
         em_tying=cfg.em.tying, em_tie_steps=cfg.em.tie_steps, horizon=cfg.agent.horizon,
         sensor_noise=float(cfg.env.sensor_noise), actuator_noise=float(cfg.env.actuator_noise),
         refit_every=cfg.em.refit_every,
+        patch_box=tuple(map(float, cfg.env.patch_box)) if cfg.env.patch else None,
+        patch_factor=float(cfg.env.patch_factor) if cfg.env.patch else 1.0,
     )
 
 

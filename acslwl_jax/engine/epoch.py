@@ -77,6 +77,8 @@ class Static:
     sensor_noise: float = 0.0  # env.sensor_noise (detour world): SD of the D / HA noise in bins
     actuator_noise: float = 0.0  # env.actuator_noise (detour world): SD of the action-value noise
     refit_every: int = 0  # em.refit_every: refit and rebuild the tables every K executed steps (0: once per epoch)
+    patch_box: tuple | None = None  # env.patch_box when env.patch (detour world): (x0, y0, x1, y1); None: no patch
+    patch_factor: float = 1.0  # env.patch_factor: share of a forward step carried out inside the patch
 
     @property
     def n_data(self) -> int:
@@ -250,7 +252,8 @@ def world_of(static: Static, params: PhaseParams):
     """The world of ``static.env_kind`` and its parameters: ``(world, world_params)``."""
     if static.env_kind == "model_world":
         return worlds.world_of("model_world"), params.world
-    return (worlds.world_of(static.env_kind, sensor_noise=static.sensor_noise, actuator_noise=static.actuator_noise),
+    return (worlds.world_of(static.env_kind, sensor_noise=static.sensor_noise, actuator_noise=static.actuator_noise,
+                            patch_box=static.patch_box, patch_factor=static.patch_factor),
             params.rollout.env)
 
 

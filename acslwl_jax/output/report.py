@@ -281,7 +281,8 @@ def _selection_text(sel: Mapping | None) -> str:
             f"{signed_interval(sel['reached'], 100, 1)} pp (`stop_selection`).")
 
 
-def _sets_text(sets: Mapping[str, Mapping] | None, most: int = 4) -> str:
+def sets_text(sets: Mapping[str, Mapping] | None, most: int = 4) -> str:
+    """The most common related sets of a ``structure_sets``-like mapping (name -> Wilson rate), most first."""
     ranked = sorted((sets or {}).items(), key=lambda kv: (-kv[1]["k"], kv[0]))
     return ", ".join(f"{{{k.replace('+', ', ')}}} {rate_text(v, counts=False)}" if k != "none" else
                      f"none {rate_text(v, counts=False)}" for k, v in ranked[:most]) or "–"
@@ -356,8 +357,8 @@ def default_run_section(summary: Mapping, run_command: str, generator: str, reco
         + f"): {rate_text(improved)} of the seeds.",
         f"- Detection in epoch 0: {rate_text(summary.get('detection_rate_epoch0'))}; the no-fence control "
         f"detects in {rate_text(control)}.",
-        f"- Related sets in epoch 0: {_sets_text(summary.get('related_sets_epoch0'))}; final structures: "
-        f"{_sets_text(summary.get('structure_sets'))}.",
+        f"- Related sets in epoch 0: {sets_text(summary.get('related_sets_epoch0'))}; final structures: "
+        f"{sets_text(summary.get('structure_sets'))}.",
         "",
         "The learning curve (`summary[\"learning_curve\"]`; every epoch averages over all seeds, a converged",
         "seed playing its final model):",

@@ -29,12 +29,16 @@ from acslwl_jax.engine.worlds import detour, model_world
 from acslwl_jax.engine.worlds.protocol import StepInfo, World
 
 
-def world_of(kind: str, episodic: bool = True, sensor_noise: float = 0.0, actuator_noise: float = 0.0) -> World:
+def world_of(kind: str, episodic: bool = True, sensor_noise: float = 0.0, actuator_noise: float = 0.0,
+             patch_box: tuple | None = None, patch_factor: float = 1.0) -> World:
     """The world of ``env.kind`` (``episodic=False``: the model world never ends an episode; the noise
-    levels ``env.sensor_noise`` / ``env.actuator_noise`` apply to the detour world)."""
+    levels ``env.sensor_noise`` / ``env.actuator_noise`` and the patch ``env.patch_box`` (None: none),
+    ``env.patch_factor`` apply to the detour world)."""
     if kind == "detour":
-        if sensor_noise or actuator_noise:
-            return detour.Detour(sensor_noise=float(sensor_noise), actuator_noise=float(actuator_noise))
+        if sensor_noise or actuator_noise or patch_box is not None:
+            return detour.Detour(sensor_noise=float(sensor_noise), actuator_noise=float(actuator_noise),
+                                 patch_box=None if patch_box is None else tuple(map(float, patch_box)),
+                                 patch_factor=float(patch_factor) if patch_box is not None else 1.0)
         return detour.DETOUR
     if kind == "model_world":
         return model_world.ModelWorld(episodic=episodic)

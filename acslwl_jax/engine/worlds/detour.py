@@ -19,6 +19,14 @@ noiseless world is the one that runs, bit for bit):
 
 The noise is drawn from ``key_env`` of the step (and ``fold_in(key, 1)`` at reset), keys no other
 draw uses, so every other random number of the seed is the same with and without noise.
+
+A second latent cause (issue #24, beyond the paper; off by default): with ``patch_box = (x0, y0, x1,
+y1)`` a step that starts with the agent's centre in the closed box carries out only
+``patch_factor`` of its forward component (the Step Forward value sent to ``env.step``; the Step
+Aside is unchanged). Nothing the agent observes marks the patch: only its effect on D and HA. The
+step's ``info.latent`` is True at such a step with a forward move (the world's true latent, as the
+model world's), so traced seeds show where the patch acted. A box the agent never enters changes
+nothing (the factor multiplies by 1).
 """
 
 from __future__ import annotations
@@ -43,6 +51,8 @@ class Detour:
 
     sensor_noise: float = 0.0
     actuator_noise: float = 0.0
+    patch_box: tuple | None = None  # (x0, y0, x1, y1) of the patch (None: no patch)
+    patch_factor: float = 1.0  # share of a forward step carried out in the patch
 
     def reset(self, key: Array, params: env_lib.EnvParams) -> tuple[Array, env_lib.EnvState]:
         """The start (``env.reset``) and its discretised observation, int32[4]."""
@@ -57,9 +67,19 @@ class Detour:
         if self.actuator_noise:
             key_move, key_sense = jax.random.split(key_env)
             value = self.noisy_action(key_move, value)
-        new_state, info = env_lib.step(key_env, state, value, params)
+        moved, latent = (value, jnp.zeros((), bool)) if self.patch_box is None else self.patched(state, value)
+        new_state, info = env_lib.step(key_env, state, moved, params)
         return self._observe(key_sense, new_state, params), new_state, StepInfo(
-            done=new_state.done, bumped=info.bumped, action_value=value, latent=jax.numpy.zeros((), bool))
+            done=new_state.done, bumped=info.bumped, action_value=value, latent=latent)
+
+    def patched(self, state: env_lib.EnvState, value: Array) -> tuple[Array, Array]:
+        """The action value the world carries out in the patch and whether the patch acted:
+        ``(float[2], bool)``; the forward value times ``patch_factor`` when the centre is in the box."""
+        x0, y0, x1, y1 = self.patch_box
+        pos = state.pos
+        inside = (pos[0] >= x0) & (pos[0] <= x1) & (pos[1] >= y0) & (pos[1] <= y1)
+        forward = jnp.where(inside, value[0] * jnp.asarray(self.patch_factor, value.dtype), value[0])
+        return value.at[0].set(forward), inside & ~state.done & (value[0] > 0)
 
     def noisy_action(self, key: Array, value: Array) -> Array:
         """``clip(value + actuator_noise * n, bounds)`` per component (float[2] -> float[2])."""
