@@ -155,6 +155,60 @@ def learning_curves_figure(curves: dict[str, dict], out: pathlib.Path) -> pathli
     return plots.save_png(fig, out)
 
 
+
+PHASES = {  # name -> (title, what it asks); the grids of scripts/phase_diagram.py
+    "tying_horizon": ("`em.tying` x `agent.horizon`",
+                      "the two levers of SPEC §5 on the paper's learner (SPEC defaults otherwise)"),
+    "refit_tying": ("`em.refit_every` x `em.tying`",
+                    "refits within an epoch (K = 25 of t_max = 100 steps) with and without tying, horizon 1"),
+}
+
+
+def phase_section(name: str, fig_dir: pathlib.Path = FIG) -> list[str]:
+    """The markdown of one phase diagram (``scripts/phase_diagram.py --name NAME``), [] when it has not run."""
+    import pandas as pd
+
+    csv, meta_path = fig_dir / name / "phase_diagram.csv", fig_dir / name / "phase_diagram.json"
+    if not csv.exists() or not meta_path.exists():
+        return []
+    df, meta = pd.read_csv(csv, dtype=str), json.loads(meta_path.read_text())
+    title, asks = PHASES.get(name, (name, ""))
+    out = [f"## Phase diagram: {title}", "",
+           f"{asks[:1].upper() + asks[1:]}; {', '.join(f'{n:,}' for n in map(int, meta['seeds']))} seeds a point, "
+           "`experiment.seed=0`. Command:", "", "```bash", meta["command"], "```", ""]
+    f = lambda v, d=2: "–" if v in (None, "", "nan") else f"{float(v):.{d}f}"  # noqa: E731
+    rows = []
+    for _, r in df.iterrows():
+        rows.append({meta["x"]: r[meta["x"]], meta["y"]: r[meta["y"]],
+                     "reach epoch 0": f"{100 * float(r.reach_before):.1f}%",
+                     "reach last epoch": f"{100 * float(r.reach_last):.1f}% [{100 * float(r.reach_last_lo):.1f}, "
+                                         f"{100 * float(r.reach_last_hi):.1f}]",
+                     "bumps epoch 0 → last": f"{f(r.bumps_before)} → {f(r.bumps_last)}",
+                     "claim 6: bumps after - before": f"{f(r.claim6_diff)} [{f(r.claim6_lo)}, {f(r.claim6_hi)}]",
+                     "{D, BT}": f"{100 * float(r.d_bt_share):.1f}%",
+                     "holds (final)": (r.held_ids if isinstance(r.held_ids, str) else "") or "–",
+                     "holds (last epoch)": (r.held_ids_last if isinstance(r.held_ids_last, str) else "") or "–",
+                     "learns to detour": "**yes**" if r.learns_to_detour == "True" else "no",
+                     "wall s": f(r.wall_s, 0)})
+    out += [report.md_table(pd.DataFrame(rows)), ""]
+    num = lambda c: pd.to_numeric(df[c])  # noqa: E731
+    label = lambda r: f"{meta['x']}={r[meta['x']]}, {meta['y']}={r[meta['y']]}"  # noqa: E731
+    yes = [label(r) for _, r in df.iterrows() if r.learns_to_detour == "True"]
+    best = df.loc[num("reach_last").idxmax()]
+    fell = df[num("reach_last_hi") < num("reach_before")]
+    out += [f"- Learning to detour (claims 6 and 7 in `claims` and `claims_last`): "
+            + (", ".join(yes) if yes else "at no point of the grid") + ".",
+            f"- Highest reach in the last epoch: {100 * float(best.reach_last):.1f}% at {label(best)} (epoch 0: "
+            f"{100 * float(best.reach_before):.1f}%).",
+            f"- Points whose last-epoch reach lies below their epoch-0 reach (upper bound below it): {len(fell)} of "
+            f"{len(df)}" + (f" ({'; '.join(label(r) for _, r in fell.iterrows())}): the learning undoes a detour the "
+                            "planner found before it" if len(fell) else "") + ".", ""]
+    for fig in ("reach_last", "claim6_diff"):
+        if (fig_dir / name / f"phase_{fig}.png").exists():
+            out.append(f"![{fig}](operating-region/{name}/phase_{fig}.png)")
+    return out + [""]
+
+
 def render(study_dir: pathlib.Path, runs: pathlib.Path, n_confirm: int, n_trials_goal: int) -> str:
     import pandas as pd
 
@@ -245,6 +299,10 @@ def render(study_dir: pathlib.Path, runs: pathlib.Path, n_confirm: int, n_trials
             add("")
             add(report.md_table(report.learning_curve_table(s.get("learning_curve") or {})))
             add("")
+
+    # ---- the phase diagrams
+    for name in PHASES:
+        lines.extend(phase_section(name))
 
     # ---- the search
     add("## The search")

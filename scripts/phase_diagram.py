@@ -85,6 +85,9 @@ def point_row(runs: pathlib.Path, x, y) -> dict | None:
             "claim6_diff": c6.get("statistic"), "claim6_lo": c6.get("lo"), "claim6_hi": c6.get("hi")}
     row |= _rate((s.get("structure_sets") or {}).get("D+BT", {"rate": 0.0, "lo": 0.0, "hi": 0.0}), "d_bt_share")
     row |= _rate(s.get("hv_added_rate"), "hv_added")
+    run_json = point_dir(runs, x, y) / "run.json"
+    info = json.loads(run_json.read_text()) if run_json.exists() else {}
+    row |= {"wall_s": info.get("wall_time_s"), "git_revision": info.get("git_revision")}
     row |= {"claims_held": len(held), "held_ids": ",".join(map(str, held)),
             "held_ids_last": ",".join(map(str, held_last)),
             "learns_to_detour": {6, 7} <= set(held) and {6, 7} <= set(held_last)}
@@ -159,12 +162,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("extra", nargs="*", help="more overrides for every point (key=value)")
     args = parser.parse_args(argv)
     runs, out = args.runs / args.name, args.out / args.name
-    walls = {}
     if not args.plot_only:
         for xv in args.x[1]:
             for yv in args.y[1]:
                 x, y = (args.x[0], xv), (args.y[0], yv)
-                walls[point_dir(runs, x, y).name] = wall = run_point(runs, x, y, args.seeds, args.extra)
+                wall = run_point(runs, x, y, args.seeds, args.extra)
                 print(f"phase_diagram: {x[0]}={xv} {y[0]}={yv}: {wall:.0f} s", flush=True)
     table = collect(runs, args.x, args.y)
     if table.empty:
@@ -173,12 +175,10 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "phase_diagram.csv", index=False)
     meta_path = out / "phase_diagram.json"
-    old = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     command = " ".join(["python scripts/phase_diagram.py", f"--name {args.name}", f"--x {args.x[0]}={','.join(args.x[1])}",
                         f"--y {args.y[0]}={','.join(args.y[1])}", f"--seeds {args.seeds}", *args.extra])
     meta = {"name": args.name, "x": args.x[0], "x_values": args.x[1], "y": args.y[0], "y_values": args.y[1],
-            "seeds": sorted(set(int(v) for v in table.n_seeds)), "extra": args.extra, "command": command,
-            "wall_s": {**old.get("wall_s", {}), **{k: round(v, 1) for k, v in walls.items() if v > 5}}}
+            "seeds": sorted(set(int(v) for v in table.n_seeds)), "extra": args.extra, "command": command}
     meta_path.write_text(json.dumps(meta, indent=1) + "\n")
     for path in heatmaps(table, args.x, args.y, out):
         print(f"phase_diagram: {path.relative_to(ROOT) if path.is_relative_to(ROOT) else path}")

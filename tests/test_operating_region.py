@@ -59,16 +59,30 @@ def test_phase_diagram_rows_read_the_runs_own_summary(tmp_path):
     mod = _load("phase_diagram")
     from acslwl_jax.output import store
 
-    summary = {"n_seeds": 8, "claims": [{"id": 1, "verdict": "holds"}, {"id": 2, "verdict": "fails"}],
-               "structure_sets": {"D+BT": {"rate": 0.5, "lo": 0.2, "hi": 0.8}},
-               "before": {"reached": {"rate": 0.0, "lo": 0.0, "hi": 0.3}}, "after": {}}
-    run = mod.point_dir(tmp_path, 0.2, 0.65)
-    store.save_directory(run, {"agent": {"p": 0.2}}, lambda d: store.write_json(summary, d / "summary.json"))
-    row = mod.point_row(tmp_path, 0.2, 0.65)
-    assert row["claims_held"] == 1 and row["held_ids"] == "1" and row["d_bt_share"] == 0.5
-    assert row["reach_before"] == 0.0 and row["reach_after"] is None
-    assert mod.point_row(tmp_path, 0.4, 0.65) is None
-    unfinished = mod.point_dir(tmp_path, 0.8, 0.65)  # a summary without DONE is not a finished point
+    curve = {"epochs": [{"bumps": {"mean": 14.0}, "reached": {"rate": 0.0, "lo": 0.0, "hi": 0.3}},
+                        {"bumps": {"mean": 9.0}, "reached": {"rate": 0.5, "lo": 0.2, "hi": 0.8}}]}
+    summary = {"n_seeds": 8, "learning_curve": curve, "structure_sets": {"D+BT": {"rate": 0.5, "lo": 0.2, "hi": 0.8}},
+               "claims": [{"id": 1, "verdict": "holds"}, {"id": 6, "verdict": "holds", "statistic": -5.0, "lo": -6.0,
+                                                         "hi": -4.0}, {"id": 7, "verdict": "holds"}],
+               "claims_last": [{"id": 6, "verdict": "fails"}, {"id": 7, "verdict": "holds"}]}
+    x, y = ("agent.horizon", "5"), ("em.tying", "shared")
+    run = mod.point_dir(tmp_path, x, y)
+    assert run.name == "horizon5_tyingshared"
+
+    def write(d):
+        store.write_json(summary, d / "summary.json")
+        store.write_json({"wall_time_s": 12.5, "git_revision": "abc"}, d / "run.json")
+
+    store.save_directory(run, {"agent": {"horizon": 5}}, write)
+    row = mod.point_row(tmp_path, x, y)
+    assert row["agent.horizon"] == "5" and row["em.tying"] == "shared"
+    assert row["claims_held"] == 3 and row["held_ids"] == "1,6,7" and row["held_ids_last"] == "7"
+    assert not row["learns_to_detour"]  # claim 6 fails at the last epoch: not learning to detour
+    assert (row["reach_before"], row["reach_last"], row["bumps_last"], row["claim6_diff"]) == (0.0, 0.5, 9.0, -5.0)
+    assert row["d_bt_share"] == 0.5 and row["wall_s"] == 12.5
+    assert mod.point_row(tmp_path, x, ("em.tying", "none")) is None
+    unfinished = mod.point_dir(tmp_path, ("agent.horizon", "1"), y)  # a summary without DONE is not finished
     unfinished.mkdir()
     (unfinished / "summary.json").write_text('{"n_seeds": 8}')
-    assert mod.point_row(tmp_path, 0.8, 0.65) is None
+    assert mod.point_row(tmp_path, ("agent.horizon", "1"), y) is None
+    assert mod.axis("em.tying=none,shared") == ("em.tying", ["none", "shared"])
