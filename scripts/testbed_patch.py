@@ -26,7 +26,7 @@ from __future__ import annotations
 import argparse
 import pathlib
 
-from acslwl_jax.output import report
+from acslwl_jax.output import report, stats
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "testbed.md"
@@ -43,8 +43,6 @@ def points(n_seeds: int) -> dict[str, list[str]]:
 
 def _sets(rows) -> dict[str, dict]:
     """Shares (Wilson 95 %) of the related sets of the rows that relate any variable, of all rows."""
-    from acslwl_jax.output import stats
-
     cols = [f"related_{v}" for v in VARS]
     names = rows[cols].apply(lambda r: "+".join(v for v, c in zip(VARS, cols, strict=True) if r[c]) or "none",
                              axis=1)
@@ -70,6 +68,9 @@ def table(runs: pathlib.Path, n_seeds: int):
             "no_fence_detection": report.rate_text(nf, counts=False),
             "no_fence_related": report.sets_text({k: v for k, v in _sets(control).items() if k != "none"}),
             "command": report.command_text(overrides, f"outputs/testbed_patch/{name}"),
+            "_nf_k": nf.get("k"), "_n": s["n_seeds"],
+            "_dbt_k": ((s.get("structure_sets") or {}).get("D+BT") or {}).get("k", 0),
+            "_d_k": ((s.get("structure_sets") or {}).get("D") or {}).get("k", 0),
         })
     return pd.DataFrame(rows)
 
@@ -83,7 +84,20 @@ def section(df, n_seeds: int) -> str:
     show = df.rename(columns={"detected_epoch0": "detected (epoch 0)", "hv_added": "HV added",
                               "final_structures": "final structures", "claims_held": "claims held (final)",
                               "no_fence_detection": "no-fence detection", "no_fence_related": "no-fence related"})
-    lines.append(report.md_table(show.drop(columns=["command"])))
+    lines.append(report.md_table(show.drop(columns=["command", *[c for c in show.columns if c.startswith("_")]])))
+    lines.append("")
+    base = df[df.run == "fence"]
+    if len(base):
+        b = base.iloc[0]
+        for _, r in df[df.run != "fence"].iterrows():
+            nf = stats.two_proportions(b._nf_k, b._n, r._nf_k, r._n)
+            dbt = stats.two_proportions(b._dbt_k, b._n, r._dbt_k, r._n)
+            lines.append(f"- `{r.run}` - `fence`: no-fence detection {100 * nf['diff']:+.1f} pp "
+                         f"[{100 * nf['lo']:+.1f}, {100 * nf['hi']:+.1f}], final structure {{D, BT}} "
+                         f"{100 * dbt['diff']:+.1f} pp [{100 * dbt['lo']:+.1f}, {100 * dbt['hi']:+.1f}]; an HV "
+                         f"relating {{D}} alone (the patch's own set) in {int(r._d_k)} of {int(r._n)} seeds.")
+        lines.append("\n(Newcombe intervals of independent samples: the runs share their seeds, so they are "
+                     "conservative.)")
     return "\n".join(lines) + "\n"
 
 
