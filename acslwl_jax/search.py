@@ -3,7 +3,7 @@
 ::
 
     acslwl-search                                          # conf/search/detour.yaml
-    acslwl-search search=detour search.n_trials=8 search.workers=2 +variant=detour em.max_iters=50
+    acslwl-search search=detour search.n_trials=8 search.workers=2 +variant=detour_tpe em.max_iters=50
     acslwl-search search=my_study.yaml --show              # the resolved study, nothing run
 
 Arguments are Hydra-style overrides: ``search=NAME`` selects the study (``conf/search/NAME.yaml`` or a

@@ -257,7 +257,8 @@ def render(study_dir: pathlib.Path, runs: pathlib.Path, n_confirm: int, n_trials
         add("")
         add(f"confirmed: {len(report.held(best.get('claims')))} of 8 claims hold")
         add("")
-        add(f"`+variant=detour_tied` (conf/variant/detour_tied.yaml) on {best['n_seeds']:,} seeds with "
+        add(f"`+variant=detour_tied` (conf/variant/detour_tied.yaml; `+variant=detour` names it since this "
+            f"confirmation, conf/variant/detour.yaml) on {best['n_seeds']:,} seeds with "
             f"`experiment.seed={CONFIRM_SEED}` (the search used `experiment.seed=0`: disjoint seeds); the count "
             "above is of the final-model verdicts (`claims`) only. The SPEC defaults on the same seeds beside "
             "it. Verdict, statistic, 95 % interval and seeds:")

@@ -4,6 +4,8 @@ import importlib.util
 import pathlib
 import re
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
@@ -40,8 +42,9 @@ def test_doc_states_the_confirmation_once():
     assert "+variant=detour" in text and "experiment.seed=1" in text
 
 
-def test_detour_variant_exists_and_comments_every_key():
-    path = ROOT / "acslwl_jax" / "conf" / "variant" / "detour.yaml"
+@pytest.mark.parametrize("name", ["detour_tied", "detour_tpe"])
+def test_detour_variants_comment_every_key(name):
+    path = ROOT / "acslwl_jax" / "conf" / "variant" / f"{name}.yaml"
     text = path.read_text()
     assert text.startswith("# @package _global_")
     import yaml
@@ -53,6 +56,16 @@ def test_detour_variant_exists_and_comments_every_key():
         leaf = key.split(".")[1]
         line = next(ln for ln in text.splitlines() if ln.strip().startswith(f"{leaf}:"))
         assert "#" in line, f"{key} has no comment"
+
+
+def test_variant_detour_names_the_confirmed_learner():
+    """+variant=detour composes to the confirmed learner (detour_tied), key for key."""
+    from omegaconf import OmegaConf
+
+    from acslwl_jax import api
+
+    a, b = (OmegaConf.to_container(api.compose([f"+variant={v}"]), resolve=True) for v in ("detour", "detour_tied"))
+    assert a == b and a["agent"]["horizon"] == 5 and a["em"]["tying"] == "hierarchical"
 
 
 def test_phase_diagram_rows_read_the_runs_own_summary(tmp_path):

@@ -70,7 +70,7 @@ points:
           utility.bump: -10.0, utility.energy_scale: 0.1, surprise.test: per_step, surprise.alpha: 0.05,
           surprise.detect_threshold: 0.975, surprise.calibration: none, em.data: cumulative, em.kappa: 1.0,
           em.tying: none, em.tie_l2: 1.0, agent.horizon: 1, agent.gamma: 0.9, agent.zero_mass: 0.0}
-  # +variant=detour (conf/variant/detour.yaml): the first search's best configuration.
+  # +variant=detour_tpe (conf/variant/detour_tpe.yaml; +variant=detour until issue #25): the first search's best.
   detour: {agent.p: 0.449, agent.l_left: 0.307, agent.l_straight: 0.43, agent.l_right: 0.833, agent.c_straight: 0.999,
            agent.c_aside: 0.972, agent.d_up: 0.0208, utility.depth: -2.68, utility.heading: -1.32, utility.tvf: 6.7,
            utility.bump: -7.45, utility.energy_scale: 0.169, surprise.test: per_step, surprise.alpha: 0.01,
