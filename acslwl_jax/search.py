@@ -228,7 +228,7 @@ def _open_study(defn, base: dict, n_existing_hint: int = 0, worker: int = 0, cre
                               "or start another study (search.name, search.dir)")
         old_base = st.user_attrs.get("base_config")
         if isinstance(old_base, dict):
-            keys = store.config_diff(old_base, _base_view(defn, base))
+            keys = _base_changes(old_base, _base_view(defn, base))
             if keys:
                 a, b = old_base, _base_view(defn, base)
                 shown = ", ".join(f"{k} (study: {a.get(k, '<unset>')}, now: {b.get(k, '<unset>')})" for k in keys[:4])
@@ -249,6 +249,19 @@ def _base_view(defn, base: dict) -> dict:
 
     flat = store.hashed_config(config_to_dict(study_lib.trial_config(defn, base, {})))
     return store._jsonable({k: v for k, v in flat.items() if k not in defn.space})
+
+
+def _base_changes(old: dict, new: dict) -> list[str]:
+    """The keys in which a study's recorded base configuration ``old`` and today's ``new`` differ,
+    except a key the engine gained after the study was created (absent from ``old``) that ``new``
+    holds at its default: new keys default to the behaviour before them (bit for bit, tested per
+    key), so the study's earlier trials ran that configuration."""
+    from acslwl_jax.config import load_config
+    from acslwl_jax.output import store
+
+    defaults = store._jsonable(store.hashed_config(config_to_dict(load_config())))
+    return [k for k in store.config_diff(old, new)
+            if not (k not in old and k in defaults and new.get(k) == defaults[k])]
 
 
 def _run_dir_values(defn, attrs: dict):

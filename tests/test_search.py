@@ -442,3 +442,15 @@ def test_a_running_trial_whose_run_finished_is_completed_from_its_run_directory(
     assert f"trial {trial.number} was left RUNNING by pid {dead.pid}" in capsys.readouterr().out
     t = study.load_study(tmp_path / "study").trials[trial.number]
     assert t.state == S.COMPLETE and t.values == first.values and t.user_attrs["recovered"] is True
+
+
+def test_a_key_the_engine_gained_at_its_default_does_not_block_a_resume():
+    """A study created before a key existed resumes when the key sits at its default (which is the
+    behaviour before it); a changed value of an old key, or a new key off its default, blocks it."""
+    from acslwl_jax import search
+
+    new = {"em.refit_every": 0, "env.patch": False, "agent.p": 0.2}
+    assert search._base_changes({"agent.p": 0.2}, new) == []
+    assert search._base_changes({"agent.p": 0.3}, new) == ["agent.p"]
+    assert search._base_changes({"agent.p": 0.2}, {**new, "em.refit_every": 25}) == ["em.refit_every"]
+    assert search._base_changes({"agent.p": 0.2, "em.refit_every": 25}, new) == ["em.refit_every"]

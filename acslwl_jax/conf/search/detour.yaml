@@ -63,6 +63,8 @@ space:
   agent.horizon: {type: categorical, choices: [1, 3, 5]}
   agent.gamma: {type: float, low: 0.5, high: 0.99}  # used by horizon > 1 only
   agent.zero_mass: {type: float, low: 0.0, high: 0.05}
+  # Refits within an epoch (SPEC §5): added after trial 67; the earlier trials ran with 0 (the default).
+  em.refit_every: {type: categorical, choices: [0, 25]}
 points:
   # The SPEC defaults (the paper's prior and utility, per-step test at alpha = 0.05).
   paper: {agent.p: 0.2, agent.l_left: 0.5, agent.l_straight: 0.6, agent.l_right: 0.65, agent.c_straight: 0.99,
