@@ -99,3 +99,20 @@ def test_phase_diagram_rows_read_the_runs_own_summary(tmp_path):
     (unfinished / "summary.json").write_text('{"n_seeds": 8}')
     assert mod.point_row(tmp_path, ("agent.horizon", "1"), y) is None
     assert mod.axis("em.tying=none,shared") == ("em.tying", ["none", "shared"])
+
+
+def test_testbed_patch_section_compares_each_patch_run_with_the_fence_run():
+    import pandas as pd
+
+    mod = _load("testbed_patch")
+    df = pd.DataFrame([
+        {"run": "fence", "seeds": 100, "detected_epoch0": "x", "hv_added": "x", "final_structures": "x",
+         "claims_held": "1", "no_fence_detection": "x", "no_fence_related": "x", "command": "acslwl-run a",
+         "_nf_k": 80, "_n": 100, "_dbt_k": 90, "_d_k": 0},
+        {"run": "fence_patch", "seeds": 100, "detected_epoch0": "x", "hv_added": "x", "final_structures": "x",
+         "claims_held": "1", "no_fence_detection": "x", "no_fence_related": "x", "command": "acslwl-run b",
+         "_nf_k": 20, "_n": 100, "_dbt_k": 90, "_d_k": 7}])
+    text = mod.section(df, 100)
+    assert "acslwl-run a" in text and "acslwl-run b" in text and "_nf_k" not in text
+    line = next(ln for ln in text.splitlines() if ln.startswith("- `fence_patch` - `fence`"))
+    assert "no-fence detection -60.0 pp" in line and "{D, BT} +0.0 pp" in line and "7 of 100 seeds" in line
