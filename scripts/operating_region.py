@@ -161,6 +161,8 @@ PHASES = {  # name -> (title, what it asks); the grids of scripts/phase_diagram.
                       "the two levers of SPEC §5 on the paper's learner (SPEC defaults otherwise)"),
     "refit_tying": ("`em.refit_every` x `em.tying`",
                     "refits within an epoch (K = 25 of t_max = 100 steps) with and without tying, horizon 1"),
+    "refit_horizon": ("`em.refit_every` x `agent.horizon`",
+                      "refits within an epoch (K = 25) with the one-step and the five-step planner, no tying"),
 }
 
 
