@@ -42,7 +42,7 @@ def test_doc_states_the_confirmation_once():
     assert "+variant=detour" in text and "experiment.seed=1" in text
 
 
-@pytest.mark.parametrize("name", ["detour_tied", "detour_tpe"])
+@pytest.mark.parametrize("name", ["detour_tied", "detour_tpe", "detour_refit"])
 def test_detour_variants_comment_every_key(name):
     path = ROOT / "acslwl_jax" / "conf" / "variant" / f"{name}.yaml"
     text = path.read_text()
