@@ -33,9 +33,13 @@ FIG = ROOT / "docs" / "operating-region"
 STUDY = ROOT / "multirun" / "detour_search"
 RUNS = ROOT / "outputs" / "operating_region"
 CONFIRM_SEED = 1  # experiment.seed of the confirmation runs (the search: 0)
-CONFIRM = {"spec_defaults": [], "detour_tied": ["+variant=detour_tied"]}  # name -> overrides
+CONFIRM = {"spec_defaults": [], "detour_tied": ["+variant=detour_tied"],
+           "detour_refit": ["+variant=detour_refit"]}  # name -> overrides
+#: The parity check of a learner whose policy alternates between epochs: the same fresh seeds with an
+#: eleventh epoch, so that the run's last epoch falls on the other phase (name -> overrides, seeds).
+PARITY = {"detour_refit_11_epochs": (["+variant=detour_refit", "experiment.max_epochs=11"], 1024)}
 OBJECTIVES = (("claims_held", 1), ("detour_margin", 1), ("false_detection", -1))  # (name, +1 max / -1 min)
-SHOWN = ("em.tying", "agent.horizon", "agent.gamma", "em.data", "agent.p", "surprise.alpha", "agent.zero_mass",
+SHOWN = ("em.tying", "em.refit_every", "agent.horizon", "agent.gamma", "em.data", "agent.p", "surprise.alpha", "agent.zero_mass",
          "em.kappa")
 CLAIM_SHORT = {0: "0 specificity (no fence)", 1: "1 detection", 2: "2 related = {BT, D}",
                3: "3 P(HV | BT, D) shape", 4: "4 BT marginal", 5: "5 surprises drop",
@@ -46,6 +50,12 @@ def confirm_runs(n_seeds: int) -> dict[str, list[str]]:
     """name -> overrides of the confirmation runs (fresh seeds, no trace)."""
     base = [f"experiment.seed={CONFIRM_SEED}", f"experiment.n_seeds={n_seeds}", "output.trace_seeds=0"]
     return {name: [*extra, *base] for name, extra in CONFIRM.items()}
+
+
+def parity_runs() -> dict[str, list[str]]:
+    """name -> overrides of the parity checks (:data:`PARITY`; fresh seeds, no trace)."""
+    return {name: [*extra, f"experiment.seed={CONFIRM_SEED}", f"experiment.n_seeds={n}", "output.trace_seeds=0"]
+            for name, (extra, n) in PARITY.items()}
 
 
 def detours(claims) -> bool:
@@ -127,8 +137,26 @@ def trial_row(t: dict) -> dict:
                 "no-fence detection": f"{t['values']['false_detection']:.3g}",
                 "holds (final)": ", ".join(map(str, report.held(t["claims"]))) or "–",
                 "holds (last epoch)": ", ".join(map(str, report.held(t["last"]))) or "–",
-                "stop selection: bumps, replays - stop epoch": gap})
+                "stop selection: bumps, replays - stop epoch": gap,
+                "bumps: epoch 0; the last two": _curve_text(t["summary"]),
+                "reach: epoch 0 → last": _reach_text(t["summary"])})
     return row
+
+
+def _curve_points(s: dict) -> list[dict]:
+    return (s.get("learning_curve") or {}).get("epochs") or []
+
+
+def _curve_text(s: dict) -> str:
+    """Mean bumps of epoch 0 and of the last two epochs (an alternation between two policies shows as
+    a large gap between the last two: a verdict on the last epoch alone then depends on its parity)."""
+    e = _curve_points(s)
+    return "–" if len(e) < 3 else f"{e[0]['bumps']['mean']:.1f}; {e[-2]['bumps']['mean']:.1f}, {e[-1]['bumps']['mean']:.1f}"
+
+
+def _reach_text(s: dict) -> str:
+    e = _curve_points(s)
+    return "–" if not e else f"{100 * e[0]['reached']['rate']:.0f}% → {100 * e[-1]['reached']['rate']:.0f}%"
 
 
 def learning_curves_figure(curves: dict[str, dict], out: pathlib.Path) -> pathlib.Path:
@@ -303,6 +331,39 @@ def render(study_dir: pathlib.Path, runs: pathlib.Path, n_confirm: int, n_trials
             add(report.md_table(report.learning_curve_table(s.get("learning_curve") or {})))
             add("")
 
+    # ---- the parity check
+    parity = {name: report.read_summary(runs / name) for name in PARITY}
+    parity = {k: v for k, v in parity.items() if v is not None}
+    for name, s11 in parity.items():
+        base_name = PARITY[name][0][0].split("=", 1)[1]
+        s10 = conf.get(base_name)
+        add(f"## Parity check: `{base_name}` with an eleventh epoch")
+        add("")
+        add(f"`{base_name}`'s policy alternates from epoch to epoch, so a verdict on the run's last epoch may hang "
+            "on which phase that epoch falls. The same fresh seeds with `experiment.max_epochs=11` move the last "
+            f"epoch to the other phase ({s11['n_seeds']:,} seeds):")
+        add("")
+        add("```bash")
+        add(report.command_text(parity_runs()[name], f"outputs/operating_region/{name}"))
+        add("```")
+        add("")
+        rows = []
+        for cid, label in CLAIM_SHORT.items():
+            row = {"claim": label}
+            if s10 is not None:
+                row[f"10 epochs ({s10['n_seeds']:,} seeds), final"] = report.claim_cell(report.by_id(s10.get("claims")).get(cid))
+            row["11 epochs, final"] = report.claim_cell(report.by_id(s11.get("claims")).get(cid))
+            row["11 epochs, last epoch"] = report.claim_cell(report.by_id(s11.get("claims_last")).get(cid))
+            rows.append(row)
+        add(report.md_table(pd.DataFrame(rows)))
+        add("")
+        fin, last = detours(s11.get("claims")), detours(s11.get("claims_last"))
+        add(f"- Learning to detour with 11 epochs: {'**holds**' if fin and last else '**does not hold**'} "
+            f"(final model: {'both hold' if fin else 'not both'}; last epoch: {'both hold' if last else 'not both'}).")
+        bumps = ", ".join(f"{e['bumps']['mean']:.1f}" for e in _curve_points(s11))
+        add(f"- Bumps per epoch (11 epochs): {bumps}.")
+        add("")
+
     # ---- the phase diagrams
     for name in PHASES:
         lines.extend(phase_section(name))
@@ -311,15 +372,16 @@ def render(study_dir: pathlib.Path, runs: pathlib.Path, n_confirm: int, n_trials
     add("## The search")
     add("")
     add("```bash")
-    add("acslwl-search search.dir=multirun/detour_search      # resumable: the same command continues the study")
+    add("acslwl-search search.dir=multirun/detour_search                     # 64 trials; resumable")
+    add("acslwl-search search.dir=multirun/detour_search search.n_trials=72  # 8 more, em.refit_every in the space")
     add("```")
     add("")
     add(f"{len(trials)} finished trials (the journal: `multirun/detour_search/journal.log`; the study asks for "
         f"{n_trials_goal}). The first five are the enqueued points (the paper's learner and the first search's "
         "best, each alone and with `em.tying` + `agent.horizon=5`); then NSGA-II. The space adds `em.tying`, "
         "`em.tie_l2`, `agent.horizon`, `agent.gamma` and `agent.zero_mass` to the first search's; "
-        "`em.refit_every` entered the engine after this search had run, so it is not in its space "
-        "(its effect is measured apart, in the phase diagram `refit_tying` below).")
+        "`em.refit_every` (choices 0 and 25) joined the space after trial 67, when it entered the engine: the "
+        "earlier trials ran with 0, the default, and the study was resumed (`search.n_trials=72`).")
     add("")
     add("Pareto front (objectives: claims that hold on the final model, max; detour margin of claims 6 "
         "and 7, max; no-fence false detection, min): trials "
@@ -335,12 +397,12 @@ def main(argv=None) -> int:
     parser.add_argument("--study", type=pathlib.Path, default=STUDY, help="the acslwl-search study directory")
     parser.add_argument("--runs", type=pathlib.Path, default=RUNS, help="directory of the confirmation runs")
     parser.add_argument("--confirm-seeds", type=int, default=4096)
-    parser.add_argument("--n-trials", type=int, default=64, help="the trials the study asks for (for the text)")
+    parser.add_argument("--n-trials", type=int, default=72, help="the trials the study asks for (for the text)")
     parser.add_argument("--render-only", action="store_true", help="run nothing; write the doc from finished runs")
     parser.add_argument("--doc", type=pathlib.Path, default=DOC)
     args = parser.parse_args(argv)
     if not args.render_only:
-        for name, overrides in confirm_runs(args.confirm_seeds).items():
+        for name, overrides in {**confirm_runs(args.confirm_seeds), **parity_runs()}.items():
             report.ensure_run(args.runs / name, overrides, log=print)
     text = render(args.study, args.runs, args.confirm_seeds, args.n_trials)
     args.doc.write_text(text)
