@@ -278,6 +278,13 @@ def render(study_dir: pathlib.Path, runs: pathlib.Path, n_confirm: int, n_trials
             f"learning to detour {'**holds**' if fin and last else '**does not hold**'} "
             f"(claims 6 and 7 on the final model: {'both hold' if fin else 'not both'}; at the last epoch: "
             f"{'both hold' if last else 'not both'}). " + what_was_learned(s))
+    for name, (extra, _) in PARITY.items():
+        s11 = report.read_summary(runs / name)
+        if s11 is not None:
+            ok = detours(s11.get("claims")) and detours(s11.get("claims_last"))
+            add(f"- Parity check of `{extra[0].split('=', 1)[1]}` (the same fresh seeds, {s11['n_seeds']:,} of them, "
+                f"with an eleventh epoch): learning to detour {'**holds**' if ok else '**does not hold**'}; see "
+                "\"Parity check\" below.")
     add("")
 
     # ---- confirmation
