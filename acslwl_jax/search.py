@@ -208,7 +208,6 @@ def _open_study(defn, base: dict, n_existing_hint: int = 0, worker: int = 0, cre
     import optuna
 
     from acslwl_jax import study as study_lib
-    from acslwl_jax.output import store
 
     storage = study_lib.journal_storage(defn.storage)
     exists = defn.name in optuna.get_all_study_names(storage)

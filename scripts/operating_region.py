@@ -39,8 +39,8 @@ CONFIRM = {"spec_defaults": [], "detour_tied": ["+variant=detour_tied"],
 #: eleventh epoch, so that the run's last epoch falls on the other phase (name -> overrides, seeds).
 PARITY = {"detour_refit_11_epochs": (["+variant=detour_refit", "experiment.max_epochs=11"], 1024)}
 OBJECTIVES = (("claims_held", 1), ("detour_margin", 1), ("false_detection", -1))  # (name, +1 max / -1 min)
-SHOWN = ("em.tying", "em.refit_every", "agent.horizon", "agent.gamma", "em.data", "agent.p", "surprise.alpha", "agent.zero_mass",
-         "em.kappa")
+SHOWN = ("em.tying", "em.refit_every", "agent.horizon", "agent.gamma", "em.data", "agent.p", "surprise.alpha",
+         "agent.zero_mass", "em.kappa")
 CLAIM_SHORT = {0: "0 specificity (no fence)", 1: "1 detection", 2: "2 related = {BT, D}",
                3: "3 P(HV | BT, D) shape", 4: "4 BT marginal", 5: "5 surprises drop",
                6: "6 fewer bumps, sooner past", 7: "7 target reached"}
@@ -151,7 +151,9 @@ def _curve_text(s: dict) -> str:
     """Mean bumps of epoch 0 and of the last two epochs (an alternation between two policies shows as
     a large gap between the last two: a verdict on the last epoch alone then depends on its parity)."""
     e = _curve_points(s)
-    return "–" if len(e) < 3 else f"{e[0]['bumps']['mean']:.1f}; {e[-2]['bumps']['mean']:.1f}, {e[-1]['bumps']['mean']:.1f}"
+    if len(e) < 3:
+        return "–"
+    return f"{e[0]['bumps']['mean']:.1f}; {e[-2]['bumps']['mean']:.1f}, {e[-1]['bumps']['mean']:.1f}"
 
 
 def _reach_text(s: dict) -> str:
@@ -226,7 +228,7 @@ def phase_section(name: str, fig_dir: pathlib.Path = FIG) -> list[str]:
     yes = [label(r) for _, r in df.iterrows() if r.learns_to_detour == "True"]
     best = df.loc[num("reach_last").idxmax()]
     fell = df[num("reach_last_hi") < num("reach_before")]
-    out += [f"- Learning to detour (claims 6 and 7 in `claims` and `claims_last`): "
+    out += ["- Learning to detour (claims 6 and 7 in `claims` and `claims_last`): "
             + (", ".join(yes) if yes else "at no point of the grid") + ".",
             f"- Highest reach in the last epoch: {100 * float(best.reach_last):.1f}% at {label(best)} (epoch 0: "
             f"{100 * float(best.reach_before):.1f}%).",
@@ -317,7 +319,8 @@ def render(study_dir: pathlib.Path, runs: pathlib.Path, n_confirm: int, n_trials
             add(f"- `{name}`: converged {report.rate_text(conv.get('converged_share'))}; improved_share "
                 f"{report.rate_text(curve.get('improved_share'))}"
                 + (f"; stop selection over {sel['n']:,} seeds with replays: bumps "
-                   f"{report.signed_interval(sel['bumps'])}, reach {100 * sel['reached']['value']:+.1f} pp" if sel else "")
+                   f"{report.signed_interval(sel['bumps'])}, reach {100 * sel['reached']['value']:+.1f} pp"
+                   if sel else "")
                 + f"; no-fence detection {report.rate_text((s.get('control_no_fence') or {}).get('detection_rate'))}.")
         add("")
         add("Commands:")
@@ -358,7 +361,8 @@ def render(study_dir: pathlib.Path, runs: pathlib.Path, n_confirm: int, n_trials
         for cid, label in CLAIM_SHORT.items():
             row = {"claim": label}
             if s10 is not None:
-                row[f"10 epochs ({s10['n_seeds']:,} seeds), final"] = report.claim_cell(report.by_id(s10.get("claims")).get(cid))
+                cell = report.claim_cell(report.by_id(s10.get("claims")).get(cid))
+                row[f"10 epochs ({s10['n_seeds']:,} seeds), final"] = cell
             row["11 epochs, final"] = report.claim_cell(report.by_id(s11.get("claims")).get(cid))
             row["11 epochs, last epoch"] = report.claim_cell(report.by_id(s11.get("claims_last")).get(cid))
             rows.append(row)

@@ -175,8 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "phase_diagram.csv", index=False)
     meta_path = out / "phase_diagram.json"
-    command = " ".join(["python scripts/phase_diagram.py", f"--name {args.name}", f"--x {args.x[0]}={','.join(args.x[1])}",
-                        f"--y {args.y[0]}={','.join(args.y[1])}", f"--seeds {args.seeds}", *args.extra])
+    command = " ".join(["python scripts/phase_diagram.py", f"--name {args.name}",
+                        f"--x {args.x[0]}={','.join(args.x[1])}", f"--y {args.y[0]}={','.join(args.y[1])}",
+                        f"--seeds {args.seeds}", *args.extra])
     meta = {"name": args.name, "x": args.x[0], "x_values": args.x[1], "y": args.y[0], "y_values": args.y[1],
             "seeds": sorted(set(int(v) for v in table.n_seeds)), "extra": args.extra, "command": command}
     meta_path.write_text(json.dumps(meta, indent=1) + "\n")

@@ -25,7 +25,8 @@ SMALL = {"experiment.n_seeds": 32, "experiment.t_max": T_MAX, "experiment.max_ep
 def _run(**overrides):
     cfg = load_config(overrides={**SMALL, **overrides})
     static, phase_params, spec = params_lib.phase2_inputs(cfg)
-    return experiment.run_phase2(static, phase_params, spec, prior=params_lib.paper_prior(cfg)), (cfg, static, phase_params)
+    result = experiment.run_phase2(static, phase_params, spec, prior=params_lib.paper_prior(cfg))
+    return result, (cfg, static, phase_params)
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +67,7 @@ def test_refit_every_k_acts_with_the_model_fitted_on_the_steps_so_far(runs):
     res, (cfg, static, phase_params) = runs[7]
     prior = params_lib.paper_prior(cfg)
     key = seed_keys(cfg.experiment.seed, 0, 1)[0]
-    step = jax.jit(functools.partial(epoch.epoch_step, static=static), static_argnums=())
+    step = jax.jit(functools.partial(epoch.epoch_step, static=static))
     carry = epoch.init_carry(prior, static, phase_params.rollout)
     carry, row, _ = step(carry, key, jnp.int32(0), phase_params, prior=prior)
     assert bool(carry.hv_on), "seed 0 must add the HV in epoch 0 for this test"
@@ -84,8 +85,8 @@ def test_refit_every_k_acts_with_the_model_fitted_on_the_steps_so_far(runs):
     assert np.array_equal(action[:k][active[:k]], start_actions[idx[:k]][active[:k]])
 
     # the refit after segment 0, computed here from its definition
-    key_roll, key_em = jax.random.split(jax.random.fold_in(key, 1))
-    played = jax.tree.map(lambda a: a, epoch.trace_transitions(trace))
+    _, key_em = jax.random.split(jax.random.fold_in(key, 1))
+    played = epoch.trace_transitions(trace)
     played = played._replace(valid=played.valid & (jnp.arange(T_MAX) < k))
     data = epoch.epoch_data(carry1.data, played, jnp.int32(1), static)
     pend = epoch.Pending(jax.random.fold_in(key_em, 1), jnp.array(True), jnp.array(False), jnp.array(True),

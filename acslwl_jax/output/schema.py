@@ -405,7 +405,7 @@ symbolic link.
 | `summary.json` | cross-seed summary, `claims`, `claims_first`, `claims_last`, `convergence`, `learning_curve` |
 | `cpts.npz` | final `hv`, `cpt_D/HA/BT/TVF`, `structure`, `detect_epoch`, `seed`, `hv_visits`, `stop_epoch` |
 | `cpts/part-*.npz` | streamed runs (`experiment.chunk_size > 0`): the same arrays, a shard per chunk (`read_cpts`) |
-| `run.json` | the resolved configuration, the command-line overrides, versions, git revision (`git_dirty`: the checkout had uncommitted changes to tracked files), devices, timings |
+| `run.json` | resolved config, command-line overrides, versions, `git_revision`, `git_dirty`, devices, timings |
 | `phase1_edges.parquet`, `phase1.json` | with `agent.initial_ddn=learned`: phase 1's edges and report |
 | `figures/*.png` | with `output.figures=true`: `learning_curve.png`, `claims.png`; the traced seeds' paths, surprises |
 | `.hydra/` | Hydra's composed `config.yaml`, `hydra.yaml`, `overrides.yaml` of the job |
