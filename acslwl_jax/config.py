@@ -39,6 +39,7 @@ STOP_RULES = ("stable", "policy", "visited_tv", "max_change")
 CONTROLS = ("none", "no_fence")
 # em.data=cumulative keeps t_max * max_epochs transitions per seed (about 50 bytes each on device).
 CUMULATIVE_MAX_TRANSITIONS = 1_000_000
+MAX_WORKERS = 256  # experiment.workers: host threads per run
 PHASE1_ESTIMATORS = ("mle", "map")
 PHASE1_PARENTS = ("discovered", "paper", "union")
 PRECISIONS = ("float32", "float64")
@@ -178,6 +179,7 @@ class ExperimentConfig:
     chunk_size: int = 0  # seeds per jitted call; 0 = all at once
     precision: str = "float32"  # float32 | float64
     shard: bool = False  # shard the seed axis over all local devices
+    workers: int = 0  # host threads running parts of each chunk at once (both cores on CPU); 0 = one per core
 
 
 @dataclass
@@ -448,6 +450,8 @@ def _validate(cfg: Config) -> None:
                f"with em.data=cumulative, experiment.t_max * experiment.max_epochs must be <= "
                f"{CUMULATIVE_MAX_TRANSITIONS} (the per-seed EM buffer); use em.data=posterior for longer runs")
     _positive_int("experiment.chunk_size", ex.chunk_size, minimum=0)
+    _positive_int("experiment.workers", ex.workers, minimum=0)
+    _check(ex.workers <= MAX_WORKERS, "experiment.workers", ex.workers, f"must be <= {MAX_WORKERS}")
     _choice("experiment.precision", ex.precision, PRECISIONS)
 
     p1 = cfg.phase1

@@ -187,6 +187,8 @@ ALLOWED: dict[str, Allowed] = {
                                      good=(0, 256)),
     "experiment.precision": choice("PRECISIONS"),
     "experiment.shard": ANY_BOOL,
+    "experiment.workers": Allowed("an integer in [0, 256] (0 = one per core)", bad=(-1, 257, 1.5),
+                                  good=(0, 1, 2)),
     # phase1
     "phase1.steps": Allowed("an integer >= 10", bad=(9, 0, 100.5), good=(10, 20000)),
     "phase1.alpha_dep": _interval("(0, 1)", [0.0, 1.0], [1e-6, 0.5]),
@@ -426,7 +428,7 @@ def render() -> str:
         "| `hydra.job.name` | `acslwl-run` | the job's name (its log file) |",
         "| `hydra.sweep.subdir` | `${acslwl_dirname:${hydra.job.override_dirname}}` | one job's directory: "
         "its overrides as one path component (`/` in a value written `%2F`, `%` as `%25`), without "
-        "`experiment.seed`, `experiment.name`, `experiment.chunk_size`, `output.*` flags, "
+        "`experiment.seed`, `experiment.name`, `experiment.chunk_size`, `experiment.workers`, `output.*` flags, "
         "`hydra.launcher.n_jobs`, `sweep` and `logger` |",
         "| `hydra/launcher` | `basic` | `joblib` (parallel jobs on one machine, "
         "`hydra.launcher.n_jobs`), `slurm` (a cluster preset, needs hydra-submitit-launcher) |",

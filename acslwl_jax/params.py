@@ -142,12 +142,23 @@ def control_params(cfg: Config, phase_params: epoch.PhaseParams) -> epoch.PhaseP
 
 
 def batch(cfg: Config) -> BatchSpec:
-    """The host loop of both phases (``experiment.n_seeds/seed/seed_start/chunk_size/shard``,
-    ``output.trace_seeds``)."""
+    """The host loop of both phases (``experiment.n_seeds/seed/seed_start/chunk_size/shard/workers``,
+    ``output.trace_seeds``); ``experiment.workers = 0`` becomes the number of cores this process may use."""
     ex = cfg.experiment
     return BatchSpec(n_seeds=int(ex.n_seeds), seed=int(ex.seed), seed_start=int(ex.seed_start),
                      chunk_size=int(ex.chunk_size),
-                     shard=bool(ex.shard), trace_seeds=int(cfg.output.trace_seeds))
+                     shard=bool(ex.shard), trace_seeds=int(cfg.output.trace_seeds),
+                     workers=int(ex.workers) or usable_cores())
+
+
+def usable_cores() -> int:
+    """The number of CPU cores this process may run on (its affinity mask where the OS has one)."""
+    import os
+
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def phase2_inputs(cfg: Config) -> tuple[epoch.Static, epoch.PhaseParams, BatchSpec]:

@@ -10,8 +10,10 @@ epoch across calls (``experiment.make_batched_epoch`` memoised, from commit "mem
 epoch"); engines before that trace and compile the epoch in every ``run_phase2`` call (~15 s on
 2 cores), so their ``walls_s`` include a compile. ``epoch_s`` times the last repetition epoch
 by epoch (its first entry: the control epoch, epoch 0 and any compile); ``epochs_1_on_s``, the
-sum of the others, compares engines without the compile. Run it on two checkouts in the same session to
-compare engines::
+sum of the others, compares engines without the compile. ``cpu_per_wall`` is the process's CPU
+time over the wall time of the repetitions (how many cores phase 2 kept busy); ``--workers N`` sets
+``experiment.workers`` (engines from the commit that added it; their default 0 = one per core).
+Run it on two checkouts in the same session to compare engines::
 
     python benchmarks/phase2.py --seeds 2048 --reps 3
     (cd ../old-checkout && PYTHONPATH=$PWD python benchmarks/phase2.py --seeds 2048 --reps 3)
@@ -51,8 +53,13 @@ def main() -> None:
     p.add_argument("--seeds", type=int, default=2048)
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--out", default=None, help="also write the JSON here")
+    p.add_argument("--workers", type=int, default=None,
+                   help="experiment.workers (default: the config's, 0 = one per core on engines that have it)")
     args = p.parse_args()
-    cfg = load_config(overrides={"experiment.n_seeds": args.seeds, "output.trace_seeds": 0})
+    overrides = {"experiment.n_seeds": args.seeds, "output.trace_seeds": 0}
+    if args.workers is not None:
+        overrides["experiment.workers"] = args.workers
+    cfg = load_config(overrides=overrides)
     static, phase, spec = params.phase2_inputs(cfg)
     prior = params.paper_prior(cfg)
     control = params.control_params(cfg, phase)
@@ -68,7 +75,9 @@ def main() -> None:
         return time.perf_counter() - t0, batch
 
     first, batch = once()
+    cpu0 = time.process_time()
     walls = [once()[0] for _ in range(args.reps)]
+    cpu_s = time.process_time() - cpu0
     # The last repetition, epoch by epoch (the host waits for each epoch's summary): the first
     # entry holds the control epoch and epoch 0 (and an engine's compile, if it does not memoise).
     epoch_s = np.diff(marks).round(3).tolist()
@@ -76,7 +85,8 @@ def main() -> None:
     seed_epochs = args.seeds * static.max_epochs
     out = {"n_seeds": args.seeds, "max_epochs": static.max_epochs, "t_max": static.t_max,
            "first_call_s": first, "walls_s": walls, "wall_s": wall,
-           "epoch_fn_memoised": memoised(),
+           "epoch_fn_memoised": memoised(), "workers": getattr(spec, "workers", 1),
+           "cpu_per_wall": cpu_s / sum(walls),
            "epoch_s": epoch_s, "epochs_1_on_s": float(sum(epoch_s[1:])),
            "seed_epochs_per_s": seed_epochs / wall, "seed_steps_per_s": seed_epochs * static.t_max / wall,
            "em_share_per_epoch": np.asarray(batch.summary.em_ran).mean(axis=0).round(3).tolist()}

@@ -19,6 +19,8 @@ import pathlib
 import subprocess
 import sys
 
+import jax
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -162,3 +164,65 @@ def test_sharded_equals_unsharded(sharded_tables, unsharded, mode):
         pytest.skip("experiment.run_phase2 does not implement experiment.shard yet")
     pd.testing.assert_frame_equal(tables[mode], unsharded, check_exact=True)
     assert len(unsharded) == OVERRIDES["experiment.n_seeds"] * OVERRIDES["experiment.max_epochs"]
+
+
+# experiment.workers: a chunk played as parts on host threads (both cores on CPU) changes no number.
+WORKER_OVERRIDES = {"experiment.n_seeds": 128, "experiment.t_max": 30, "experiment.max_epochs": 3,
+                    "em.max_iters": 10, "output.trace_seeds": 3}
+
+
+@pytest.mark.parametrize("workers, chunk, seeds, start, expect", [
+    (1, 0, 1024, 0, (1, 1024)),      # one part: one call per epoch
+    (2, 0, 1024, 0, (2, 1024)),      # two parts of 512 seeds
+    (2, 0, 1000, 0, (2, 1024)),      # padded to whole blocks on both parts
+    (2, 0, 70, 0, (1, 96)),          # 3 blocks: parts of at least two blocks, so one part
+    (2, 0, 128, 0, (2, 128)),
+    (4, 0, 128, 0, (2, 128)),        # no more parts than pairs of blocks
+    (2, 96, 1000, 0, (1, 96)),       # a chunk of 3 blocks stays one part
+    (2, 256, 1000, 0, (2, 256)),
+    (2, 0, 100, 40, (2, 128)),       # seed_start 40: 8 seeds before it are simulated and dropped
+])
+def test_chunk_plan_parts(workers, chunk, seeds, start, expect):
+    from acslwl_jax.engine.batch import BatchSpec
+
+    plan = experiment.ChunkPlan.of(BatchSpec(n_seeds=seeds, chunk_size=chunk, seed_start=start,
+                                             workers=workers), n_devices=1)
+    assert (plan.parts, plan.chunk) == expect
+    # Every part holds whole blocks, and at least two of them when there are several parts.
+    assert plan.chunk % (plan.parts * 32) == 0 and (plan.parts == 1 or plan.chunk // plan.parts >= 64)
+    assert plan.n_chunks * plan.chunk >= plan.total
+
+
+def test_workers_are_cores_by_default():
+    cfg = load_config()
+    assert cfg.experiment.workers == 0
+    assert params.batch(cfg).workers == params.usable_cores() >= 1
+    assert params.batch(load_config(overrides={"experiment.workers": 3})).workers == 3
+
+
+@pytest.fixture(scope="module")
+def worker_runs():
+    """The same 128 seeds as one call, as two parts on two threads, and as four one-block chunks."""
+    out = {}
+    for name, fields in {"one": {"workers": 1}, "two_parts": {"workers": 2},
+                         "one_block_chunks": {"workers": 1, "chunk_size": 32}}.items():
+        overrides = {**WORKER_OVERRIDES, **{f"experiment.{k}": v for k, v in fields.items()}}
+        cfg = load_config(overrides=overrides)
+        static, phase, spec = params.phase2_inputs(cfg)
+        batch = experiment.run_phase2(static, phase, spec, prior=params.paper_prior(cfg),
+                                      control_params=params.control_params(cfg, phase))
+        out[name] = (batch, experiment.ChunkPlan.of(spec, 1))
+    return out
+
+
+@pytest.mark.parametrize("name", ["two_parts", "one_block_chunks"])
+def test_workers_and_one_block_chunks_change_no_number(worker_runs, name):
+    ref, ref_plan = worker_runs["one"]
+    batch, plan = worker_runs[name]
+    assert ref_plan.parts == 1 and (plan.parts, plan.n_chunks) == {"two_parts": (2, 1),
+                                                                   "one_block_chunks": (1, 4)}[name]
+    pd.testing.assert_frame_equal(tables.seeds_table(batch), tables.seeds_table(ref), check_exact=True)
+    pd.testing.assert_frame_equal(tables.steps_table(batch), tables.steps_table(ref), check_exact=True)
+    for field in ("summary", "final", "control"):
+        for a, b in zip(jax.tree.leaves(getattr(batch, field)), jax.tree.leaves(getattr(ref, field)), strict=True):
+            np.testing.assert_array_equal(a, b)

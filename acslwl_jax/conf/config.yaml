@@ -60,6 +60,7 @@ hydra:
           - output.wait
           - output.figures
           - experiment.chunk_size
+          - experiment.workers
           - hydra.launcher.n_jobs
           - sweep
           - logger

@@ -20,6 +20,8 @@ class BatchSpec(NamedTuple):
         n_seeds)`` (``experiment.seed_start``; a seed range of a sharded study).
       chunk_size: seeds per jitted call, 0 = all at once (``experiment.chunk_size``).
       shard: split the seed axis over all local devices (``experiment.shard``).
+      workers: host threads that run parts of a chunk at once (``experiment.workers`` resolved by
+        :func:`acslwl_jax.params.batch`: 0 there means one per core; here at least 1).
       trace_seeds: full traces kept for the first ``trace_seeds`` seeds (``output.trace_seeds``).
     """
 
@@ -29,3 +31,4 @@ class BatchSpec(NamedTuple):
     chunk_size: int = 0
     shard: bool = False
     trace_seeds: int = 0
+    workers: int = 1

@@ -37,7 +37,8 @@ def blocked(fn: Callable) -> Callable:
     ``global_index % LANES`` (chunks start at multiples of LANES), so results are bit-identical for
     any chunk size or device count: XLA's vectorised and scalar code paths (e.g. for ``log``) may
     round differently, and a plain ``vmap`` over ``n`` would let ``n`` choose between them.
-    Blocks are also cache-friendlier than one wide vmap. Inputs with leading axis ``n``
+    Blocks are also cache-friendlier than one wide vmap. A single block (``n == LANES``) runs as the
+    first of two, so that it too runs inside the loop. Inputs with leading axis ``n``
     (a multiple of LANES) are mapped; other arguments are broadcast.
     """
 
@@ -49,7 +50,13 @@ def blocked(fn: Callable) -> Callable:
         if n % LANES:
             raise ValueError(f"the seed axis ({n}) must be a multiple of LANES={LANES}")
         split = jax.tree.map(lambda a: a.reshape((n // LANES, LANES) + a.shape[1:]), mapped)
-        out = jax.lax.map(block, split)
+        if n == LANES:
+            # XLA drops a loop of one trip and fuses its body with what follows, which rounds some
+            # float means differently (ulps): one block runs as the first of two (a copy of it, dropped).
+            split = jax.tree.map(lambda a: jnp.concatenate([a, a]), split)
+            out = jax.tree.map(lambda a: a[:1], jax.lax.map(block, split))
+        else:
+            out = jax.lax.map(block, split)
         return jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), out)
 
     return run

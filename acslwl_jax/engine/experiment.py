@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import jax
@@ -72,6 +73,11 @@ class ChunkPlan(NamedTuple):
     simulated and dropped: a shard's rows are bit-identical to the same seeds of one run. The last
     chunk is padded to the chunk size (seeds past the run are simulated and dropped), so every chunk
     reuses the one compiled function.
+
+    A chunk is cut into ``parts`` equal runs of whole blocks (``experiment.workers``, at most one per
+    block), played at once by host threads: each part is a call of the same compiled epoch, and a
+    seed's numbers do not depend on the seeds that share its call (``batching.blocked``), so the parts
+    change no number.
     """
 
     base: int  # global index of local seed 0
@@ -80,14 +86,20 @@ class ChunkPlan(NamedTuple):
     chunk: int  # seeds per jitted call
     n_chunks: int
     n_traced: int  # the run's first n_traced seeds keep their traces
+    parts: int = 1  # calls of the epoch per chunk, run at once by host threads (chunk // parts seeds each)
 
     @classmethod
     def of(cls, batch: BatchSpec, n_devices: int) -> ChunkPlan:
         start = batch.seed_start
         pre = start % LANES
-        chunk = padded_size(batch.chunk_size or (batch.n_seeds + pre), LANES * n_devices)
         total = pre + batch.n_seeds
-        return cls(start - pre, pre, total, chunk, -(-total // chunk), min(batch.trace_seeds, batch.n_seeds))
+        wanted = batch.chunk_size or total
+        # Parts of at least two blocks of seeds (on every device): a part is never padding alone, and
+        # never one block, which batching.blocked runs as two.
+        parts = max(1, min(int(batch.workers), -(-wanted // (LANES * n_devices)) // 2))
+        chunk = padded_size(wanted, LANES * n_devices * parts)
+        return cls(start - pre, pre, total, chunk, -(-total // chunk), min(batch.trace_seeds, batch.n_seeds),
+                   parts)
 
     def rows(self, c: int) -> tuple[int, int, int, int, int]:
         """Chunk c: ``(lo, hi, a, b, tb)``: local seeds [lo, hi), its kept rows [a, b) and traced rows [a, tb)."""
@@ -158,16 +170,19 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
     plan = ChunkPlan.of(batch, 1 if mesh is None else mesh.size)
     loop = _ChunkLoop(static, params, control_params, batch, plan, mesh, prior, priors_per_seed, progress)
     kept, t0 = [], time.perf_counter()
-    for c in range(plan.n_chunks):
-        result = loop.run(c)
-        if sink is None:
-            kept.append(result)
-            continue
-        sink(result)
-        # On CPU the host arrays are views of the device buffers: drop them before the next chunk
-        # allocates its carry, and give the freed heap back.
-        del result
-        release_host_memory()
+    try:
+        for c in range(plan.n_chunks):
+            result = loop.run(c)
+            if sink is None:
+                kept.append(result)
+                continue
+            sink(result)
+            # On CPU the host arrays are views of the device buffers: drop them before the next chunk
+            # allocates its carry, and give the freed heap back.
+            del result
+            release_host_memory()
+    finally:
+        loop.close()
     timings = Phase2Timings(wall_s=time.perf_counter() - t0, first_call_s=loop.compile_s or 0.0,
                             n_chunks=plan.n_chunks, chunk_size=plan.chunk,
                             simulated_seed_steps=plan.n_chunks * plan.chunk * static.max_epochs * static.t_max)
@@ -180,7 +195,12 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
 
 class _ChunkLoop:
     """The epochs of one chunk of seeds at a time (:func:`run_phase2`): keys, initial carries, the jitted
-    epoch (with or without traces), the control epoch, the rows kept."""
+    epoch (with or without traces), the control epoch, the rows kept.
+
+    The chunk is played as ``plan.parts`` calls of the epoch per epoch, one per host thread (on CPU a
+    jitted call runs on the calling thread's core, so parts are how a run uses every core); each part
+    holds its own seeds' keys, priors and carry.
+    """
 
     def __init__(self, static: Static, params: PhaseParams, control_params, batch: BatchSpec, plan: ChunkPlan,
                  mesh, prior, priors_per_seed, progress):
@@ -204,53 +224,86 @@ class _ChunkLoop:
         self.prior = None if per_seed else put_shared(prior)
         self.prior_agent = None if per_seed else _prior_agent(prior, params, static)
         self.compile_s = None
+        self.called: set = set()  # epoch functions called once already (compiled)
+        self.pool = ThreadPoolExecutor(plan.parts, thread_name_prefix="acslwl-part") if plan.parts > 1 else None
 
-    def _call(self, fn, *args):
-        t_call = time.perf_counter()
-        out = fn(*args)
-        if self.compile_s is None:
-            self.compile_s = time.perf_counter() - t_call
-        return out
+    def close(self) -> None:
+        """Stop the part threads."""
+        if self.pool is not None:
+            self.pool.shutdown()
 
-    def _initial(self, prior_arg):
-        """A fresh initial carry of the chunk (the epoch consumes the one it is given)."""
-        rp = self.params.rollout
+    def _epoch(self, fn, carries: list, keys: list, e: int, params, priors: list) -> list:
+        """``fn`` (the jitted epoch) on every part: ``[(carry, summary, trace)]`` in part order, computed.
+
+        The first call of ``fn`` runs part 0 alone (it compiles, or loads the compilation cache, once);
+        every other call runs the parts at once on the thread pool."""
+
+        def one(i):
+            return jax.block_until_ready(fn(carries[i], keys[i], jnp.int32(e), params, priors[i]))
+
+        if fn not in self.called:
+            t_call = time.perf_counter()
+            first = [one(0)]
+            self.called.add(fn)
+            if self.compile_s is None:
+                self.compile_s = time.perf_counter() - t_call
+            rest = range(1, len(carries))
+        else:
+            first, rest = [], range(len(carries))
+        if self.pool is None:
+            return first + [one(i) for i in rest]
+        return first + list(self.pool.map(one, rest))
+
+    def _initial(self, prior_parts: list) -> list:
+        """Fresh initial carries of the chunk's parts (the epoch consumes the ones it is given)."""
+        rp, n = self.params.rollout, self.plan.chunk // self.plan.parts
         if self.priors is None:
-            return self.put(_shared_carries(self.prior, self.prior_agent, rp, self.static, self.plan.chunk))
-        return self.put(_seed_carries(prior_arg, self.params, self.static))
+            return [self.put(_shared_carries(self.prior, self.prior_agent, rp, self.static, n))
+                    for _ in prior_parts]
+        return [self.put(_seed_carries(q, self.params, self.static)) for q in prior_parts]
+
+    def _rows(self, trees: list, lo: int, hi: int):
+        """Rows [lo, hi) of the chunk from its parts' pytrees (leading axis chunk // parts each), as NumPy."""
+        m = self.plan.chunk // self.plan.parts
+        pieces = [jax.device_get(jax.tree.map(lambda x, i=i: x[max(lo - i * m, 0):hi - i * m], t))
+                  for i, t in enumerate(trees) if lo < (i + 1) * m and hi > i * m]
+        return pieces[0] if len(pieces) == 1 else jax.tree.map(lambda *a: np.concatenate(a, axis=0), *pieces)
 
     def run(self, c: int) -> BatchResult:
         """Every epoch of chunk c: the chunk's kept rows as a :class:`BatchResult` of NumPy arrays."""
         static, plan = self.static, self.plan
         lo, hi, a, b, tb = plan.rows(c)
         first = plan.base + lo
-        keys = self.put(seed_keys(self.batch.seed, first, first + plan.chunk))
+        m = plan.chunk // plan.parts
+        bounds = [(first + i * m, first + (i + 1) * m) for i in range(plan.parts)]
+        keys = [self.put(seed_keys(self.batch.seed, u, v)) for u, v in bounds]
         if self.priors is None:
-            prior_arg = self.prior
+            prior_parts = [self.prior] * plan.parts
         else:
             idx = np.clip(np.arange(lo, lo + plan.chunk) - plan.pre, 0, self.batch.n_seeds - 1)
-            prior_arg = self.put(jax.tree.map(lambda q: q[idx], self.priors))
+            prior_parts = [self.put(jax.tree.map(lambda q, j=idx[i * m:(i + 1) * m]: q[j], self.priors))
+                           for i in range(plan.parts)]
         epoch_fn = self.epoch_fns[tb > a]
         control = None
         if self.control_params is not None:
             # Epoch 0 of the same seeds (same keys, same initial carry) without the fence, first: the
             # jitted epoch consumes (donates) its carry, so the control gets its own initial carry and
             # the chunk never holds two.
-            _, row, _ = self._call(epoch_fn, self._initial(prior_arg), keys, jnp.int32(0), self.control_params,
-                                   prior_arg)
-            control = jax.device_get(jax.tree.map(lambda x: x[a:b, None], row))
-            del row
-        carry = self._initial(prior_arg)
+            out = self._epoch(epoch_fn, self._initial(prior_parts), keys, 0, self.control_params, prior_parts)
+            control = jax.tree.map(lambda x: x[:, None], self._rows([o[1] for o in out], a, b))
+            del out
+        carries = self._initial(prior_parts)
         rows, traces = [], []
         for e in range(static.max_epochs):
-            carry, row, trace = self._call(epoch_fn, carry, keys, jnp.int32(e), self.params, prior_arg)
-            rows.append(jax.device_get(jax.tree.map(lambda x: x[a:b], row)))
+            out = self._epoch(epoch_fn, carries, keys, e, self.params, prior_parts)
+            carries = [o[0] for o in out]
+            rows.append(self._rows([o[1] for o in out], a, b))
             if tb > a:
-                traces.append(jax.device_get(jax.tree.map(lambda x: x[a:tb], trace)))
-            del row, trace
+                traces.append(self._rows([o[2] for o in out], a, tb))
+            del out
             if self.progress is not None:
                 self.progress(c * static.max_epochs + e + 1, plan.n_chunks * static.max_epochs,
                               f"seeds {first + a}-{plan.base + hi - 1} epoch {e + 1}/{static.max_epochs}")
         # The final carry without the data buffer, the tables and the posterior counts.
-        final = jax.device_get(jax.tree.map(lambda x: x[a:b], carry._replace(data=None, agent=None, counts=None)))
+        final = self._rows([k._replace(data=None, agent=None, counts=None) for k in carries], a, b)
         return BatchResult(_stack(rows, 1), final, _stack(traces, 1), None, first + a, control)

@@ -81,7 +81,7 @@ _TEMPORARY = re.compile(r"\.(?:DONE|FAILED|\.owned|\.commit)\.[a-z0-9_]{8}\.tmp|
 # Keys left out of the configuration hash: where and how results are written, the chunking and
 # sharding of the seed axis (per-seed numbers do not depend on them: docs/model-choices.md), and the
 # retired search.n_trials that the run.json of older runs holds (so their hashes stay the same).
-HASH_EXCLUDED = ("output", "experiment.chunk_size", "experiment.shard", "search")
+HASH_EXCLUDED = ("output", "experiment.chunk_size", "experiment.shard", "experiment.workers", "search")
 DONE_FORMAT = 2
 OWNED_FORMAT = 1
 _RECORD_LIMIT = 64 * 2**20  # the most bytes read from DONE, .owned, FAILED or .lock
