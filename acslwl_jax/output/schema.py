@@ -439,7 +439,8 @@ epoch-0 bumps (`window`: those epochs). A model-world run (`env.kind=model_world
 **Resume.** Running a job again on a directory with `DONE` skips it (nothing is touched) when the
 resolved configuration has the same hash (the keys under `output.*`, `experiment.chunk_size`,
 `experiment.shard` and `experiment.workers` are left out: they change no number) and every file
-matches `DONE`'s manifest (sizes, then SHA-256); a different configuration exits with status 2 and names the differing keys,
+matches `DONE`'s manifest (sizes, then SHA-256); a different configuration exits with status 2 and
+names the differing keys,
 a damaged directory (a flipped byte, an edited `run.json`, a deleted file) exits with status 2 and
 names the file. A second job on a directory in use exits with status 2 (`output.wait=true` queues
 it instead).
