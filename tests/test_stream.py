@@ -126,6 +126,25 @@ def test_summary_columns_read_back_equal_the_table(runs):
     pd.testing.assert_frame_equal(got.astype({"related_set": str}), control, check_exact=True)
 
 
+def test_the_summary_reads_the_file_a_column_at_a_time(runs):
+    # StreamWriter.close gives summarise_run a ParquetColumns: it holds at most `keep` columns of the
+    # table at once and reads each column a few times, not once per row subset.
+    one, out, summary, _, _ = runs
+    want = stream.cpt_arrays(one)
+    seeds, control = stream.ParquetColumns(out / "seeds.parquet"), stream.ParquetColumns(out / "control.parquet")
+    assert len(seeds) == 80 * 2 and "bumps" in seeds and "x" not in seeds
+    pd.testing.assert_series_equal(seeds.bumps, tables.seeds_table(one)["bumps"], check_exact=True)
+    got = tables.summarise_run(seeds, want["hv"], want["cpt_BT"], want["structure"], want["hv_visits"], control)
+    assert json.dumps(got, sort_keys=True) == json.dumps(summary, sort_keys=True)
+    n_columns = len(stream.SUMMARY_COLUMNS)
+    assert n_columns < seeds.reads <= 2 * n_columns, seeds.reads
+    assert len(seeds._cache) <= 4
+    with pytest.raises(KeyError):
+        seeds["x"]
+    with pytest.raises(ValueError, match="no column"):
+        stream.ParquetColumns(out / "seeds.parquet", columns=["bumps", "nope"])
+
+
 _RSS_SCRIPT = r"""
 import json, sys, tempfile
 import acslwl_jax

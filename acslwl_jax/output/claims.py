@@ -264,8 +264,8 @@ def claim0(control: pd.DataFrame | None, after: str = FINAL) -> Claim:
                f"bound is <= {SPECIFICITY_MAX:g}")
     if control is None or len(control) == 0:
         return _claim(0, None, measure=measure + "; no control run (experiment.control=none)", after=after)
-    return _rate_claim(0, control[control.epoch == 0].detected.to_numpy(), lambda r: r["hi"] <= SPECIFICITY_MAX,
-                       measure, after)
+    detected = control["detected"].to_numpy()[control["epoch"].to_numpy() == 0]  # the column, not the rows
+    return _rate_claim(0, detected, lambda r: r["hi"] <= SPECIFICITY_MAX, measure, after)
 
 
 def claim1(seeds: pd.DataFrame, after: str = FINAL) -> Claim:

@@ -15,12 +15,13 @@ and keeps in memory only the CPT slices the run summary needs
 ``P(HV=1 | BT_t, D_t)`` slice of the HV CPT (10 numbers per seed), the action-averaged BT CPT
 (8 numbers), the structure (4) and the visit counts summed over HA_t and TVF_t (10), ~148 bytes per
 seed instead of the full CPTs (70 KB per seed). No table rows are kept: at :meth:`StreamWriter.close`,
-after the chunk loop and once the files are closed, the seeds-table columns the summary reads
-(:data:`SUMMARY_COLUMNS`, ~176 bytes per seed and epoch: 1.8 GB for a million seeds of 10 epochs)
-are read back from ``seeds.parquet``, and those of ``control.parquet``, once
-(:func:`read_summary_columns`). So during the chunk loop the memory of a run grows with
-``chunk_size`` and by ~148 bytes per seed with ``n_seeds``; the summary then needs about one copy of
-those columns (``summarise_run`` takes no row-masked copies of the table). The files and the summary
+after the chunk loop and once the files are closed, the summary reads the seeds-table columns it
+needs (:data:`SUMMARY_COLUMNS`, ~176 bytes per seed and epoch: 1.8 GB for a million seeds of 10
+epochs) back from ``seeds.parquet`` and ``control.parquet`` a column at a time, row group by row
+group (:class:`ParquetColumns`: six key columns and the last four others held). So during the chunk
+loop the memory of a run grows with ``chunk_size`` and by ~148 bytes per seed with ``n_seeds``; the
+summary then holds a few columns, not all of them (on a synthetic million-seed run, 1,487 MiB peak
+instead of 2,857 MiB: ``benchmarks/summary_peak.py``). The files and the summary
 are those of the in-memory path (``tests/test_stream.py``): the same rows, the same CPTs, the same
 summary.
 
@@ -93,37 +94,103 @@ def read_summary_columns(path: os.PathLike, columns: Sequence[str] = SUMMARY_COL
     import pyarrow.parquet as pq
 
     columns = list(columns)
-    pf = pq.ParquetFile(path, read_dictionary=["related_set"])
-    n = pf.metadata.num_rows
-    dtypes = pf.schema_arrow.empty_table().select(columns).to_pandas().dtypes
-    out: dict[str, np.ndarray] = {}
-    for c in columns:
-        out[c] = np.empty(n, np.int32 if isinstance(dtypes[c], pd.CategoricalDtype) else dtypes[c])
-    categories: dict[str, int] = {}  # set name -> code, in order of first appearance
-    pos = 0
-    for run in _row_group_runs(pf.metadata, batch_rows):  # iter_batches' read-ahead keeps more memory
-        part = pf.read_row_groups(run, columns=columns)
+    with pq.ParquetFile(path, read_dictionary=["related_set"]) as pf:
+        n = pf.metadata.num_rows
+        dtypes = pf.schema_arrow.empty_table().select(columns).to_pandas().dtypes
+        out: dict[str, np.ndarray] = {}
         for c in columns:
-            at = pos
-            for chunk in part.column(c).chunks:
-                m = len(chunk)
-                if chunk.null_count:
-                    raise ValueError(f"{path}: column {c} has missing values")
-                if isinstance(dtypes[c], pd.CategoricalDtype):  # this chunk's dictionary -> the codes
-                    remap = np.array([categories.setdefault(v, len(categories))
-                                      for v in chunk.dictionary.to_pylist()], np.int32)
-                    out[c][at:at + m] = remap[chunk.indices.to_numpy(zero_copy_only=False)]
-                else:
-                    out[c][at:at + m] = chunk.to_numpy(zero_copy_only=False)
-                at += m
-        pos += part.num_rows
-        del part
+            out[c] = np.empty(n, np.int32 if isinstance(dtypes[c], pd.CategoricalDtype) else dtypes[c])
+        categories: dict[str, int] = {}  # set name -> code, in order of first appearance
+        pos = 0
+        for run in _row_group_runs(pf.metadata, batch_rows):  # iter_batches' read-ahead keeps more memory
+            part = pf.read_row_groups(run, columns=columns)
+            for c in columns:
+                at = pos
+                for chunk in part.column(c).chunks:
+                    m = len(chunk)
+                    if chunk.null_count:
+                        raise ValueError(f"{path}: column {c} has missing values")
+                    if isinstance(dtypes[c], pd.CategoricalDtype):  # this chunk's dictionary -> the codes
+                        remap = np.array([categories.setdefault(v, len(categories))
+                                          for v in chunk.dictionary.to_pylist()], np.int32)
+                        out[c][at:at + m] = remap[chunk.indices.to_numpy(zero_copy_only=False)]
+                    else:
+                        out[c][at:at + m] = chunk.to_numpy(zero_copy_only=False)
+                    at += m
+            pos += part.num_rows
+            del part
     assert pos == n, (path, pos, n)
     for c in columns:
         if isinstance(dtypes[c], pd.CategoricalDtype):
             out[c] = pd.Categorical.from_codes(out[c].astype(np.int8 if len(categories) < 128 else np.int32),
                                                categories=list(categories))
     return pd.DataFrame(out, copy=False)
+
+
+class ParquetColumns:
+    """The summary's view of a seeds-schema parquet file: a column is read when it is asked for.
+
+    A read-only stand-in for the frame :func:`read_summary_columns` returns, for
+    :func:`acslwl_jax.output.tables.summarise_run` and :func:`acslwl_jax.output.claims.evaluate`:
+    ``frame[name]`` and ``frame.name`` give the column as a Series (the rows and dtype of
+    :func:`read_summary_columns`, ``related_set`` a categorical), read row group by row group;
+    ``frame[[names]]`` a DataFrame of those; ``len``, ``columns`` and ``in`` as for a DataFrame.
+    The columns of ``pinned`` (the row keys and the per-seed epochs, read by every claim) stay in
+    memory once read, and of the others the last ``keep``: the summary of a million seeds holds a few
+    columns of its ten million rows, not all of them (:func:`read_summary_columns` of every column:
+    1.6 GB at 45 columns).
+    """
+
+    PINNED = ("seed", "epoch", "detected", "hv_active", "detect_epoch", "stop_epoch")
+
+    def __init__(self, path: os.PathLike, columns: Sequence[str] = SUMMARY_COLUMNS, keep: int = 4,
+                 batch_rows: int = 1 << 16, pinned: Sequence[str] = PINNED):
+        import pyarrow.parquet as pq
+
+        self.path, self._names, self._keep, self._rows = pathlib.Path(path), list(columns), keep, batch_rows
+        meta = pq.read_metadata(self.path)
+        missing = sorted(set(self._names) - set(meta.schema.to_arrow_schema().names))
+        if missing:
+            raise ValueError(f"{self.path}: no column(s) {', '.join(missing)}")
+        self._len = meta.num_rows
+        self._cache: dict[str, pd.Series] = {}  # the unpinned columns, least recently used first
+        self._pinned = {k: None for k in pinned if k in self._names}
+        self.reads = 0  # columns read from the file (a test counts them)
+
+    @property
+    def columns(self) -> pd.Index:
+        return pd.Index(self._names)
+
+    def __len__(self) -> int:
+        return self._len
+
+    def __contains__(self, name) -> bool:
+        return name in self._names
+
+    def __getattr__(self, name: str):
+        if name.startswith("_") or name not in self.__dict__.get("_names", ()):
+            raise AttributeError(name)
+        return self[name]
+
+    def __getitem__(self, key):
+        if isinstance(key, list):
+            return pd.DataFrame({k: self[k] for k in key})
+        if key not in self._names:
+            raise KeyError(key)
+        if key in self._pinned:
+            if self._pinned[key] is None:
+                self._pinned[key] = read_summary_columns(self.path, [key], batch_rows=self._rows)[key]
+                self.reads += 1
+            return self._pinned[key]
+        if key in self._cache:
+            self._cache[key] = self._cache.pop(key)  # most recently used last
+            return self._cache[key]
+        col = read_summary_columns(self.path, [key], batch_rows=self._rows)[key]
+        self.reads += 1
+        self._cache[key] = col
+        while len(self._cache) > self._keep:
+            self._cache.pop(next(iter(self._cache)))
+        return col
 
 
 def _row_group_runs(meta, rows: int) -> list[list[int]]:
@@ -217,7 +284,7 @@ class StreamWriter:
         """Finish the files and return the run summary over every seed written.
 
         The summary's table columns are read back from the closed ``seeds.parquet`` (and
-        ``control.parquet``): :func:`read_summary_columns`.
+        ``control.parquet``) a column at a time (:class:`ParquetColumns`).
         """
         if "steps" not in self._writers:  # no traced seeds: an empty table with the schema
             self._append("steps", tables.steps_table(_NoTraces()))
@@ -229,8 +296,8 @@ class StreamWriter:
         hv, bt = np.concatenate(self._hv), np.concatenate(self._bt)
         structure, visits = np.concatenate(self._structure), np.concatenate(self._visits)
         self._hv, self._bt, self._structure, self._visits = [hv], [bt], [structure], [visits]
-        seeds = read_summary_columns(self.dir / "seeds.parquet")
-        control = read_summary_columns(self.dir / "control.parquet") if "control" in self._writers else None
+        seeds = ParquetColumns(self.dir / "seeds.parquet")
+        control = ParquetColumns(self.dir / "control.parquet") if "control" in self._writers else None
         hv_error = None
         if self.world is not None:
             hv_error = tuple(np.concatenate([e[i] for e in self._hv_error]) for i in (0, 1))

@@ -237,14 +237,19 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
     after = claims_lib.after_rows(seeds, claims_lib.FINAL)
     after_first = claims_lib.after_rows(seeds, claims_lib.FIRST)
     n_after = int(np.count_nonzero(after))
-    out["before"] = _behaviour(seeds, first)
-    out["after"] = _behaviour(seeds, after) if n_after else None
+    # Every epoch played with the HV (the last epoch alone can sit on one phase of an oscillation), and
+    # groupby("epoch")'s groups: the epochs in order, each epoch's rows in table order.
+    masks = {"before": first, "after": after if n_after else None,
+             "after_first": after_first if after_first.any() else None,
+             "with_hv_all_epochs": hv_active if hv_active.any() else None,
+             **{("epoch", int(e)): epoch == e for e in np.unique(epoch)}}
+    behaviour = _behaviours(seeds, {k: m for k, m in masks.items() if m is not None})
+    out["before"] = behaviour["before"]
+    out["after"] = behaviour.get("after")
     out["after_n_seeds"] = n_after
-    out["after_first"] = _behaviour(seeds, after_first) if after_first.any() else None
-    # Every epoch played with the HV (the last epoch alone can sit on one phase of an oscillation).
-    out["with_hv_all_epochs"] = _behaviour(seeds, hv_active) if hv_active.any() else None
-    # groupby("epoch")'s groups: the epochs in order, each epoch's rows in table order
-    out["per_epoch"] = {int(e): _behaviour(seeds, epoch == e) for e in np.unique(epoch)}
+    out["after_first"] = behaviour.get("after_first")
+    out["with_hv_all_epochs"] = behaviour.get("with_hv_all_epochs")
+    out["per_epoch"] = {e: behaviour[("epoch", e)] for e in (k[1] for k in masks if isinstance(k, tuple))}
     if control is not None and len(control):
         out["control_no_fence"] = {"detection_rate": rate(control.detected.to_numpy()),
                                    **_behaviour(control)}
@@ -280,15 +285,25 @@ def _behaviour(df: pd.DataFrame, mask: np.ndarray | None = None) -> dict:
     without one); each column is taken alone (:func:`_column`), so the same values in the same order
     as ``df[mask]`` give the same sums. ``mean_cs_*`` and ``mean_abs_cu`` are floor-dependent (see
     the module docstring); ``cs_median_*`` etc. are not."""
-    n = len(df) if mask is None else int(np.count_nonzero(mask))
-    out = {}
+    return _behaviours(df, {None: mask})[None]
+
+
+def _behaviours(df: pd.DataFrame, masks: dict) -> dict:
+    """:func:`_behaviour` of ``df`` over each of ``masks`` (name -> bool[rows] or None), column by column:
+    each column is read once for all the masks (``df`` may read its columns from a file when asked,
+    :class:`acslwl_jax.output.stream.ParquetColumns`). Returns name -> the :func:`_behaviour` dict."""
+    out: dict = {name: {} for name in masks}
+    sizes = {name: len(df) if m is None else int(np.count_nonzero(m)) for name, m in masks.items()}
     for k in BEHAVIOUR_KEYS:
         if k not in df.columns:
             continue
-        col = _column(df, k, mask)
-        out[k] = {"mean": float(col.mean()), "sem": float(col.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0}
-    out["floor_dependent"] = [f"mean_cs_{v}" for v in OBS] + ["mean_abs_cu"]
-    out["reached"] = rate(_column(df, "reached", mask).to_numpy())
+        for name, mask in masks.items():
+            col, n = _column(df, k, mask), sizes[name]
+            out[name][k] = {"mean": float(col.mean()),
+                            "sem": float(col.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0}
+    for name, mask in masks.items():
+        out[name]["floor_dependent"] = [f"mean_cs_{v}" for v in OBS] + ["mean_abs_cu"]
+        out[name]["reached"] = rate(_column(df, "reached", mask).to_numpy())
     return out
 
 
