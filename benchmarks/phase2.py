@@ -27,6 +27,7 @@ import statistics
 import time
 
 import numpy as np
+import yaml
 
 import acslwl_jax  # noqa: F401  (the AVX pin before JAX starts)
 from acslwl_jax import params
@@ -55,8 +56,14 @@ def main() -> None:
     p.add_argument("--out", default=None, help="also write the JSON here")
     p.add_argument("--workers", type=int, default=None,
                    help="experiment.workers (default: the config's, 0 = one per core on engines that have it)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a config override (repeatable), e.g. experiment.stop=visited_tv to give an older "
+                        "engine's default stop rule")
     args = p.parse_args()
     overrides = {"experiment.n_seeds": args.seeds, "output.trace_seeds": 0}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        overrides[key] = yaml.safe_load(value)
     if args.workers is not None:
         overrides["experiment.workers"] = args.workers
     cfg = load_config(overrides=overrides)
@@ -85,7 +92,7 @@ def main() -> None:
     seed_epochs = args.seeds * static.max_epochs
     out = {"n_seeds": args.seeds, "max_epochs": static.max_epochs, "t_max": static.t_max,
            "first_call_s": first, "walls_s": walls, "wall_s": wall,
-           "epoch_fn_memoised": memoised(), "workers": getattr(spec, "workers", 1),
+           "epoch_fn_memoised": memoised(), "workers": getattr(spec, "workers", 1), "set": args.set,
            "cpu_per_wall": cpu_s / sum(walls),
            "epoch_s": epoch_s, "epochs_1_on_s": float(sum(epoch_s[1:])),
            "seed_epochs_per_s": seed_epochs / wall, "seed_steps_per_s": seed_epochs * static.t_max / wall,
