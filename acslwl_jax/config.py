@@ -451,7 +451,8 @@ def _validate(cfg: Config) -> None:
                f"{CUMULATIVE_MAX_TRANSITIONS} (the per-seed EM buffer); use em.data=posterior for longer runs")
     _positive_int("experiment.chunk_size", ex.chunk_size, minimum=0)
     _positive_int("experiment.workers", ex.workers, minimum=0)
-    _check(ex.workers <= MAX_WORKERS, "experiment.workers", ex.workers, f"must be <= {MAX_WORKERS}")
+    _check(ex.workers <= MAX_WORKERS, "experiment.workers", ex.workers,
+           f"must be an integer in [0, {MAX_WORKERS}] (0 = one per core)")
     _choice("experiment.precision", ex.precision, PRECISIONS)
 
     p1 = cfg.phase1
