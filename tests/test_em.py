@@ -595,3 +595,93 @@ def test_fit_reads_only_the_written_prefix_and_reuses_each_models_scores(prior):
     visits = jax.jit(jax.vmap(lambda d, n: em.visit_counts(d, jnp.float32, em.Prefix(n, 50)).hv,
                               in_axes=(0, None)))(data, jnp.int32(5))
     np.testing.assert_array_equal(np.asarray(visits), np.asarray(jax.vmap(lambda d: em.visit_counts(d).hv)(data)))
+
+
+def test_distinct_transitions_give_the_scores_bit_for_bit(prior):
+    """em.distinct (issue 21): each transition maps to its distinct (x, a, x'), the loop scores
+    ceil(n distinct / DISTINCT_CHUNK) chunks, and the scores gathered back equal em._scores bit for
+    bit, with and without a prefix. Data with repeated rows (as the agent's), vmapped over 4 sets
+    whose distinct counts span one to several chunks."""
+    sets = []
+    for seed, base in enumerate((20, 70, 150, 300)):
+        d, _ = make_scripted(seed, n=base, ep=50, random_actions=True)
+        pick = np.random.default_rng(seed).integers(0, base, 600)
+        sets.append({k: v[pick] for k, v in d.items()})
+    data = jax.tree.map(lambda *a: jnp.stack(a), *[to_transitions(d) for d in sets])
+    mask = jnp.asarray([True, True, True, False])
+    model, _ = jax.vmap(lambda d: em.fit_hard(jax.random.key(0), prior, d, mask, mask, params(1.0)))(data)
+    assert float(jnp.min(jnp.abs(model.hv - 0.5))) < 0.5  # an active HV (not all 0 or 1)
+    for prefix in (None, em.Prefix(jnp.int32(8), 50)):
+        dist = jax.jit(jax.vmap(lambda d, p=prefix: em.distinct(d, p)))(data)
+        inside = np.arange(600) < (600 if prefix is None else 400)
+        np.testing.assert_array_equal(np.asarray(dist.inside), np.broadcast_to(inside, (4, 600)))
+        for i, d in enumerate(sets):
+            key = np.asarray(em._transition_key(to_transitions(d)))[inside]
+            n_distinct = len(np.unique(key))
+            assert int(dist.chunks[i]) == -(-n_distinct // em.DISTINCT_CHUNK)
+            inv = np.asarray(dist.inverse[i])[inside]
+            assert inv.max() == n_distinct - 1
+            for k in ("x", "x_next", "action"):
+                np.testing.assert_array_equal(np.asarray(getattr(dist.rows, k)[i])[inv], d[k][inside])
+        assert int(dist.chunks.max()) > 1 and int(dist.chunks.min()) == 1
+        got = jax.jit(jax.vmap(em._distinct_scores))(model, dist)
+        want = jax.jit(jax.vmap(lambda m, d, p=prefix: em._scores(m, d, p)))(model, data)
+        np.testing.assert_array_equal(np.asarray(got).view(np.uint32), np.asarray(want).view(np.uint32))
+
+
+def test_flat_counts_equal_the_scatter_counts_bit_for_bit():
+    """The flat-table counts of hard EM's loop (issue 21: one scatter, indices built once per fit, a 1-D
+    scatter per chunk under vmap) equal _hv_raw_counts and _child_counts bit for bit: unbatched, vmapped
+    with a shared prefix and with one prefix per data set (the rows past each are dropped)."""
+    sets = [to_transitions(make_scripted(seed, n=400, ep=50, random_actions=True)[0]) for seed in range(3)]
+    data = jax.tree.map(lambda *a: jnp.stack(a), *sets)
+    w = jax.vmap(lambda d: em.transition_weights(d.utility, d.valid, d.first))(data)
+    z = jax.vmap(lambda d: em.initial_assignment(jax.random.key(1), d.ip_hv, d.valid, "sample"))(data)
+
+    def both(d, w, z, prefix):
+        index = em.flat_index(d, prefix)
+        ones, counts = em._flat_counts(index, w, z, jnp.float32, prefix)
+        total = em._flat_total(index, w, jnp.float32, prefix)
+        want_total, want_ones = em._hv_raw_counts(d, w, z, jnp.float32, prefix)
+        want = [em._child_counts(d, w, z, c, jnp.float32, prefix) for c in range(4)]
+        return (total, ones, counts), (want_total, want_ones, want)
+
+    def check(got, want):
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_array_equal(np.asarray(a).view(np.uint32), np.asarray(b).view(np.uint32))
+
+    check(*jax.jit(lambda d, w, z: both(d, w, z, None))(sets[0], w[0], z[0]))
+    check(*jax.jit(jax.vmap(lambda d, w, z: both(d, w, z, em.Prefix(jnp.int32(5), 50))))(data, w, z))
+    chunks = jnp.asarray([2, 8, 5], jnp.int32)
+    got, want = jax.jit(jax.vmap(lambda d, w, z, n: both(d, w, z, em.Prefix(n, 50))))(data, w, z, chunks)
+    check(got, want)
+    assert float(jnp.sum(got[0][0])) < float(jnp.sum(got[0][1]))  # the prefixes cut different rows
+
+
+def test_flat_m_step_with_previous_counts_is_the_m_step_bit_for_bit(prior):
+    """em.data=posterior (no prefix): m_step adds the previous fits' counts to fresh scatters, which XLA
+    turns into scatters that start from them; the flat path starts from them explicitly and gives the
+    same model bit for bit, unbatched and vmapped (a different order of the additions moves floats by
+    ulps). A prefix comes with em.data=cumulative only, whose previous counts are zero."""
+    sets = [to_transitions(make_scripted(seed, n=300, ep=50)[0]) for seed in range(3)]
+    old = [to_transitions(make_scripted(seed + 10, n=300, ep=50)[0]) for seed in range(3)]
+    mask = jnp.asarray([True, False, True, False])
+
+    def both(d, dold, prefix):
+        w = em.transition_weights(d.utility, d.valid, d.first)
+        z = em.initial_assignment(None, d.ip_hv, d.valid)
+        wold = em.transition_weights(dold.utility, dold.valid, dold.first)
+        extra = em.sufficient_counts(dold, wold, em.initial_assignment(None, dold.ip_hv, dold.valid))
+        index = em.flat_index(d, prefix)
+        ones, counts = em._flat_counts(index, w, z, jnp.float32, prefix, extra)
+        flat = em._blend(prior, em._flat_total(index, w, jnp.float32, prefix, extra), ones, counts, mask, mask,
+                         jnp.float32(2.0), False, None, "map", "none", 1.0, 1.0, 30)
+        return flat, em.m_step(prior, d, w, z, mask, mask, 2.0, extra=extra, prefix=prefix)
+
+    def check(got, want):
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_array_equal(np.asarray(a).view(np.uint8), np.asarray(b).view(np.uint8))
+
+    check(*jax.jit(lambda d, o: both(d, o, None))(sets[0], old[0]))
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    check(*jax.jit(jax.vmap(lambda d, o: both(d, o, None)))(stack(sets), stack(old)))

@@ -77,10 +77,12 @@ Shapes: N transitions; observation variables ordered (D, HA, BT, TVF), cardinali
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from acslwl_jax.model import em_tying
@@ -311,6 +313,105 @@ def _child_counts(data: Transitions, weights, hv_assign, c: int, dtype, prefix: 
                         prefix)
 
 
+#: The flat table of the M-step's counts that depend on the imputation (:func:`_flat_counts`): the
+#: HV table's ``ones`` (220 cells), then ``n_c`` of D, HA, BT, TVF, each flattened in C order.
+_FLAT_SIZES = (int(np.prod(OBS_CARDS)),) + tuple(k * k * N_SF * N_SA * 2 for k in OBS_CARDS)
+_FLAT_OFFSETS = tuple(int(v) for v in np.cumsum((0,) + _FLAT_SIZES))
+
+
+def flat_index(data: Transitions, prefix: Prefix | None = None) -> Array:
+    """int32[5, N]: each row's cell in the flat count table of :func:`_flat_counts`, its HV = 0 cell for the
+    children's tables (HV adds 1, the last axis); ``_FLAT_OFFSETS[-1]`` (dropped) past ``prefix``.
+
+    It does not depend on the imputation, so a fit computes it once (issue 21: building the
+    six-column scatter indices of every table in every M-step cost more than the scatters)."""
+    x, xn, sf, sa = data.x, data.x_next, data.action[:, 0], data.action[:, 1]
+    idx = [_FLAT_OFFSETS[0] + ((x[:, 0] * OBS_CARDS[1] + x[:, 1]) * OBS_CARDS[2] + x[:, 2]) * OBS_CARDS[3] + x[:, 3]]
+    for c, k in enumerate(OBS_CARDS):
+        idx.append(_FLAT_OFFSETS[c + 1] + (((xn[:, c] * k + x[:, c]) * N_SF + sf) * N_SA + sa) * 2)
+    idx = jnp.stack(idx).astype(jnp.int32)
+    if prefix is not None:
+        inside = jnp.arange(idx.shape[1]) < prefix.chunks * prefix.size
+        idx = jnp.where(inside[None], idx, _FLAT_OFFSETS[-1])
+    return idx
+
+
+def _flat_counts(index, weights, hv_assign, dtype, prefix: Prefix | None = None, extra: Counts | None = None):
+    """``(raw_ones, [n_c])`` of :func:`_hv_raw_counts` and :func:`_child_counts` by one scatter into one
+    flat table (:func:`_flat_scatter`): the HV table's ``w * z`` at the state, each child's ``w`` at
+    its HV = z cell. Every cell receives the same additions in the same (row) order, so the same
+    bits (rows past a prefix are dropped instead of adding their zero weight).
+
+    With ``extra`` the scatter starts from its counts instead of zeros: :func:`m_step` writes
+    ``scatter(0) + extra``, which XLA's simplifier turns into ``scatter(extra)`` (the extra counts
+    first, then each row's weight), and this reproduces that order explicitly. (With a ``prefix``
+    m_step's chunk loop keeps ``scatter(0)`` and adds ``extra`` last; the engine passes a prefix only
+    with ``em.data=cumulative``, whose ``extra`` is zero, where the two orders agree.)"""
+    w = weights.astype(dtype)
+    z = hv_assign.astype(jnp.int32)
+    cells = index + jnp.concatenate([jnp.zeros_like(z)[None], jnp.broadcast_to(z, (4,) + z.shape)])
+    vals = jnp.concatenate([(w * z.astype(dtype))[None], jnp.broadcast_to(w, (4,) + w.shape)])
+    init = None if extra is None else jnp.concatenate([t.reshape(-1) for t in (extra.hv_ones, *extra.child)])
+    flat = _flat_scatter(cells, vals, _FLAT_OFFSETS[-1], prefix, init)
+    ones = flat[_FLAT_OFFSETS[0]:_FLAT_OFFSETS[1]].reshape(OBS_CARDS)
+    counts = [flat[_FLAT_OFFSETS[c + 1]:_FLAT_OFFSETS[c + 2]].reshape((k, k, N_SF, N_SA, 2))
+              for c, k in enumerate(OBS_CARDS)]
+    return ones, counts
+
+
+def _flat_total(index, weights, dtype, prefix: Prefix | None = None, extra: Counts | None = None):
+    """``raw_total`` of :func:`_hv_raw_counts` (``w`` at the state; the same bits) from :func:`flat_index`
+    (with ``extra``: starting from ``extra.hv_total``, as :func:`_flat_counts`)."""
+    init = None if extra is None else extra.hv_total.reshape(-1)
+    flat = _flat_scatter(index[:1], weights.astype(dtype)[None], _FLAT_SIZES[0], prefix, init)
+    return flat.reshape(OBS_CARDS)
+
+
+def _flat_scatter(cells, vals, table: int, prefix: Prefix | None, init=None):
+    """float[table]: ``init.at[cells].add(vals)`` (``init`` float[table], default zeros), cells int32[R, N]
+    (``>= table``: dropped), vals float[R, N]; the additions of each cell in row order
+    (:func:`_flat_scatter_of`)."""
+    n = cells.shape[-1]
+    size, chunks = (n, jnp.ones((), jnp.int32)) if prefix is None else (prefix.size, prefix.chunks)
+    init = jnp.zeros((table,), vals.dtype) if init is None else init.astype(vals.dtype)
+    return _flat_scatter_of(table, size)(cells, vals, chunks, init)
+
+
+@functools.cache
+def _flat_scatter_of(table: int, size: int):
+    """The scatter of :func:`_flat_scatter` for a table of ``table`` cells, rows read ``size`` at a time."""
+
+    @jax.custom_batching.custom_vmap
+    def scatter(cells, vals, chunks, init):
+        return init.at[cells.reshape(-1)].add(vals.reshape(-1), mode="drop")
+
+    @scatter.def_vmap
+    def scatter_vmap(axis_size, in_batched, cells, vals, chunks, init):
+        """Seeds batched: 1-D scatters into a [seeds * table] table, seed b's cells offset by
+        ``b * table``, one chunk of ``size`` rows of every seed at a time (``chunks``: the largest;
+        rows past a seed's own prefix are dropped anyway).
+
+        vmap's own rule prepends the seed to every index (an [seeds * R * N, 2] index array built
+        in every M-step, which cost more than the scatter); the cells and the order of their
+        additions are the same.
+        """
+        cells, vals, init = (a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
+                             for a, b in zip((cells, vals, init), (*in_batched[:2], in_batched[3]), strict=True))
+        chunks = jnp.max(chunks) if in_batched[2] else chunks
+        offset = (jnp.arange(axis_size, dtype=jnp.int32) * table)[:, None, None]
+        cells = jnp.where(cells < table, cells + offset, axis_size * table)  # dropped rows stay dropped
+
+        def add(i, flat):
+            c = jax.lax.dynamic_slice_in_dim(cells, i * size, size, axis=2)
+            v = jax.lax.dynamic_slice_in_dim(vals, i * size, size, axis=2)
+            return flat.at[c.reshape(-1)].add(v.reshape(-1), mode="drop")
+
+        flat = jax.lax.fori_loop(0, chunks, add, init.reshape(-1))
+        return flat.reshape(axis_size, table), True
+
+    return scatter
+
+
 def _column_weight(data: Transitions, weights, c: int, dtype, prefix: Prefix | None = None):
     """``sum_i w_i 1[x_{i,c} = x, a_i = (sf, sa)]``, float[|X_c|, 5, 11] (any h)."""
     k = OBS_CARDS[c]
@@ -334,22 +435,116 @@ def _scores_from_logs(log_hv0, log_hv1, log_cpts, children, data: Transitions):
     return s
 
 
+def _score_rows(model: DDN, d: Transitions):
+    """``s[i, h] = log P(h | pa_i) + sum_{c child} log T_c[x'_{i,c}, x_{i,c}, a_i, h]``, float[n, 2]:
+    an elementwise function of row i's (x_i, a_i, x'_i), so equal rows give equal bits."""
+    x, xn, sf, sa = d.x, d.x_next, d.action[:, 0], d.action[:, 1]
+    p1 = model.hv[x[:, 0], x[:, 1], x[:, 2], x[:, 3]]
+    s = jnp.stack([_log(1.0 - p1), _log(p1)], axis=-1)  # (n, 2)
+    for c, t in enumerate(model.cpts):
+        col = _log(t[xn[:, c], x[:, c], sf, sa, :])  # (n, 2)
+        s = s + jnp.where(model.children[c], col, jnp.zeros_like(col))
+    return s
+
+
 def _scores(model: DDN, data: Transitions, prefix: Prefix | None = None):
     """Per-transition log joint of (HV = h, children's outcomes), float[N, 2] (0 past ``prefix``).
 
     The same numbers as ``_scores_from_logs(*_log_tables(model), ...)``, but the entries are
     gathered before the log, so a call costs O(N) logs instead of one per table entry.
     """
-    def rows(d):
-        x, xn, sf, sa = d.x, d.x_next, d.action[:, 0], d.action[:, 1]
-        p1 = model.hv[x[:, 0], x[:, 1], x[:, 2], x[:, 3]]
-        s = jnp.stack([_log(1.0 - p1), _log(p1)], axis=-1)  # (N, 2)
-        for c, t in enumerate(model.cpts):
-            col = _log(t[xn[:, c], x[:, c], sf, sa, :])  # (N, 2)
-            s = s + jnp.where(model.children[c], col, jnp.zeros_like(col))
-        return s
+    return _per_transition(lambda d: _score_rows(model, d), data, prefix,
+                           jax.ShapeDtypeStruct((2,), model.hv.dtype))
 
-    return _per_transition(rows, data, prefix, jax.ShapeDtypeStruct((2,), model.hv.dtype))
+
+DISTINCT_CHUNK = 64  # distinct transitions scored per step of the loop of :func:`_distinct_scores`
+
+
+class Rows(NamedTuple):
+    """Transitions without their weights: x, x_next int32[M, 4], action int32[M, 2]."""
+
+    x: Array
+    x_next: Array
+    action: Array
+
+
+class Distinct(NamedTuple):
+    """The distinct transitions ``(x, a, x')`` of a data set (issue 21: the agent repeats itself, so a
+    default seed's 1,000 transitions hold about 100 distinct ones).
+
+    Hard EM's E-step is a function of ``(x_i, a_i, x'_i)`` alone under a fixed model, so it is
+    computed once per distinct transition and gathered back (:func:`_distinct_scores`): the same
+    elementwise operations on the same integers, so the same bits as :func:`_scores`. The M-step's
+    weighted counts still add the rows one by one, in row order (summing weights per distinct
+    transition first would round differently).
+
+    Attributes:
+      rows: :class:`Rows` [M] (M = N rounded up to whole ``DISTINCT_CHUNK``), the distinct
+        transitions in key order (:func:`_transition_key`), then padding (zeros).
+      inverse: int32[N], the index of each transition's distinct transition.
+      inside: bool[N], the rows before the :class:`Prefix` (all rows without one).
+      chunks: int32 scalar, ``ceil(n_distinct / DISTINCT_CHUNK)`` (the rows to score).
+    """
+
+    rows: Rows
+    inverse: Array
+    inside: Array
+    chunks: Array
+
+
+_N_STATES = OBS_CARDS[0] * OBS_CARDS[1] * OBS_CARDS[2] * OBS_CARDS[3]
+
+
+def _state_code(x):
+    return ((x[:, 0] * OBS_CARDS[1] + x[:, 1]) * OBS_CARDS[2] + x[:, 2]) * OBS_CARDS[3] + x[:, 3]
+
+
+def _state_of(code):
+    tvf = code % OBS_CARDS[3]
+    code = code // OBS_CARDS[3]
+    bt = code % OBS_CARDS[2]
+    code = code // OBS_CARDS[2]
+    return jnp.stack([code // OBS_CARDS[1], code % OBS_CARDS[1], bt, tvf], axis=-1)
+
+
+def _transition_key(d: Transitions) -> Array:
+    """int32[N] mixed-radix code ``(x * 55 + a) * 220 + x'`` of ``(x, a, x')`` (< 220 * 55 * 220)."""
+    act = d.action[:, 0] * N_SA + d.action[:, 1]
+    return ((_state_code(d.x) * (N_SF * N_SA) + act) * _N_STATES + _state_code(d.x_next)).astype(jnp.int32)
+
+
+def distinct(data: Transitions, prefix: Prefix | None = None) -> Distinct:
+    """The :class:`Distinct` transitions of ``data``: one sort of the keys (rows past ``prefix`` get the
+    largest int32, so they sort last), a binary search of each row's key, the distinct transitions
+    decoded from their keys. x, x_next and action must lie within their cardinalities (the engine's
+    buffers do), so that equal keys mean equal rows."""
+    key = _transition_key(data)
+    n = key.shape[0]
+    m = n + (-n % DISTINCT_CHUNK)  # whole chunks
+    top = jnp.iinfo(jnp.int32).max
+    inside = jnp.ones((n,), bool) if prefix is None else jnp.arange(n) < prefix.chunks * prefix.size
+    key = jnp.where(inside, key, top)
+    ordered = jnp.sort(key)
+    new = jnp.concatenate([jnp.ones((1,), bool), ordered[1:] != ordered[:-1]]) & (ordered < top)
+    slot = jnp.where(new, jnp.cumsum(new.astype(jnp.int32)) - 1, m)
+    keys = jnp.full((m,), top, jnp.int32).at[slot].set(ordered, mode="drop")  # sorted distinct keys
+    inverse = jnp.minimum(jnp.searchsorted(keys, key), m - 1).astype(jnp.int32)
+    code = jnp.where(keys < top, keys, 0)
+    x_next = _state_of(code % _N_STATES)
+    code = code // _N_STATES
+    act = code % (N_SF * N_SA)
+    action = jnp.stack([act // N_SA, act % N_SA], axis=-1)
+    x = _state_of(code // (N_SF * N_SA))
+    chunks = (jnp.sum(new.astype(jnp.int32)) + DISTINCT_CHUNK - 1) // DISTINCT_CHUNK
+    rows = Rows(x.astype(jnp.int32), x_next.astype(jnp.int32), action.astype(jnp.int32))
+    return Distinct(rows, inverse, inside, chunks)
+
+
+def _distinct_scores(model: DDN, dist: Distinct):
+    """:func:`_scores` of the data set of ``dist`` (the same bits), scoring each distinct transition once."""
+    s = _per_transition(lambda d: _score_rows(model, d), dist.rows, Prefix(dist.chunks, DISTINCT_CHUNK),
+                        jax.ShapeDtypeStruct((2,), model.hv.dtype))
+    return jnp.where(dist.inside[:, None], s[dist.inverse], jnp.zeros((), s.dtype))
 
 
 def _log_prior_from_logs(log_hv0, log_hv1, log_cpts, prior: DDN, parents, children, kappa,
@@ -476,9 +671,19 @@ def m_step(prior: DDN, data: Transitions, weights, hv_assign, parents, children,
     kappa = jnp.asarray(kappa, dtype)
     hv_assign = jnp.asarray(hv_assign, jnp.int32)
 
+    raw_total, raw_ones = _hv_raw_counts(data, weights, hv_assign, dtype, prefix)
+    counts = [_child_counts(data, weights, hv_assign, c, dtype, prefix) for c in range(4)]
+    return _blend(prior, raw_total, raw_ones, counts, parents, children, kappa, update_hv0, extra, hv_estimator,
+                  tying, tie_l2, tie_lr, tie_steps)
+
+
+def _blend(prior: DDN, raw_total, raw_ones, counts, parents, children, kappa, update_hv0, extra, hv_estimator,
+           tying, tie_l2, tie_lr, tie_steps) -> DDN:
+    """The MAP blend of :func:`m_step` from its weighted counts: ``raw_total``, ``raw_ones``
+    float[5, 11, 2, 2] over the full joint of x_t, ``counts`` the four ``n_c`` (x', x, sf, sa, h)."""
+    dtype = _float_dtype(prior)
     if hv_estimator not in HV_ESTIMATORS:
         raise ValueError(f"em.hv_estimator must be one of {HV_ESTIMATORS}, got {hv_estimator!r}")
-    raw_total, raw_ones = _hv_raw_counts(data, weights, hv_assign, dtype, prefix)
     if extra is not None:
         raw_total, raw_ones = raw_total + extra.hv_total, raw_ones + extra.hv_ones
     total, ones = _pool_unmasked(raw_total, parents), _pool_unmasked(raw_ones, parents)
@@ -486,13 +691,8 @@ def m_step(prior: DDN, data: Transitions, weights, hv_assign, parents, children,
     has = total > 0
     denom = jnp.where(has, total + hv_kappa, jnp.ones_like(total))
     hv = jnp.where(has, (ones + 0.5 * hv_kappa) / denom, jnp.full_like(total, 0.5))
-
-    counts = []
-    for c in range(4):
-        n = _child_counts(data, weights, hv_assign, c, dtype, prefix)
-        if extra is not None:
-            n = n + extra.child[c]
-        counts.append(n)
+    if extra is not None:
+        counts = [n + extra.child[c] for c, n in enumerate(counts)]
     tied = None
     if tying != "none":
         # em.tying (SPEC §5): the HV = 1 slices from the HV = 1 counts of the children only.
@@ -641,6 +841,12 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
     Under ``vmap`` the loop runs until every seed stopped; a stopped seed's carry is frozen by
     ``jnp.where`` on its own ``running`` flag, so vmapped and per-seed fits agree.
 
+    What no imputation changes is computed once per fit (issue 21): the distinct transitions
+    (:func:`distinct`; each E-step scores every distinct ``(x, a, x')`` once and gathers the rows'
+    scores back) and every row's cells in one flat table of counts (:func:`flat_index`; each M-step
+    is one scatter, :func:`_flat_counts`, then :func:`m_step`'s blend). Both give the bits of
+    :func:`e_step` and :func:`m_step` (``tests/test_em.py``).
+
     Args:
       key: PRNG key (``init = "sample"``); prior: DDN (the CPTs before the HV, h = 0 slices);
       data: Transitions [N]; parents, children: bool[4]; params: EMParams (kappa, tol);
@@ -671,14 +877,28 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
     kappa = jnp.asarray(params.kappa, dtype)
     hv_kappa = kappa if hv_estimator == "map" else jnp.zeros_like(kappa)
     tol = jnp.asarray(params.tol, dtype)
-    tie = {} if tying == "none" else dict(
-        tying=tying, tie_steps=tie_steps, tie_l2=1.0 if params.tie_l2 is None else params.tie_l2,
-        tie_lr=1.0 if params.tie_lr is None else params.tie_lr)
-    weights, z0, m0 = _start(key, prior, data, parents, children, kappa, init, update_hv0, extra,
-                             hv_estimator, tie, prefix)
+    tying_args = (tying, 1.0 if params.tie_l2 is None else params.tie_l2,
+                  1.0 if params.tie_lr is None else params.tie_lr, tie_steps)
+    parents = jnp.asarray(parents, bool)
+    children = jnp.asarray(children, bool)
+    # What every iteration reads and no imputation changes: the distinct transitions (E-step), the
+    # rows' cells in the flat count table and the HV table's totals (M-step).
+    dist = distinct(data, prefix)
+    index = flat_index(data, prefix)
+    weights = transition_weights(data.utility, data.valid, data.first).astype(dtype)
+    hv_total = _flat_total(index, weights, dtype, prefix, extra)  # extra's counts start the scatters
+
+    def m_step_of(z):
+        """:func:`m_step` (the same bits) from the flat counts of the imputation ``z``."""
+        ones, counts = _flat_counts(index, weights, z, dtype, prefix, extra)
+        return _blend(prior, hv_total, ones, counts, parents, children, kappa, update_hv0, None, hv_estimator,
+                      *tying_args)
+
+    z0 = initial_assignment(key, data.ip_hv, data.valid, init)  # E-step 0, M-step 0 (as _start)
+    m0 = m_step_of(z0)
     # Each model's per-transition scores are computed once: its log-likelihood, then the next
     # E-step (and, for the last model, the marginal log-likelihood) read them.
-    s0 = _scores(m0, data, prefix)
+    s0 = _distinct_scores(m0, dist)
     ll0 = _picked_sum(s0, weights, z0)
     obj0 = ll0 + prior_term(m0)
     steps = jnp.arange(max_iters + 1)
@@ -696,11 +916,10 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
 
     def body(c: _HardCarry) -> _HardCarry:
         z = _assign(c.scores, data)  # e_step(c.model, data)
-        model = m_step(prior, data, weights, z, parents, children, kappa, update_hv0, extra,
-                       hv_estimator, **tie, prefix=prefix)
+        model = m_step_of(z)
         change = max_parameter_change(model, c.model)
         it = c.iterations + 1
-        scores = _scores(model, data, prefix)
+        scores = _distinct_scores(model, dist)
         ll = _picked_sum(scores, weights, z)  # complete_loglik(model, data, weights, z)
         obj = ll + prior_term(model)
         new = _HardCarry(
