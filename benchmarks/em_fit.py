@@ -1,0 +1,99 @@
+"""Wall time of one hard-EM fit per seed on real data, as the engine runs it (issue 21).
+
+The data: the cumulative EM buffers (10 epochs of 100 steps) of the first ``--seeds`` seeds of a
+default run (all seeds traced), each with the run's final related set as parents and children.
+For each number of epochs played E in ``--epochs``, the rows past E epochs are emptied (as the
+engine's buffer before epoch E) and ``em.fit_hard`` runs with ``em.Prefix(E, 100)`` (the engine's
+settings: kappa, tol and max_iters of the default configuration, ``track_objective=False``)
+through ``batching.blocked`` (blocks of 32 vmapped seeds, as ``run_phase2``), one worker; median
+and minimum of ``--reps`` calls after a warm-up. Prints one JSON line, also written to ``--out``.
+
+It uses only functions that older engines have too, so it runs on two checkouts to compare them::
+
+    python benchmarks/em_fit.py --seeds 256
+    (cd ../old-checkout && PYTHONPATH=$PWD python /path/to/this/benchmarks/em_fit.py --seeds 256)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import time
+
+import numpy as np
+
+import acslwl_jax  # noqa: F401  (the AVX pin before JAX starts)
+
+
+def real_buffers(n_seeds: int):
+    """``(data, mask)``: the cumulative EM buffers [n, 1000] and final related sets of a default run."""
+    import jax.numpy as jnp
+
+    from acslwl_jax import params
+    from acslwl_jax.config import load_config
+    from acslwl_jax.engine import experiment
+    from acslwl_jax.model import em
+
+    cfg = load_config(overrides={"experiment.n_seeds": n_seeds, "output.trace_seeds": n_seeds,
+                                 "experiment.control": "none"})
+    static, phase, spec = params.phase2_inputs(cfg)
+    res = experiment.run_phase2(static, phase, spec, prior=params.paper_prior(cfg))
+    tr = res.traces  # [n, epochs, t_max, ...]
+    n, e, t = tr.active.shape
+    first = np.zeros((n, e, t), bool)
+    first[:, :, 0] = True
+    flat = lambda a: jnp.asarray(np.asarray(a).reshape((n, e * t) + np.asarray(a).shape[3:]))  # noqa: E731
+    data = em.Transitions(flat(tr.x), flat(tr.x_next), flat(tr.action), flat(tr.ip_hv), flat(tr.utility),
+                          flat(tr.active), flat(first))
+    return data, jnp.asarray(res.final.related), cfg, t
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=256)
+    ap.add_argument("--epochs", default="1,3,10", help="epochs played (prefix chunks), comma-separated")
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--out", default="benchmarks/results/em_fit.json")
+    a = ap.parse_args()
+
+    import jax
+    import jax.numpy as jnp
+
+    from acslwl_jax import params
+    from acslwl_jax.engine import batching
+    from acslwl_jax.model import em
+
+    data, mask, cfg, t_max = real_buffers(a.seeds)
+    static, phase, _ = params.phase2_inputs(cfg)
+    prior = params.paper_prior(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(0), a.seeds)
+    fit = jax.jit(batching.blocked(lambda k, d, m, n: em.fit_hard(
+        k, prior, d, m, m, phase.em, max_iters=static.em_max_iters, track_objective=False,
+        prefix=em.Prefix(n, t_max))))
+    rows = []
+    for epochs in (int(v) for v in a.epochs.split(",")):
+        played = jnp.arange(data.x.shape[1]) < epochs * t_max
+        keep = lambda v: jnp.where(played.reshape((1, -1) + (1,) * (v.ndim - 2)), v, jnp.zeros_like(v))  # noqa: E731
+        d = em.Transitions(keep(data.x), keep(data.x_next), keep(data.action), keep(data.ip_hv),
+                           keep(data.utility), data.valid & played[None], data.first & played[None])
+        out = jax.block_until_ready(fit((keys, d, mask), jnp.int32(epochs)))
+        times = []
+        for _ in range(a.reps):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fit((keys, d, mask), jnp.int32(epochs)))
+            times.append(time.perf_counter() - t0)
+        it = np.asarray(out[1].iterations)
+        rows.append(dict(epochs=epochs, median_s=statistics.median(times), min_s=min(times),
+                         per_fit_ms=1e3 * statistics.median(times) / a.seeds,
+                         iterations_mean=float(it.mean()), iterations_max=int(it.max())))
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    doc = dict(n_seeds=a.seeds, commit=commit, engine=acslwl_jax.__file__, rows=rows)
+    print(json.dumps(doc))
+    with open(a.out, "w") as f:
+        json.dump(doc, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
