@@ -23,31 +23,9 @@ import subprocess
 import time
 
 import numpy as np
+from learning import real_data  # benchmarks/learning.py, beside this file
 
 import acslwl_jax  # noqa: F401  (the AVX pin before JAX starts)
-
-
-def real_buffers(n_seeds: int):
-    """``(data, mask)``: the cumulative EM buffers [n, 1000] and final related sets of a default run."""
-    import jax.numpy as jnp
-
-    from acslwl_jax import params
-    from acslwl_jax.config import load_config
-    from acslwl_jax.engine import experiment
-    from acslwl_jax.model import em
-
-    cfg = load_config(overrides={"experiment.n_seeds": n_seeds, "output.trace_seeds": n_seeds,
-                                 "experiment.control": "none"})
-    static, phase, spec = params.phase2_inputs(cfg)
-    res = experiment.run_phase2(static, phase, spec, prior=params.paper_prior(cfg))
-    tr = res.traces  # [n, epochs, t_max, ...]
-    n, e, t = tr.active.shape
-    first = np.zeros((n, e, t), bool)
-    first[:, :, 0] = True
-    flat = lambda a: jnp.asarray(np.asarray(a).reshape((n, e * t) + np.asarray(a).shape[3:]))  # noqa: E731
-    data = em.Transitions(flat(tr.x), flat(tr.x_next), flat(tr.action), flat(tr.ip_hv), flat(tr.utility),
-                          flat(tr.active), flat(first))
-    return data, jnp.asarray(res.final.related), cfg, t
 
 
 def main() -> None:
@@ -62,12 +40,15 @@ def main() -> None:
     import jax.numpy as jnp
 
     from acslwl_jax import params
+    from acslwl_jax.config import load_config
     from acslwl_jax.engine import batching
     from acslwl_jax.model import em
 
-    data, mask, cfg, t_max = real_buffers(a.seeds)
+    data, mask, _ = real_data(a.seeds, tying="none")
+    cfg = load_config(overrides={"experiment.n_seeds": a.seeds})
     static, phase, _ = params.phase2_inputs(cfg)
     prior = params.paper_prior(cfg)
+    t_max = cfg.experiment.t_max
     keys = jax.random.split(jax.random.PRNGKey(0), a.seeds)
     fit = jax.jit(batching.blocked(lambda k, d, m, n: em.fit_hard(
         k, prior, d, m, m, phase.em, max_iters=static.em_max_iters, track_objective=False,
@@ -75,7 +56,9 @@ def main() -> None:
     rows = []
     for epochs in (int(v) for v in a.epochs.split(",")):
         played = jnp.arange(data.x.shape[1]) < epochs * t_max
-        keep = lambda v: jnp.where(played.reshape((1, -1) + (1,) * (v.ndim - 2)), v, jnp.zeros_like(v))  # noqa: E731
+        def keep(v, played=played):
+            return jnp.where(played.reshape((1, -1) + (1,) * (v.ndim - 2)), v, jnp.zeros_like(v))
+
         d = em.Transitions(keep(data.x), keep(data.x_next), keep(data.action), keep(data.ip_hv),
                            keep(data.utility), data.valid & played[None], data.first & played[None])
         out = jax.block_until_ready(fit((keys, d, mask), jnp.int32(epochs)))

@@ -51,9 +51,9 @@ def _timed(fn, *args, reps: int):
     return first, statistics.median(times)
 
 
-def real_data(n_seeds: int, seed: int = 0):
+def real_data(n_seeds: int, seed: int = 0, tying: str = "shared"):
     """The cumulative EM buffers and final related sets of the first seeds of a default run with
-    ``em.tying=shared`` (all seeds traced)."""
+    ``em.tying=tying`` (all seeds traced; ``benchmarks/em_fit.py`` takes the default, ``none``)."""
     import jax.numpy as jnp
 
     from acslwl_jax import params
@@ -62,7 +62,7 @@ def real_data(n_seeds: int, seed: int = 0):
     from acslwl_jax.model import em
 
     cfg = load_config(overrides={"experiment.n_seeds": n_seeds, "output.trace_seeds": n_seeds,
-                                 "experiment.seed": seed, "em.tying": "shared", "experiment.control": "none"})
+                                 "experiment.seed": seed, "em.tying": tying, "experiment.control": "none"})
     static, phase, spec = params.phase2_inputs(cfg)
     res = experiment.run_phase2(static, phase, spec, prior=params.paper_prior(cfg))
     tr = res.traces  # [n, epochs, t_max, ...]
