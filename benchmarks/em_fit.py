@@ -6,7 +6,11 @@ For each number of epochs played E in ``--epochs``, the rows past E epochs are e
 engine's buffer before epoch E) and ``em.fit_hard`` runs with ``em.Prefix(E, 100)`` (the engine's
 settings: kappa, tol and max_iters of the default configuration, ``track_objective=False``)
 through ``batching.blocked`` (blocks of 32 vmapped seeds, as ``run_phase2``), one worker; median
-and minimum of ``--reps`` calls after a warm-up. Prints one JSON line, also written to ``--out``.
+and minimum of ``--reps`` calls after a warm-up. Each row also gives the fits' iterations (mean,
+maximum, and the mean over blocks of 32 of the block's maximum: the vmapped while loop runs a block
+to its slowest seed) and the time of the agent's tables of the fitted models
+(``engine.epoch.agent_of``: the MEU policy and the surprise tables, built after every fit), timed
+the same way. Prints one JSON line, also written to ``--out``.
 
 It uses only functions that older engines have too, so it runs on two checkouts to compare them::
 
@@ -42,6 +46,7 @@ def main() -> None:
     from acslwl_jax import params
     from acslwl_jax.config import load_config
     from acslwl_jax.engine import batching
+    from acslwl_jax.engine import epoch as epoch_lib
     from acslwl_jax.model import em
 
     data, mask, _ = real_data(a.seeds, tying="none")
@@ -53,6 +58,17 @@ def main() -> None:
     fit = jax.jit(batching.blocked(lambda k, d, m, n: em.fit_hard(
         k, prior, d, m, m, phase.em, max_iters=static.em_max_iters, track_objective=False,
         prefix=em.Prefix(n, t_max))))
+    tables = jax.jit(batching.blocked(lambda m: epoch_lib.agent_of(m, phase, static)))
+
+    def timed(f, *args):
+        jax.block_until_ready(f(*args))
+        times = []
+        for _ in range(a.reps):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(*args))
+            times.append(time.perf_counter() - t0)
+        return times
+
     rows = []
     for epochs in (int(v) for v in a.epochs.split(",")):
         played = jnp.arange(data.x.shape[1]) < epochs * t_max
@@ -62,15 +78,15 @@ def main() -> None:
         d = em.Transitions(keep(data.x), keep(data.x_next), keep(data.action), keep(data.ip_hv),
                            keep(data.utility), data.valid & played[None], data.first & played[None])
         out = jax.block_until_ready(fit((keys, d, mask), jnp.int32(epochs)))
-        times = []
-        for _ in range(a.reps):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fit((keys, d, mask), jnp.int32(epochs)))
-            times.append(time.perf_counter() - t0)
+        times = timed(fit, (keys, d, mask), jnp.int32(epochs))
+        agent_times = timed(tables, (out[0],))
         it = np.asarray(out[1].iterations)
         rows.append(dict(epochs=epochs, median_s=statistics.median(times), min_s=min(times),
                          per_fit_ms=1e3 * statistics.median(times) / a.seeds,
-                         iterations_mean=float(it.mean()), iterations_max=int(it.max())))
+                         iterations_mean=float(it.mean()), iterations_max=int(it.max()),
+                         iterations_block_max_mean=float(it[: it.size // 32 * 32].reshape(-1, 32).max(1).mean()),
+                         agent_tables_median_s=statistics.median(agent_times), agent_tables_min_s=min(agent_times),
+                         agent_tables_per_seed_ms=1e3 * statistics.median(agent_times) / a.seeds))
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     doc = dict(n_seeds=a.seeds, commit=commit, engine=acslwl_jax.__file__, rows=rows)
     print(json.dumps(doc))

@@ -397,6 +397,20 @@ def test_argmax_ties_go_to_lowest_flat_index():
     np.testing.assert_array_equal(a, [[1, 6], [0, 0]])
 
 
+def test_argmax_action_equals_first_maximum_on_many_ties():
+    # EU drawn from 3 values: most rows hold several maxima; the one-pass reduction must give
+    # jnp.argmax's first maximum and jnp.max's value in every row, batched and under jit.
+    rng = np.random.default_rng(7)
+    eu = jnp.asarray(rng.integers(0, 3, size=(4, 300, 5, 11)).astype(np.float32) * 0.5 - 1.0)
+    eu = eu.at[0, :, 0, 0].set(-0.0).at[0, :, 0, 1].set(0.0)  # -0 == +0: a tie, to the lower index
+    eu = eu.at[1].set(-jnp.inf)  # all -inf (never in the engine): index 0, as jnp.argmax
+    a, m = jax.jit(ddn.argmax_action)(eu)
+    flat = eu.reshape(4, 300, 55)
+    want = np.asarray(jnp.argmax(flat, axis=-1))
+    np.testing.assert_array_equal(np.asarray(a[..., 0] * 11 + a[..., 1]), want)
+    np.testing.assert_array_equal(np.asarray(m), np.asarray(jnp.max(flat, axis=-1)))
+
+
 def test_select_action_exact_tie_in_a_model():
     """Only (0,4) and (0,6) avoid the bump; they tie exactly (E_SA symmetric): lowest index wins."""
     d = np.zeros((5, 5, 5, 11, 2))

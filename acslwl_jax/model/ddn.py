@@ -557,11 +557,22 @@ def expected_utility(model: DDN, x, w: _u.Utility = _u.PAPER_UTILITY) -> Array:
     return expected_utility_from_tables(step_tables(model, w), x, w)
 
 
+def _first_max(a: tuple, b: tuple) -> tuple:
+    """The larger of two (EU, flat index) pairs; of equal EU the lower index (a total order, so the
+    reduction's result does not depend on the order XLA combines the pairs in)."""
+    (va, ia), (vb, ib) = a, b
+    take_b = (vb > va) | ((vb == va) & (ib < ia))
+    return jnp.where(take_b, vb, va), jnp.where(take_b, ib, ia)
+
+
 def argmax_action(eu) -> tuple:
     """MEU decision from an EU table: ``a* = argmax EU``, ties to the lowest flat index sf*11+sa.
 
-    Computed as the maximum, then the lowest index holding it (two plain reductions; the same
-    result as ``jnp.argmax``, whose index-carrying reduction XLA:CPU does not vectorise).
+    Computed as one reduction of (EU, index) pairs under :func:`_first_max`, which reads every EU
+    entry once: XLA fuses the EU table's computation into the reduction that consumes it, and the
+    maximum followed by a search for its lowest index (two reductions, this function until
+    2026-12-24) computed every EU entry twice. The result is the same as ``jnp.argmax`` and
+    ``jnp.max`` (EU is never NaN), bit for bit.
 
     Args:
       eu: float[..., 5, 11], ``EU[sf, sa]``.
@@ -570,9 +581,9 @@ def argmax_action(eu) -> tuple:
     """
     eu = jnp.asarray(eu)
     flat = eu.reshape(eu.shape[:-2] + (N_ACTIONS,))
-    meu = jnp.max(flat, axis=-1)
-    index = jnp.arange(N_ACTIONS, dtype=jnp.int32)
-    idx = jnp.min(jnp.where(flat == meu[..., None], index, N_ACTIONS), axis=-1)  # first maximal index
+    index = jnp.broadcast_to(jnp.arange(N_ACTIONS, dtype=jnp.int32), flat.shape)
+    init = (jnp.array(-jnp.inf, flat.dtype), jnp.array(N_ACTIONS, jnp.int32))
+    meu, idx = jax.lax.reduce((flat, index), init, _first_max, (flat.ndim - 1,))
     action = jnp.stack([idx // N_SA, idx % N_SA], axis=-1).astype(jnp.int32)
     return action, meu
 
