@@ -135,7 +135,9 @@ def set_precision(cfg: Config) -> None:
     cache = os.environ.get("ACSLWL_CACHE_DIR", str(pathlib.Path.home() / ".cache" / "acslwl-jax" / "xla"))
     if cache != "off" and not jax.config.jax_compilation_cache_dir:
         jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        # Every jitted function that takes over 0.1 s to compile (the epoch, the prior's tables, the
+        # initial carries), so a warm process compiles none of them.
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
 
 
 # ----------------------------------------------------------------------------------------------

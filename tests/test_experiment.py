@@ -169,3 +169,14 @@ def test_batched_epoch_runs_em_only_where_needed_and_equals_the_per_seed_epoch(p
         fitting.append(float(np.mean(sum_a.em_ran)))
     # the comparison covered epochs where only part of the seeds fit
     assert any(0 < f < 1 for f in fitting), fitting
+
+
+def test_seed_keys_are_the_root_key_folded_with_each_global_index():
+    # seed_keys is one compiled function per chunk size; its keys must stay fold_in(PRNGKey(seed), i)
+    # for the global seed index i (every recorded result depends on them), at any chunk start.
+    import jax
+
+    root = jax.random.PRNGKey(123)
+    want = np.stack([np.asarray(jax.random.fold_in(root, i)) for i in range(40, 72)])
+    np.testing.assert_array_equal(np.asarray(batching.seed_keys(123, 40, 72)), want)
+    np.testing.assert_array_equal(np.asarray(batching.seed_keys(123, 0, 72))[40:], want)

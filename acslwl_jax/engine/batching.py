@@ -23,8 +23,13 @@ from acslwl_jax.types import Array
 
 def seed_keys(root_seed: int, start: int, stop: int) -> Array:
     """PRNG keys of seeds [start, stop): ``fold_in(PRNGKey(root_seed), i)``. key[n]."""
-    root = jax.random.PRNGKey(root_seed)
-    return jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.arange(start, stop, dtype=jnp.uint32))
+    return _seed_keys(jax.random.PRNGKey(root_seed), jnp.uint32(start), stop - start)
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _seed_keys(root, start, n: int) -> Array:
+    """:func:`seed_keys` compiled once per chunk size (op by op it compiles several small functions)."""
+    return jax.vmap(lambda i: jax.random.fold_in(root, i))(start + jnp.arange(n, dtype=jnp.uint32))
 
 
 LANES = 32  # seeds per vectorised block; fixed, so a seed's numbers never depend on the batch

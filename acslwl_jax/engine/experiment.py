@@ -265,7 +265,8 @@ class _ChunkLoop:
     def _rows(self, trees: list, lo: int, hi: int):
         """Rows [lo, hi) of the chunk from its parts' pytrees (leading axis chunk // parts each), as NumPy."""
         m = self.plan.chunk // self.plan.parts
-        pieces = [jax.device_get(jax.tree.map(lambda x, i=i: x[max(lo - i * m, 0):hi - i * m], t))
+        # Sliced in NumPy: slicing the JAX arrays compiles a function per (lo, hi).
+        pieces = [jax.tree.map(lambda x, i=i: np.asarray(x)[max(lo - i * m, 0):hi - i * m], t)
                   for i, t in enumerate(trees) if lo < (i + 1) * m and hi > i * m]
         return pieces[0] if len(pieces) == 1 else jax.tree.map(lambda *a: np.concatenate(a, axis=0), *pieces)
 

@@ -207,8 +207,13 @@ def start_observation(env_params: env_lib.EnvParams | None = None) -> Array:
     (0 and 0 for the default geometry).
     """
     env_params = env_lib.EnvParams() if env_params is None else env_params
-    x, _ = detour.DETOUR.reset(jax.random.PRNGKey(0), env_params)
+    x, _ = _detour_reset(jax.random.PRNGKey(0), env_params)
     return jnp.asarray(x, jnp.int32)
+
+
+# One compiled reset: op by op, the observation's ~40 small operations each compiled on their own
+# (about 1.5 s of a fresh process's start-up on 2 cores).
+_detour_reset = jax.jit(detour.DETOUR.reset)
 
 
 def make_world_params(prior: ddn_lib.DDN, parents=("BT", "D"), children=("BT", "D"), effect: float = 0.0,
