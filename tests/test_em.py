@@ -431,6 +431,43 @@ def test_vmap_equals_per_seed(prior):
     assert np.all(np.asarray(vr.loglik[0])[1:] == np.asarray(vr.loglik[0])[1])
 
 
+def test_where_any_is_the_plain_where_under_vmap_for_every_mix_of_lanes():
+    # where_any skips fn under vmap when no lane has pred; every lane must still get the plain where.
+    x = jnp.arange(24, dtype=jnp.float32).reshape(4, 6) / 7.0
+    other = -jnp.ones((4, 6), jnp.float32)
+    for pred in ([False] * 4, [True] * 4, [False, True, False, False]):
+        pred = jnp.asarray(pred)
+        got = jax.jit(jax.vmap(lambda p, a, o: em.where_any(p, jnp.sqrt, o, a)))(pred, x, other)
+        np.testing.assert_array_equal(got, jnp.where(pred[:, None], jnp.sqrt(x), other))
+    # An unbatched pred with batched arguments, and no vmap at all.
+    got = jax.vmap(lambda a: em.where_any(jnp.asarray(True), jnp.sqrt, other[0], a))(x)
+    np.testing.assert_array_equal(got, jnp.sqrt(x))
+    np.testing.assert_array_equal(em.where_any(jnp.asarray(False), jnp.sqrt, other[0], x[0]), other[0])
+
+
+def test_fits_are_the_same_bits_whether_or_not_a_lane_makes_ha_a_child(prior):
+    # In a batch where no seed has HA (or TVF) as a child, EM skips their blend and their change
+    # (em.where_any); a batch with one more seed whose children include HA and TVF computes them
+    # for every lane. The other seeds' fits must be bit for bit the same either way.
+    n = 8
+    datas = [to_transitions(make_scripted(200 + s, noise=0.05 + 0.02 * s)[0]) for s in range(n)]
+    batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *datas)
+    keys = jax.random.split(jax.random.key(5), n)
+    vfit = jax.jit(jax.vmap(lambda k, d, m: em.fit_hard(k, prior, d, m, m, params(0.1), track_objective=False)))
+    skipped = np.stack([BT_D if s % 2 else BT_ONLY for s in range(n)])
+    computed = skipped.copy()
+    computed[-1] = True  # the last seed makes every table a child table of the batch
+    a, ra = vfit(keys, batch, skipped)
+    b, rb = vfit(keys, batch, computed)
+    assert int(np.asarray(rb.iterations)[-1]) >= 1
+    for s in range(n - 1):
+        np.testing.assert_array_equal(a.hv[s], b.hv[s])
+        for ta, tb in zip(a.cpts, b.cpts, strict=True):
+            np.testing.assert_array_equal(ta[s], tb[s])
+        for f in ("iterations", "final_loglik", "marginal_loglik", "max_change"):
+            np.testing.assert_array_equal(getattr(ra, f)[s], getattr(rb, f)[s])
+
+
 # --------------------------------------------------------------------------------------------
 # Gradient counterpart
 # --------------------------------------------------------------------------------------------

@@ -700,19 +700,71 @@ def _blend(prior: DDN, raw_total, raw_ones, counts, parents, children, kappa, up
         n1s = tuple(jnp.where(children[c], n[..., 1], jnp.zeros_like(n[..., 1])) for c, n in enumerate(counts))
         tied = em_tying.tied_hv1_columns(p0s, n1s, tying, kappa, tie_l2, tie_lr, tie_steps)
     cpts = []
+    update_hv0 = jnp.asarray(update_hv0)
     for c in range(4):
         p0 = prior.cpts[c][..., 0]  # (K, K, 5, 11)
         pri = jnp.stack([p0, p0], axis=-1)  # (K, K, 5, 11, 2)
-        n = counts[c]
-        tot = jnp.sum(n, axis=0, keepdims=True)
-        col_has = tot > 0
-        den = jnp.where(col_has, tot + kappa, jnp.ones_like(tot))
-        learned = jnp.where(col_has, (n + kappa * pri) / den, pri)
-        h0 = jnp.where(update_hv0, learned[..., 0], p0)
-        h1 = learned[..., 1] if tied is None else tied[c].astype(dtype)
-        new = jnp.stack([h0, h1], axis=-1)
-        cpts.append(jnp.where(children[c], new, pri))
+        h1 = None if tied is None else tied[c].astype(dtype)
+        # A non-child keeps the prior; under vmap a table no seed has as a child is not blended.
+        cpts.append(where_any(children[c], _child_table, pri, counts[c], pri, kappa, update_hv0, h1))
     return prior._replace(cpts=tuple(cpts), hv=hv, parents=parents, children=children)
+
+
+def _child_table(n, pri, kappa, update_hv0, h1=None):
+    """A child's table after the blend of :func:`m_step`, float[K, K, 5, 11, 2]: every column
+    ``(n + kappa T0) / (sum n + kappa)`` (T0 where it has no weight); the h = 0 slice only with
+    ``update_hv0`` (else T0), the h = 1 slice ``h1`` if given (the tied columns)."""
+    tot = jnp.sum(n, axis=0, keepdims=True)
+    col_has = tot > 0
+    den = jnp.where(col_has, tot + kappa, jnp.ones_like(tot))
+    learned = jnp.where(col_has, (n + kappa * pri) / den, pri)
+    h0 = jnp.where(update_hv0, learned[..., 0], pri[..., 0])
+    return jnp.stack([h0, learned[..., 1] if h1 is None else h1], axis=-1)
+
+
+def where_any(pred, fn, otherwise, *args):
+    """``jnp.where(pred, fn(*args), otherwise)`` (pred a bool scalar), with ``fn`` skipped under
+    ``vmap`` when no element of the batch has ``pred``.
+
+    EM's tables of the variables that are not children of the HV stay the prior, and in most
+    seeds HA and TVF are none (the related set is {BT, D} or {BT}): their blend and their change
+    (HA alone is 13,310 of the 17,160 CPT entries) need not be computed. Under ``vmap`` a
+    ``jax.custom_batching.custom_vmap`` rule computes the batch's ``fn`` only if some seed of the
+    batch has ``pred`` (a ``lax.cond`` on ``any(pred)``), so every seed gets the same bits as the
+    plain ``where``. ``fn`` must be a module-level function of ``args`` (None allowed) returning an
+    array shaped like ``otherwise``.
+    """
+    return _where_any_of(fn, tuple(a is None for a in args))(pred, otherwise,
+                                                             *(a for a in args if a is not None))
+
+
+@functools.cache
+def _where_any_of(fn, absent: tuple):
+    """The custom-vmapped :func:`where_any` of ``fn``; ``absent[i]``: argument i is None."""
+
+    def call(arrays):
+        it = iter(arrays)
+        return fn(*(None if a else next(it) for a in absent))
+
+    @jax.custom_batching.custom_vmap
+    def where(pred, otherwise, *arrays):
+        return jnp.where(pred, call(arrays), otherwise)
+
+    @where.def_vmap
+    def where_vmap(axis_size, in_batched, pred, otherwise, *arrays):
+        def plain(p, o, *a):
+            return jnp.where(p, call(a), o)
+
+        def compute():
+            axes = tuple(0 if b else None for b in in_batched)
+            return jax.vmap(plain, in_axes=axes, axis_size=axis_size)(pred, otherwise, *arrays)
+
+        def skip():
+            return otherwise if in_batched[1] else jnp.broadcast_to(otherwise, (axis_size,) + otherwise.shape)
+
+        return jax.lax.cond(jnp.any(pred) if in_batched[0] else pred, compute, skip), True
+
+    return where
 
 
 def e_step(model: DDN, data: Transitions, prefix: Prefix | None = None) -> Array:
@@ -798,6 +850,21 @@ def max_parameter_change(a: DDN, b: DDN) -> Array:
     """Largest absolute difference over ``hv`` and all CPT entries (the EM stopping criterion)."""
     diffs = [jnp.max(jnp.abs(a.hv - b.hv))]
     diffs += [jnp.max(jnp.abs(ta - tb)) for ta, tb in zip(a.cpts, b.cpts, strict=True)]
+    return jnp.max(jnp.stack(diffs))
+
+
+def _max_abs_diff(a, b):
+    return jnp.max(jnp.abs(a - b))
+
+
+def _change_of_children(a: DDN, b: DDN) -> Array:
+    """:func:`max_parameter_change` of two models of one fit (the same prior and children): a
+    non-child's table is the prior's in both (a change of exactly 0), so under ``vmap`` the tables
+    no seed has as a child are not compared (:func:`where_any`); the same bits."""
+    zero = jnp.zeros((), a.hv.dtype)
+    diffs = [jnp.max(jnp.abs(a.hv - b.hv))]
+    diffs += [where_any(a.children[c], _max_abs_diff, zero, ta, tb)
+              for c, (ta, tb) in enumerate(zip(a.cpts, b.cpts, strict=True))]
     return jnp.max(jnp.stack(diffs))
 
 
@@ -917,7 +984,7 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
     def body(c: _HardCarry) -> _HardCarry:
         z = _assign(c.scores, data)  # e_step(c.model, data)
         model = m_step_of(z)
-        change = max_parameter_change(model, c.model)
+        change = _change_of_children(model, c.model)  # max_parameter_change(model, c.model)
         it = c.iterations + 1
         scores = _distinct_scores(model, dist)
         ll = _picked_sum(scores, weights, z)  # complete_loglik(model, data, weights, z)
