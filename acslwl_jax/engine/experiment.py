@@ -47,7 +47,7 @@ class Phase2Timings(NamedTuple):
     """Host timings of :func:`run_phase2` (seconds; plain Python numbers)."""
 
     wall_s: float  # the whole chunk and epoch loop
-    first_call_s: float  # the first jitted call, compile included
+    first_call_s: float  # the first jitted call, compile included (0.0: this process had called it before)
     n_chunks: int
     chunk_size: int  # seeds per jitted call after padding to whole blocks (and devices)
     simulated_seed_steps: int  # n_chunks * chunk_size * max_epochs * t_max (padding lanes included)
@@ -193,6 +193,9 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
                        timings, batch.seed_start, _stack(parts("control"), 0))
 
 
+_CALLED: set = set()  # (epoch function, key shape, parameter structure) called once in this process
+
+
 class _ChunkLoop:
     """The epochs of one chunk of seeds at a time (:func:`run_phase2`): keys, initial carries, the jitted
     epoch (with or without traces), the control epoch, the rows kept.
@@ -224,7 +227,6 @@ class _ChunkLoop:
         self.prior = None if per_seed else put_shared(prior)
         self.prior_agent = None if per_seed else _prior_agent(prior, params, static)
         self.compile_s = None
-        self.called: set = set()  # epoch functions called once already (compiled)
         self.pool = ThreadPoolExecutor(plan.parts, thread_name_prefix="acslwl-part") if plan.parts > 1 else None
 
     def close(self) -> None:
@@ -235,16 +237,18 @@ class _ChunkLoop:
     def _epoch(self, fn, carries: list, keys: list, e: int, params, priors: list) -> list:
         """``fn`` (the jitted epoch) on every part: ``[(carry, summary, trace)]`` in part order, computed.
 
-        The first call of ``fn`` runs part 0 alone (it compiles, or loads the compilation cache, once);
-        every other call runs the parts at once on the thread pool."""
+        The first call of ``fn`` in this process for a part size and parameter structure runs part 0
+        alone (it compiles, or loads the compilation cache, once); every other call, in later runs
+        too (a notebook's, a benchmark's repetitions), runs the parts at once on the thread pool."""
 
         def one(i):
             return jax.block_until_ready(fn(carries[i], keys[i], jnp.int32(e), params, priors[i]))
 
-        if fn not in self.called:
+        signature = (fn, keys[0].shape, jax.tree.structure((params, priors[0])))
+        if signature not in _CALLED:
             t_call = time.perf_counter()
             first = [one(0)]
-            self.called.add(fn)
+            _CALLED.add(signature)
             if self.compile_s is None:
                 self.compile_s = time.perf_counter() - t_call
             rest = range(1, len(carries))
