@@ -571,7 +571,7 @@ def argmax_action(eu) -> tuple:
     Computed as one reduction of (EU, index) pairs under :func:`_first_max`, which reads every EU
     entry once: XLA fuses the EU table's computation into the reduction that consumes it, and the
     maximum followed by a search for its lowest index (two reductions, this function until
-    2026-12-24) computed every EU entry twice. The result is the same as ``jnp.argmax`` and
+    2026-12-23) computed every EU entry twice. The result is the same as ``jnp.argmax`` and
     ``jnp.max`` (EU is never NaN), bit for bit.
 
     Args:
