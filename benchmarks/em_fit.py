@@ -7,10 +7,10 @@ engine's buffer before epoch E) and ``em.fit_hard`` runs with ``em.Prefix(E, 100
 settings: kappa, tol and max_iters of the default configuration, ``track_objective=False``)
 through ``batching.blocked`` (blocks of 32 vmapped seeds, as ``run_phase2``), one worker; median
 and minimum of ``--reps`` calls after a warm-up. Each row also gives the fits' iterations (mean,
-maximum, and the mean over blocks of 32 of the block's maximum: the vmapped while loop runs a block
-to its slowest seed) and the time of the agent's tables of the fitted models
-(``engine.epoch.agent_of``: the MEU policy and the surprise tables, built after every fit), timed
-the same way. Prints one JSON line, also written to ``--out``.
+maximum, the mean over blocks of 32 of the block's maximum: the vmapped while loop runs a block
+to its slowest seed, and the histogram: seeds per iteration count) and the time of the agent's
+tables of the fitted models (``engine.epoch.agent_of``: the MEU policy and the surprise tables,
+built after every fit), timed the same way. Prints one JSON line, also written to ``--out``.
 
 It uses only functions that older engines have too, so it runs on two checkouts to compare them::
 
@@ -85,6 +85,7 @@ def main() -> None:
                          per_fit_ms=1e3 * statistics.median(times) / a.seeds,
                          iterations_mean=float(it.mean()), iterations_max=int(it.max()),
                          iterations_block_max_mean=float(it[: it.size // 32 * 32].reshape(-1, 32).max(1).mean()),
+                         iterations_histogram=np.bincount(it).tolist(),
                          agent_tables_median_s=statistics.median(agent_times), agent_tables_min_s=min(agent_times),
                          agent_tables_per_seed_ms=1e3 * statistics.median(agent_times) / a.seeds))
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()

@@ -269,8 +269,9 @@ class _ChunkLoop:
     def _rows(self, trees: list, lo: int, hi: int):
         """Rows [lo, hi) of the chunk from its parts' pytrees (leading axis chunk // parts each), as NumPy."""
         m = self.plan.chunk // self.plan.parts
-        # Sliced in NumPy: slicing the JAX arrays compiles a function per (lo, hi).
-        pieces = [jax.tree.map(lambda x, i=i: np.asarray(x)[max(lo - i * m, 0):hi - i * m], t)
+        # Sliced in NumPy (slicing the JAX arrays compiles a function per (lo, hi)), and copied: a
+        # view would keep the whole device buffer alive (e.g. every seed's trace, for a few kept).
+        pieces = [jax.tree.map(lambda x, i=i: np.array(np.asarray(x)[max(lo - i * m, 0):hi - i * m]), t)
                   for i, t in enumerate(trees) if lo < (i + 1) * m and hi > i * m]
         return pieces[0] if len(pieces) == 1 else jax.tree.map(lambda *a: np.concatenate(a, axis=0), *pieces)
 
