@@ -344,15 +344,17 @@ def initial_ddn(cfg: Config, progress: Any = None):
       phase 1 (see :func:`run`).
     """
     from acslwl_jax import params
+    from acslwl_jax.model import ddn as ddn_lib
 
     kind = cfg.agent.initial_ddn
+    k = cfg.em.hv_card  # the HV's cardinality (em.hv_card): 2 leaves every prior as it is
     if kind == "paper":
-        return params.paper_prior(cfg), None, None
+        return ddn_lib.with_hv_card(params.paper_prior(cfg), k), None, None
     if kind == "file":
-        return params.load_prior_file(cfg.agent.cpt_file), None, None
+        return ddn_lib.with_hv_card(params.load_prior_file(cfg.agent.cpt_file), k), None, None
     if kind == "learned":
         learned = _phase1(cfg, progress)
-        return None, learned.priors, learned
+        return None, ddn_lib.with_hv_card(learned.priors, k), learned
     raise ConfigError("agent.initial_ddn", kind, "must be one of paper, learned, file")  # pragma: no cover
 
 
@@ -423,7 +425,7 @@ def _run(cfg: Config, overrides: list[str], progress: Any, stream_dir: pathlib.P
 
     from acslwl_jax import params
     from acslwl_jax.engine import experiment
-    from acslwl_jax.output import tables
+    from acslwl_jax.output import stream, tables
 
     progress = _printer(progress)
     t_start = time.perf_counter()
@@ -461,22 +463,16 @@ def _run(cfg: Config, overrides: list[str], progress: Any, stream_dir: pathlib.P
         batch = phase2()
         seeds = tables.seeds_table(batch)
         steps = tables.steps_table(batch)
-        final = batch.final
-        structure = np.asarray(final.related) & np.asarray(final.hv_on)[:, None]
-        cpts = {"hv": np.asarray(final.model.hv), "cpt_D": np.asarray(final.model.cpts[0]),
-                "cpt_HA": np.asarray(final.model.cpts[1]), "cpt_BT": np.asarray(final.model.cpts[2]),
-                "cpt_TVF": np.asarray(final.model.cpts[3]), "structure": structure,
-                "detect_epoch": np.asarray(final.detect_epoch),
-                "seed": np.arange(batch.seed_start, batch.seed_start + len(structure)),
-                "hv_visits": np.asarray(final.em_visits), "stop_epoch": np.asarray(final.stop_epoch)}
+        cpts = stream.cpt_arrays(batch)
+        structure = cpts["structure"]
         control = tables.control_table(batch) if batch.control is not None else None
         hv_error = None
         if world is not None:
             from acslwl_jax.output import recovery
 
             hv_error = recovery.hv_table_error(cpts["hv"], cpts["hv_visits"], world.hv)
-        summary = tables.summarise_run(seeds, cpts["hv"], cpts["cpt_BT"], structure, cpts["hv_visits"], control,
-                                       world=world, hv_error=hv_error)
+        summary = tables.summarise_run(seeds, cpts["hv"], stream.claims_bt(cpts), structure, cpts["hv_visits"], control,
+                                       world=world, hv_error=hv_error, hv_card=int(cpts["cpt_BT"].shape[-1]))
     else:
         from acslwl_jax.output import stream
 
@@ -562,7 +558,7 @@ def write_files(result: RunResult, directory: os.PathLike) -> None:
     ``summary.json``, ``run.json``, ``figures/*.png`` (with ``output.figures``: the learning curve, the
     claims panel, trajectories and surprise traces, :func:`acslwl_jax.output.plots.run_figures`).
     """
-    from acslwl_jax.output import store
+    from acslwl_jax.output import store, stream
 
     out = pathlib.Path(directory)
     out.mkdir(parents=True, exist_ok=True)
@@ -573,7 +569,8 @@ def write_files(result: RunResult, directory: os.PathLike) -> None:
     if seeds is not None:
         store.write_parquet(seeds, out / "seeds.parquet", table="seeds")
         store.write_parquet(steps, out / "steps.parquet", table="steps")
-        store.write_npz(out / "cpts.npz", **{k: result.cpts[k] for k in CPT_KEYS})
+        keys = (*CPT_KEYS, *stream.CPT_KEYS_K)  # the second: em.hv_card > 2 only
+        store.write_npz(out / "cpts.npz", **{k: result.cpts[k] for k in keys if k in result.cpts})
         if result.control is not None:
             store.write_parquet(result.control, out / "control.parquet", table="seeds")
     store.write_json(result.summary, out / "summary.json")

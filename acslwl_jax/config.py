@@ -158,6 +158,7 @@ class EMConfig:
     tie_steps: int = 30  # shared/hierarchical: L-BFGS iterations per M-step
     tie_lr: float = 1.0  # shared/hierarchical: L-BFGS step size along its direction (1 = the quasi-Newton step)
     refit_every: int = 0  # refit EM and rebuild the policy every K steps of an epoch with the HV (0: once per epoch)
+    hv_card: int = 2  # cardinality of the hidden variable: 2 (the paper) | 3 (issue 24; em.method=hard, em.tying=none)
 
 
 @dataclass
@@ -427,6 +428,11 @@ def _validate(cfg: Config) -> None:
     _check(isinstance(em.tie_steps, int) and not isinstance(em.tie_steps, bool) and 1 <= em.tie_steps <= 1000,
            "em.tie_steps", em.tie_steps, "must be an integer in [1, 1000]")
     _interval("em.tie_lr", em.tie_lr, 0.0, 10.0, lo_open=True)
+    _check(isinstance(em.hv_card, int) and not isinstance(em.hv_card, bool) and em.hv_card in (2, 3),
+           "em.hv_card", em.hv_card, "must be 2 (the paper's binary HV) or 3")
+    _check(em.hv_card == 2 or (em.method == "hard" and em.tying == "none" and em.data != "posterior"),
+           "em.hv_card", em.hv_card,
+           "3 needs em.method=hard, em.tying=none and em.data=epoch or cumulative (the K-valued EM builds these)")
     _check(isinstance(em.refit_every, int) and not isinstance(em.refit_every, bool) and 0 <= em.refit_every <= 100_000,
            "em.refit_every", em.refit_every, "must be an integer in [0, 100000] (0: once per epoch)")
 

@@ -165,6 +165,8 @@ ALLOWED: dict[str, Allowed] = {
     "em.tie_lr": _interval("(0, 10]", [0.0, -1.0, 11.0], [0.1, 1.0, 10.0]),
     "em.refit_every": Allowed("an integer in [0, 100000] (0: once per epoch)", bad=(-1, 100_001, 2.5),
                               good=(0, 25, 100_000)),
+    "em.hv_card": Allowed("2 or 3 (3 needs em.method=hard, em.tying=none, em.data=epoch or cumulative)",
+                          bad=(1, 4, 2.5), good=(2, 3)),
     # experiment
     "experiment.name": Allowed("a plain directory name: 1 to 100 letters, digits and `. _ - + = ,`, not "
                                "starting with `.` (no `/`, no `..`: it names the output directories)",

@@ -47,7 +47,7 @@ import jax.numpy as jnp
 from acslwl_jax.engine import rollout, summary, worlds
 from acslwl_jax.engine.worlds import model_world
 from acslwl_jax.model import ddn as ddn_lib
-from acslwl_jax.model import detection, em, planning
+from acslwl_jax.model import detection, em, em_card, planning
 from acslwl_jax.model import tables as tables_lib
 from acslwl_jax.types import Array
 from acslwl_jax.vocab import N_SA, OBS_CARDS
@@ -402,7 +402,8 @@ def fit_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, prior: d
     mask = pending.mask
     data = widen(data)
     prefix = em.Prefix(epoch + 1, static.t_max) if static.em_data == "cumulative" else None
-    fitted, result = em.fit(pending.key_em, prior, data, mask, mask, params.em, method=static.em_method,
+    fit = em.fit if ddn_lib.hv_card(prior) == 2 else em_card.fit  # em.hv_card (issue 24)
+    fitted, result = fit(pending.key_em, prior, data, mask, mask, params.em, method=static.em_method,
                             init=static.em_init, max_iters=static.em_max_iters,
                             update_hv0=static.em_update_hv0, steps=static.em_steps,
                             learning_rate=static.em_learning_rate, track_objective=False,

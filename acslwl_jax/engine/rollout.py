@@ -91,7 +91,7 @@ class Trace(NamedTuple):
     meu: Array  # float[T]      MEU(t)
     c_u: Array  # float[T]      utility surprise coefficient C_U
     ip_hv: Array  # float[T]      IP_HV = P(HV=1 | C_U)
-    hv_prob: Array  # float[T]      the model's P(HV=1 | x_t) (0 without HV)
+    hv_prob: Array  # float[T]      the model's P(HV != 0 | x_t), P(HV=1 | x_t) if binary (0 without HV)
     c_s: Array  # float[T, 4]   C_S of each observation variable
     s: Array  # float[T, 4]   signed standardised information of each variable
     p_value: Array  # float[T, 4]   p-value of the per-step test
@@ -147,12 +147,12 @@ def step_surprises_from_tables(tables: ddn_lib.StepTables, x, action, x_next, me
     ``C_U`` (eq:Utility_surprise) and ``IP_HV`` (eq:probability_influence_HV).
     """
     pf, vf, w = params.p_floor, params.v_floor, params.utility
-    cols, ph = ddn_lib.predictive_by_hv_from_tables(tables, x, action)  # 4 x [2 (h), n_X]
-    marginals = [c[0] * (1.0 - ph) + c[1] * ph for c in cols]
+    cols, ph = ddn_lib.predictive_by_hv_from_tables(tables, x, action)  # 4 x [K (h), n_X]
+    marginals = [ddn_lib.mix([c[h] for h in range(c.shape[0])], ph) for c in cols]
     s = jnp.stack([surprise.signed_information(m, x_next[i], pf, vf) for i, m in enumerate(marginals)])
     c_s = jnp.abs(s)  # C_S = |s| (eq:surprise_coefficient), computed once
-    p_u_h = utility.utility_distribution_factorised(*cols, w=w)  # [2 (h), G]
-    p_u = p_u_h[0] * (1.0 - ph) + p_u_h[1] * ph
+    p_u_h = utility.utility_distribution_factorised(*cols, w=w)  # [K (h), G]
+    p_u = ddn_lib.mix([p_u_h[h] for h in range(p_u_h.shape[0])], ph)
     u = utility.utility(x_next, action, w)
     group = utility.utility_group(x_next, w)
     c_u = surprise.utility_surprise(p_u, group, u, meu, pf, vf)
@@ -321,7 +321,8 @@ def expand(rec: Record, agent: tables_lib.AgentTables, model: ddn_lib.DDN, param
         path = rec.path
     return Trace(
         pos=path.pos, pos_next=path.pos_next, x=x, x_next=x_next, action=action, action_value=path.action_value,
-        bumped=path.bumped, utility=u, meu=meu, c_u=c_u, ip_hv=ip, hv_prob=model.hv.reshape(N_STATES)[xi],
+        bumped=path.bumped, utility=u, meu=meu, c_u=c_u, ip_hv=ip,
+        hv_prob=ddn_lib.active_probability(model).reshape(N_STATES)[xi],
         c_s=c_s, s=s, p_value=surprise.p_value(c_s), reject=reject & active[:, None], latent=latent & active,
         p_obs=p_obs, p_u_obs=agent.p_u[xi, group], active=active, reached=reached, world_latent=path.world_latent,
     )

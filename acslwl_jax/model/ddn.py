@@ -14,8 +14,16 @@ mixture of two products (SPEC §2 "MEU")::
     P(x' | x_t, a) = sum_h P(HV = h | x_t) prod_X cpts[X][x'_X, x_{t,X}, a, h].
 
 "No HV" is ``hv == 0`` (then the mixture is the h = 0 product exactly); a non-child X has equal h
-slices. Every function below is pure, jit-able and vmap-able over models (stacked ``DDN`` pytrees)
-and over states; ``paper_prior`` and ``check_ddn`` are host-side (NumPy) by design.
+slices.
+
+**An HV of cardinality K > 2** (``em.hv_card``, issue 24, beyond the paper): the last CPT axis has K
+entries and ``hv`` gains a last axis of K - 1, ``hv[..., k - 1] = P(HV_t = k | pa(HV)_t)`` for
+k = 1..K-1 (``P(HV = 0) = 1 - sum``); the mixture runs over the K values (:func:`mix`). Every
+function below reads K from the tables' shapes; with K = 2 the layout and every operation are the
+binary ones above, so the default engine computes the same bits.
+
+Every function below is pure, jit-able and vmap-able over models (stacked ``DDN`` pytrees) and over
+states; ``paper_prior`` and ``check_ddn`` are host-side (NumPy) by design.
 
 Expected utility and MEU (paper §5.1.1, eq:MEU)::
 
@@ -215,9 +223,13 @@ def smooth_zero_cells(table: np.ndarray, mass: float) -> np.ndarray:
 
 
 def _validate_tables_np(cpts, hv, atol: float, where: str) -> None:
-    """Host-side checks of CPT / HV tables (trailing shapes; any leading batch axes)."""
+    """Host-side checks of CPT / HV tables (trailing shapes; any leading batch axes; an HV of any
+    cardinality K in :data:`HV_CARDS`, read from ``cpts[D]``'s last axis)."""
     batch = None
+    k = int(np.shape(cpts[0])[-1]) if np.ndim(cpts[0]) else N_HV
+    k = k if k in HV_CARDS else N_HV  # an unknown K fails the shape check below
     for name, t, shape in zip(OBS_NAMES, cpts, CPT_SHAPES, strict=True):
+        shape = shape[:-1] + (k,)
         label = f"{where} table cpts[{name}] (T_{name}[x_next, x_prev, sf, sa, h])"
         t = np.asarray(t, dtype=np.float64)
         if t.ndim < 5 or t.shape[-5:] != shape:
@@ -247,17 +259,21 @@ def _validate_tables_np(cpts, hv, atol: float, where: str) -> None:
     if hv is not None:
         label = f"{where} table hv (P(HV=1 | D, HA, BT, TVF))"
         hv = np.asarray(hv, dtype=np.float64)
-        if hv.shape != batch + HV_SHAPE:
-            raise ValueError(f"{label}: shape {hv.shape}, expected {batch + HV_SHAPE}")
+        want = batch + HV_SHAPE + (() if k == N_HV else (k - 1,))
+        if hv.shape != want:
+            raise ValueError(f"{label}: shape {hv.shape}, expected {want}")
         if not np.all(np.isfinite(hv)):
             raise ValueError(f"{label}: contains NaN or inf")
         if hv.size and (hv.min() < -atol or hv.max() > 1.0 + atol):
             raise ValueError(
                 f"{label}: entries must lie in [0, 1], found range [{hv.min():.3g}, {hv.max():.3g}]"
             )
+        if k > N_HV and hv.size and hv.sum(axis=-1).max() > 1.0 + atol:
+            raise ValueError(f"{label}: P(HV=1..{k - 1} | x) sums to more than 1 "
+                             f"({hv.sum(axis=-1).max():.8g}) at some x")
 
 
-def paper_prior(p: float | PriorConstants = 0.2, dtype=None) -> DDN:
+def paper_prior(p: float | PriorConstants = 0.2, dtype=None, hv_card: int = N_HV) -> DDN:
     """The initial DDN of the paper (SPEC §2, paper appendix "Transition Probabilities").
 
     Built from the appendix formulas, column = value at t, row = value at t+1, SF and SA the
@@ -290,8 +306,10 @@ def paper_prior(p: float | PriorConstants = 0.2, dtype=None) -> DDN:
       p: the HA balance between SA and SF (config ``agent.p``), a concrete number in [0, 1], or a
         :class:`PriorConstants` holding every constant of the prior.
       dtype: float dtype of the tables (default: JAX's default float, float32 unless x64).
+      hv_card: K, the HV's cardinality (``em.hv_card``; 2, the paper's binary HV, by default):
+        :func:`with_hv_card` of the binary prior.
     Returns:
-      ``DDN`` with cpts of shapes (5,5,5,11,2), (11,11,5,11,2), (2,2,5,11,2), (2,2,5,11,2).
+      ``DDN`` with cpts of shapes (5,5,5,11,K), (11,11,5,11,K), (2,2,5,11,K), (2,2,5,11,K).
     Raises:
       ValueError: if a constant is out of its range (``agent.p`` not in [0, 1], ...).
     """
@@ -299,12 +317,81 @@ def paper_prior(p: float | PriorConstants = 0.2, dtype=None) -> DDN:
     tables = tuple(np.repeat(t[..., None], N_HV, axis=-1) for t in _paper_prior_np(constants))
     _validate_tables_np(tables, None, atol=1e-6, where="paper_prior")
     dtype = jnp.result_type(float) if dtype is None else dtype
-    return DDN(
+    prior = DDN(
         cpts=tuple(jnp.asarray(t, dtype=dtype) for t in tables),
         hv=jnp.zeros(HV_SHAPE, dtype=dtype),
         parents=jnp.zeros(4, dtype=bool),
         children=jnp.zeros(4, dtype=bool),
     )
+    return with_hv_card(prior, hv_card)
+
+
+HV_CARDS = (2, 3)  # the HV cardinalities the engine builds (em.hv_card)
+
+
+def hv_card(model: DDN) -> int:
+    """K, the cardinality of the model's HV: the last axis of its CPTs (static under jit)."""
+    return int(model.cpts[0].shape[-1])
+
+
+def with_hv_card(model: DDN, k: int) -> DDN:
+    """A model without an HV (``hv == 0``, equal h slices) given an HV of cardinality ``k``.
+
+    ``k = 2`` (or the model's own K) returns ``model`` itself; otherwise every CPT's h = 0 slice is
+    repeated k times and ``hv`` becomes zeros of shape [..., 5, 11, 2, 2, k - 1] (no HV: P(HV = 0) = 1).
+    Host- or trace-side; any leading batch axes.
+
+    Args:
+      model: a DDN with a binary HV slot and no HV (the prior: paper, file or phase 1).
+      k: int in :data:`HV_CARDS`.
+    Raises:
+      ValueError: ``k`` not in :data:`HV_CARDS`.
+    """
+    if int(k) not in HV_CARDS:
+        raise ValueError(f"em.hv_card must be one of {HV_CARDS}, got {k!r}")
+    if int(k) == hv_card(model):
+        return model
+    cpts = tuple(jnp.repeat(t[..., :1], int(k), axis=-1) for t in model.cpts)
+    base = model.hv if hv_card(model) == N_HV else model.hv[..., 0]
+    return model._replace(cpts=cpts, hv=jnp.zeros(base.shape + (int(k) - 1,), base.dtype))
+
+
+def hv_weights(ph, k: int) -> list:
+    """``[P(HV=0 | x), ..., P(HV=K-1 | x)]`` from a gathered ``hv`` entry: K arrays.
+
+    ``k = 2``: ``ph`` is ``P(HV=1 | x)`` and the weights are ``[1 - ph, ph]``; ``k > 2``: ``ph`` has a
+    last axis of k - 1 (P(HV = 1..K-1)) and the weights are ``[1 - sum(ph), ph[..., 0], ...]``.
+    """
+    if k == N_HV:
+        return [1.0 - ph, ph]
+    return [1.0 - jnp.sum(ph, axis=-1)] + [ph[..., j] for j in range(k - 1)]
+
+
+def mix(by_h, ph):
+    """``sum_h P(HV=h | x) by_h[h]`` (SPEC §2): the HV-marginal of per-value quantities.
+
+    Args:
+      by_h: a sequence of K arrays (the quantity given HV = h), broadcastable with ``ph``'s leading axes.
+      ph: the gathered ``hv`` entry (see :func:`hv_weights`; a last axis of K - 1 when K > 2).
+    Returns:
+      ``by_h[0] * (1 - ph) + by_h[1] * ph`` when K = 2 (the binary formula, the same bits), else
+      ``by_h[0] * P(HV=0) + by_h[1] * P(HV=1) + ...`` left to right.
+    """
+    k = len(by_h)
+    if k == N_HV:
+        return by_h[0] * (1.0 - ph) + by_h[1] * ph
+    w = hv_weights(ph, k)
+    out = by_h[0] * w[0]
+    for j in range(1, k):
+        out = out + by_h[j] * w[j]
+    return out
+
+
+def active_probability(model: DDN) -> Array:
+    """``P(HV_t != 0 | x_t)`` over the full joint of x_t, float[..., 5, 11, 2, 2]: ``hv`` itself for a
+    binary HV (``P(HV = 1)``), the sum over the HV's non-zero values otherwise. The tables and the
+    claims (SPEC §7: claim 3) read this: "the hidden variable is active at x"."""
+    return model.hv if hv_card(model) == N_HV else jnp.sum(model.hv, axis=-1)
 
 
 def check_ddn(model: DDN, atol: float = 1e-5) -> None:
@@ -328,7 +415,7 @@ def check_ddn(model: DDN, atol: float = 1e-5) -> None:
             f"DDN table cpts: expected 4 tables (D, HA, BT, TVF), got {len(model.cpts)}"
         )
     _validate_tables_np(model.cpts, model.hv, atol=atol, where="DDN")
-    batch = np.shape(model.hv)[:-4]
+    batch = np.shape(model.cpts[0])[:-5]
     masks = {}
     for name in ("parents", "children"):
         m = np.asarray(getattr(model, name))
@@ -338,16 +425,17 @@ def check_ddn(model: DDN, atol: float = 1e-5) -> None:
             )
         masks[name] = m.reshape(-1, 4)
     n = masks["children"].shape[0]
+    k = hv_card(model)
     for i, (name, t) in enumerate(zip(OBS_NAMES, model.cpts, strict=True)):
-        t = np.asarray(t, dtype=np.float64).reshape((n,) + CPT_SHAPES[i])
-        gap = np.abs(t[..., 1] - t[..., 0]).reshape(n, -1).max(axis=1)
+        t = np.asarray(t, dtype=np.float64).reshape((n,) + CPT_SHAPES[i][:-1] + (k,))
+        gap = np.abs(t[..., 1:] - t[..., :1]).reshape(n, -1).max(axis=1)
         bad = (~masks["children"][:, i]) & (gap > atol)
         if bad.any():
             raise ValueError(
-                f"DDN table cpts[{name}]: {name} is not an HV child but its h=1 slice differs from "
+                f"DDN table cpts[{name}]: {name} is not an HV child but an h >= 1 slice differs from "
                 f"h=0 by {gap[bad].max():.3g} (model {int(np.argmax(bad))} of the batch)"
             )
-    hv = np.asarray(model.hv, dtype=np.float64).reshape((n,) + HV_SHAPE)
+    hv = np.asarray(model.hv, dtype=np.float64).reshape((n,) + HV_SHAPE + (-1,))
     for i, name in enumerate(OBS_NAMES):
         spread = (hv.max(axis=1 + i) - hv.min(axis=1 + i)).reshape(n, -1).max(axis=1)
         bad = (~masks["parents"][:, i]) & (spread > atol)
@@ -385,16 +473,15 @@ def hv_probability(model: DDN, x) -> Array:
       model: a ``DDN``.
       x: int32[4], the observation x_t ordered (D, HA, BT, TVF).
     Returns:
-      float scalar.
+      float scalar (K > 2: float[K - 1], ``P(HV_t = k | x_t)`` for k = 1..K-1).
     """
     x = jnp.asarray(x)
     return model.hv[x[0], x[1], x[2], x[3]]
 
 
 def _hv_weights(model: DDN, x) -> Array:
-    """``[P(HV=0 | x), P(HV=1 | x)]``, float[2]."""
-    ph = hv_probability(model, x)
-    return jnp.stack([1.0 - ph, ph])
+    """``[P(HV=0 | x), ..., P(HV=K-1 | x)]``, float[K]."""
+    return jnp.stack(hv_weights(hv_probability(model, x), hv_card(model)))
 
 
 def transition_columns(model: DDN, x) -> tuple:
@@ -510,7 +597,7 @@ def expected_utility_from_tables(tables: StepTables, x, w: _u.Utility = _u.PAPER
     p_bt0 = tables.bt0[x[2]]
     eu_h = p_bt0 * good + (1.0 - p_bt0) * w.bump  # (5, 11, 2) over (sf, sa, h)
     ph = tables.hv[x[0], x[1], x[2], x[3]]
-    eu = eu_h[..., 0] * (1.0 - ph) + eu_h[..., 1] * ph
+    eu = mix([eu_h[..., h] for h in range(eu_h.shape[-1])], ph)
     return eu - jnp.asarray(w.tables().energy, dtype=eu.dtype)
 
 
@@ -519,13 +606,14 @@ def predictive_from_tables(tables: StepTables, x, action) -> tuple:
     x = jnp.asarray(x)
     ph = tables.hv[x[0], x[1], x[2], x[3]]
     return tuple(
-        c[x[i], action[0], action[1], 0] * (1.0 - ph) + c[x[i], action[0], action[1], 1] * ph
+        mix([c[x[i], action[0], action[1], h] for h in range(c.shape[-2])], ph)
         for i, c in enumerate(tables.columns)
     )
 
 
 def predictive_by_hv_from_tables(tables: StepTables, x, action) -> tuple:
-    """Per-HV predictive columns ``T_X[:, x_X, a, h]`` as 4 arrays [2 (h), n_X] and ``P(HV=1|x)``."""
+    """Per-HV predictive columns ``T_X[:, x_X, a, h]`` as 4 arrays [K (h), n_X] and the gathered ``hv``
+    entry (``P(HV=1|x)``; K > 2: float[K - 1])."""
     x = jnp.asarray(x)
     ph = tables.hv[x[0], x[1], x[2], x[3]]
     return tuple(c[x[i], action[0], action[1]] for i, c in enumerate(tables.columns)), ph
@@ -615,8 +703,9 @@ def eu_table(tables: StepTables, w: _u.Utility = _u.PAPER_UTILITY) -> Array:
         p_bt0 = tables.bt0[None, None, :, None, ..., h]  # [1, 1, 2, 1, 5, 11]
         return p_bt0 * good + (1.0 - p_bt0) * w.bump  # [5, 11, 2, 2, 5, 11]
 
-    ph = tables.hv[..., None, None]
-    eu = eu_given(0) * (1.0 - ph) + eu_given(1) * ph
+    k = tables.bt0.shape[-1]
+    ph = tables.hv[..., None, None] if k == N_HV else tables.hv[..., None, None, :]
+    eu = mix([eu_given(h) for h in range(k)], ph)
     return eu - jnp.asarray(w.tables().energy, dtype=eu.dtype)
 
 

@@ -1162,6 +1162,9 @@ def fit(key, prior: DDN, data: Transitions, parents, children, params: EMParams,
     """
     if tying not in TYINGS:
         raise ValueError(f"em.tying must be one of {TYINGS}, got {tying!r}")
+    if prior.cpts[0].shape[-1] != 2:
+        raise ValueError("em.fit fits a binary HV; a prior with an HV of cardinality "
+                         f"{prior.cpts[0].shape[-1]} is fitted by acslwl_jax.model.em_card.fit")
     if method == "hard":
         return fit_hard(key, prior, data, parents, children, params, init=init,
                         max_iters=max_iters, update_hv0=update_hv0,
@@ -1200,6 +1203,16 @@ def visit_counts(data: Transitions, dtype=float, prefix: Prefix | None = None) -
     return Visits(hv, tuple(_column_weight(data, w, c, dtype, prefix) for c in range(4)))
 
 
+def hv_distance(new: DDN, old: DDN) -> Array:
+    """Total-variation distance of ``P(HV | x)`` between two models per state x, float[5, 11, 2, 2]:
+    ``|P_new(HV=1 | x) - P_old(HV=1 | x)|`` for a binary HV; ``1/2 sum_h |P_new(h | x) - P_old(h | x)|``
+    for an HV of cardinality K > 2 (``em.hv_card``)."""
+    if new.cpts[0].shape[-1] == 2:
+        return jnp.abs(new.hv - old.hv)
+    gap = jnp.abs(new.hv - old.hv)
+    return 0.5 * (jnp.abs(jnp.sum(new.hv, axis=-1) - jnp.sum(old.hv, axis=-1)) + jnp.sum(gap, axis=-1))
+
+
 def visited_tv(new: DDN, old: DDN, visits_prev: Visits, visits_now: Visits, either: bool = False) -> Array:
     """Visit-weighted mean total-variation distance between two fits (``experiment.stop``, SPEC §6).
 
@@ -1210,7 +1223,7 @@ def visited_tv(new: DDN, old: DDN, visits_prev: Visits, visits_now: Visits, eith
     in the two epochs together (``visits_prev + visits_now``), so a column tried for the first time in
     this epoch, which moves from the prior to its data, counts. Distances::
 
-        HV table, state x:        tv_x = |P_new(HV=1 | x) - P_old(HV=1 | x)|
+        HV table, state x:        tv_x = |P_new(HV=1 | x) - P_old(HV=1 | x)|   (K > 2: :func:`hv_distance`)
         child c (new.children), column (x_c, sf, sa):
                                   tv = max_h 1/2 sum_{x'} |T_c,new[x', x_c, a, h] - T_c,old[x', x_c, a, h]|
         metric = sum_columns w tv / sum_columns w        (1.0, the largest TV, when no column qualifies)
@@ -1230,7 +1243,7 @@ def visited_tv(new: DDN, old: DDN, visits_prev: Visits, visits_now: Visits, eith
         return jnp.where((prev > 0) & (now > 0), now, 0.0).astype(dtype)
 
     w = weight(visits_prev.hv, visits_now.hv)
-    num = jnp.sum(w * jnp.abs(new.hv - old.hv))
+    num = jnp.sum(w * hv_distance(new, old))
     den = jnp.sum(w)
     for c in range(4):
         tv = 0.5 * jnp.sum(jnp.abs(new.cpts[c] - old.cpts[c]), axis=0)  # [K, 5, 11, 2]

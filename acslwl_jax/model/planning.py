@@ -58,8 +58,9 @@ def expected_next_value(model: ddn_lib.DDN, value: Array) -> Array:
     w = jnp.einsum("DHBtsah,Bbsah->DHbtsah", w, t_bt, precision=_HIGHEST)
     w = jnp.einsum("DHbtsah,Hxsah->Dxbtsah", w, t_ha, precision=_HIGHEST)
     w = jnp.einsum("Dxbtsah,Ddsah->dxbtsah", w, t_d, precision=_HIGHEST)  # [5, 11, 2, 2, 5, 11, 2]
-    ph = model.hv[..., None, None]
-    return w[..., 0] * (1.0 - ph) + w[..., 1] * ph
+    k = ddn_lib.hv_card(model)
+    ph = model.hv[..., None, None] if k == 2 else model.hv[..., None, None, :]
+    return ddn_lib.mix([w[..., h] for h in range(k)], ph)
 
 
 def q_table(model: ddn_lib.DDN, w: _u.Utility = _u.PAPER_UTILITY, horizon: int = 1, gamma=0.9):

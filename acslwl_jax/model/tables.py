@@ -92,12 +92,12 @@ def state_row(tables: ddn_lib.StepTables, x: Array, action: Array, p_floor, v_fl
     Returns:
       ``(s float[20], p float[20], cs_u float[G], p_u float[G])``.
     """
-    cols, ph = ddn_lib.predictive_by_hv_from_tables(tables, x, action)  # 4 x [2 (h), n_X]
-    marginals = [c[0] * (1.0 - ph) + c[1] * ph for c in cols]
+    cols, ph = ddn_lib.predictive_by_hv_from_tables(tables, x, action)  # 4 x [K (h), n_X]
+    marginals = [ddn_lib.mix([c[h] for h in range(c.shape[0])], ph) for c in cols]
     s = [jax.vmap(lambda v, m=m: surprise.signed_information(m, v, p_floor, v_floor))(jnp.arange(m.shape[0]))
          for m in marginals]
-    p_u_h = utility.utility_distribution_factorised(*cols, w=w)  # [2 (h), G]
-    p_u = p_u_h[0] * (1.0 - ph) + p_u_h[1] * ph
+    p_u_h = utility.utility_distribution_factorised(*cols, w=w)  # [K (h), G]
+    p_u = ddn_lib.mix([p_u_h[h] for h in range(p_u_h.shape[0])], ph)
     cs_u = jax.vmap(lambda g: surprise.surprise_coefficient(p_u, g, p_floor, v_floor))(jnp.arange(p_u.shape[0]))
     return jnp.concatenate(s), jnp.concatenate(marginals), cs_u, p_u
 

@@ -284,14 +284,22 @@ def claim2(structure: np.ndarray, after: str = FINAL) -> Claim:
                        "share of seeds whose final structure is exactly {D, BT} (Wilson 95 %)", after)
 
 
-def check_unvisited_cells(hv: np.ndarray, structure: np.ndarray, hv_visits: np.ndarray | None) -> None:
+def neutral_activity(hv_card: int = 2) -> float:
+    """``P(HV != 0)`` under the uniform prior of an HV with ``hv_card`` values, ``(K - 1) / K``: 0.5 for
+    the paper's binary HV. Claim 3 asks for more than this (docs/model-choices.md, "An HV of cardinality 3")."""
+    return (hv_card - 1) / hv_card
+
+
+def check_unvisited_cells(hv: np.ndarray, structure: np.ndarray, hv_visits: np.ndarray | None,
+                          hv_card: int = 2) -> None:
     """SPEC §7: in the {D, BT} seeds' learned ``P(HV=1 | BT_t, D_t)``, every (BT, D) cell that the last
     fit's data never visited is exactly 0.5 (the uniform prior of the MAP blend, or the MLE's
-    fallback). True by construction, so a violation is an engine bug.
+    fallback; an HV of cardinality K: ``P(HV != 0) = (K - 1) / K``). True by construction, so a
+    violation is an engine bug.
 
     Args:
       hv: float[n, 5, 11 (or 1), 2, 2 (or 1)]; structure: bool[n, 4]; hv_visits: float[n, 5, *, 2, *]
-        (summed over HA_t and TVF_t) or None (nothing to check).
+        (summed over HA_t and TVF_t) or None (nothing to check); hv_card: K.
     Raises:
       ImplementationCheckError: naming how many seeds and cells break it.
     """
@@ -300,27 +308,32 @@ def check_unvisited_cells(hv: np.ndarray, structure: np.ndarray, hv_visits: np.n
         return
     table = np.asarray(hv, np.float64)[exact][:, :, 0, :, 0]  # [k, d, bt]
     visits = np.asarray(hv_visits, np.float64)[exact].sum(axis=(2, 4))  # [k, d, bt]
-    bad = (visits <= 0) & (np.abs(table - 0.5) >= HALF_TOL)
+    neutral = neutral_activity(hv_card)
+    bad = (visits <= 0) & (np.abs(table - neutral) >= HALF_TOL)
     if bad.any():
-        worst = float(np.max(np.abs(table[bad] - 0.5)))
+        worst = float(np.max(np.abs(table[bad] - neutral)))
         raise ImplementationCheckError(
             f"claim 3 check: {int(bad.any(axis=(1, 2)).sum())} of {int(exact.sum())} {{D, BT}} seeds have "
-            f"{int(bad.sum())} never-visited (BT, D) cells of P(HV=1 | BT, D) that are not 0.5 (largest "
-            f"|P - 0.5| = {worst:.3g}); the EM fallback for cells without data is broken")
+            f"{int(bad.sum())} never-visited (BT, D) cells of P(HV=1 | BT, D) that are not {neutral:.4g} (largest "
+            f"|P - {neutral:.4g}| = {worst:.3g}); the EM fallback for cells without data is broken")
 
 
 def claim3(hv: np.ndarray, structure: np.ndarray, hv_visits: np.ndarray | None = None,
-           after: str = FINAL) -> Claim:
+           after: str = FINAL, hv_card: int = 2) -> Claim:
     exact = _exact_bt_d(structure)
     n_seeds, k = len(exact), int(exact.sum())
+    neutral = neutral_activity(hv_card)
     measure = "share of {D, BT} seeds with P(HV=1|BT=1,D=d) > 0.5, the smaller of d = 1, 2 (Wilson 95 %)"
+    if hv_card != 2:
+        measure = (f"share of {{D, BT}} seeds with P(HV!=0|BT=1,D=d) > {neutral:.4g} (the uniform prior of "
+                   f"{hv_card} values), the smaller of d = 1, 2 (Wilson 95 %)")
     if after != FINAL:
         measure += "; final CPTs (only the final model's are kept)"
-    check_unvisited_cells(hv, structure, hv_visits)
+    check_unvisited_cells(hv, structure, hv_visits, hv_card)
     if k == 0:
         return _claim(3, None, measure=measure + "; no seed with structure {D, BT}", after=after)
     table = np.asarray(hv, np.float64)[exact][:, :, 0, :, 0]  # [k, d, bt]
-    rates = [stats.rate(table[:, d, 1] > 0.5 + HALF_TOL) for d in (1, 2)]
+    rates = [stats.rate(table[:, d, 1] > neutral + HALF_TOL) for d in (1, 2)]
     worst = min(rates, key=lambda r: r["lo"])
     ok: bool | None = all(r["lo"] > 0.5 for r in rates)
     if k < MIN_SUBPOPULATION or k < MIN_SUBPOPULATION_SHARE * n_seeds:
@@ -429,7 +442,7 @@ def claim7(seeds: pd.DataFrame, after: str = FINAL) -> Claim:
 
 def evaluate(seeds: pd.DataFrame, hv: np.ndarray, cpt_bt: np.ndarray, structure: np.ndarray,
              hv_visits: np.ndarray | None = None, control: pd.DataFrame | None = None,
-             after: str = FINAL) -> list[Claim]:
+             after: str = FINAL, hv_card: int = 2) -> list[Claim]:
     """Score claims 0-7 of SPEC §7 for one run.
 
     Args:
@@ -441,6 +454,8 @@ def evaluate(seeds: pd.DataFrame, hv: np.ndarray, cpt_bt: np.ndarray, structure:
         (``cpts.npz["hv_visits"]``); without it claim 3's implementation check is skipped.
       control: the no-fence control's rows (``control.parquet``) or None.
       after: ``"final"`` (the run's claims) or ``"first"`` (:func:`after_epochs`).
+      hv_card: K, the HV's cardinality (``em.hv_card``): ``hv`` is then ``P(HV != 0 | x_t)`` and
+        ``cpt_bt`` the binary view of ``output.stream.binary_bt``.
 
     Returns:
       eight :class:`Claim`, ids 0-7, each with ``after``.
@@ -449,7 +464,7 @@ def evaluate(seeds: pd.DataFrame, hv: np.ndarray, cpt_bt: np.ndarray, structure:
       ImplementationCheckError: claim 3's check (:func:`check_unvisited_cells`) fails.
     """
     return [claim0(control, after), claim1(seeds, after), claim2(structure, after),
-            claim3(hv, structure, hv_visits, after), claim4(cpt_bt, structure, after), claim5(seeds, after),
+            claim3(hv, structure, hv_visits, after, hv_card), claim4(cpt_bt, structure, after), claim5(seeds, after),
             claim6(seeds, after), claim7(seeds, after)]
 
 
@@ -461,7 +476,8 @@ def evaluate_run(path, after: str = FINAL) -> list[Claim]:
     cpts = np.load(path / "cpts.npz")
     control = pd.read_parquet(path / "control.parquet") if (path / "control.parquet").exists() else None
     visits = cpts["hv_visits"] if "hv_visits" in cpts else None
-    return evaluate(seeds, cpts["hv"], cpts["cpt_BT"], cpts["structure"], visits, control, after)
+    bt = cpts["cpt_BT_binary"] if "cpt_BT_binary" in cpts else cpts["cpt_BT"]  # em.hv_card > 2: stream.binary_bt
+    return evaluate(seeds, cpts["hv"], bt, cpts["structure"], visits, control, after, int(cpts["cpt_BT"].shape[-1]))
 
 
 def as_records(claims: list[Claim]) -> list[dict]:

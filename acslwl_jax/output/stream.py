@@ -41,6 +41,7 @@ from acslwl_jax.output import store, tables
 
 CPT_KEYS = ("hv", "cpt_D", "cpt_HA", "cpt_BT", "cpt_TVF", "structure", "detect_epoch", "seed", "hv_visits",
             "stop_epoch")
+CPT_KEYS_K = ("hv_values", "cpt_BT_binary")  # also written when em.hv_card > 2 (cpt_arrays)
 CPT_DIR = "cpts"
 SUMMARY_COLUMNS = ("seed", "epoch", "detected", "related_set", "hv_active", "reached", "bumps", "steps",
                    "right_share", "aside_share", "mean_forward", "mean_cs_D", "mean_cs_HA", "mean_cs_BT",
@@ -53,17 +54,53 @@ SUMMARY_COLUMNS = ("seed", "epoch", "detected", "related_set", "hv_active", "rea
 def cpt_arrays(batch) -> dict[str, np.ndarray]:
     """The arrays of ``cpts.npz`` of a :class:`~acslwl_jax.engine.experiment.BatchResult` (or chunk).
 
-    ``hv`` float[n, 5, 11, 2, 2]; ``cpt_X`` float[n, |X|, |X|, 5, 11, 2]; ``structure`` bool[n, 4]
-    (the final HV parents = children); ``detect_epoch`` int[n]; ``seed`` int[n] (global indices).
+    ``hv`` float[n, 5, 11, 2, 2], ``P(HV != 0 | x)`` (``P(HV = 1 | x)`` for the paper's binary HV);
+    ``cpt_X`` float[n, |X|, |X|, 5, 11, K]; ``structure`` bool[n, 4] (the final HV parents = children);
+    ``detect_epoch`` int[n]; ``seed`` int[n] (global indices). With ``em.hv_card = K > 2`` also
+    ``hv_values`` float[n, 5, 11, 2, 2, K - 1], ``P(HV = k | x)`` for k = 1..K-1.
     """
     final = batch.final
     structure = np.asarray(final.related) & np.asarray(final.hv_on)[:, None]
     n = structure.shape[0]
     cpts = [np.asarray(c) for c in final.model.cpts]
-    return {"hv": np.asarray(final.model.hv), "cpt_D": cpts[0], "cpt_HA": cpts[1], "cpt_BT": cpts[2],
-            "cpt_TVF": cpts[3], "structure": structure, "detect_epoch": np.asarray(final.detect_epoch),
-            "seed": np.arange(batch.seed_start, batch.seed_start + n), "hv_visits": np.asarray(final.em_visits),
-            "stop_epoch": np.asarray(final.stop_epoch)}
+    hv, binary = np.asarray(final.model.hv), cpts[0].shape[-1] == 2  # ddn.active_probability, host side
+    out = {"hv": hv if binary else hv.sum(axis=-1), "cpt_D": cpts[0], "cpt_HA": cpts[1],
+           "cpt_BT": cpts[2], "cpt_TVF": cpts[3], "structure": structure,
+           "detect_epoch": np.asarray(final.detect_epoch),
+           "seed": np.arange(batch.seed_start, batch.seed_start + n), "hv_visits": np.asarray(final.em_visits),
+           "stop_epoch": np.asarray(final.stop_epoch)}
+    if not binary:
+        out["hv_values"] = hv
+        out["cpt_BT_binary"] = binary_bt(cpts[2], hv, out["hv_visits"])
+    return out
+
+
+def binary_bt(cpt_bt: np.ndarray, hv_values: np.ndarray, visits: np.ndarray) -> np.ndarray:
+    """The BT table of an HV of cardinality K > 2 seen as a binary HV (inactive / active), the layout
+    the claims read (SPEC §7, claim 4; docs/model-choices.md, "An HV of cardinality 3").
+
+    Slice 0 is HV = 0; slice 1 mixes the non-zero values by their share of the fit's data,
+    ``m_k = sum_x n(x) P(HV=k | x) / sum_x n(x) P(HV != 0 | x)`` (``n`` the states the fit saw; equal
+    shares where that is 0): ``T_active = sum_k m_k T[..., k]``.
+
+    Args:
+      cpt_bt: float[n, 2, 2, 5, 11, K]; hv_values: float[n, 5, 11, 2, 2, K - 1]; visits: float[n, 5, 11, 2, 2].
+    Returns:
+      float[n, 2, 2, 5, 11, 2].
+    """
+    cpt_bt, hv_values = np.asarray(cpt_bt, np.float64), np.asarray(hv_values, np.float64)
+    n_x = np.asarray(visits, np.float64)[..., None]
+    used = (n_x * hv_values).sum(axis=(1, 2, 3, 4))  # [n, K - 1]
+    total = used.sum(axis=-1, keepdims=True)
+    share = np.where(total > 0, used / np.where(total > 0, total, 1.0), 1.0 / used.shape[-1])
+    active = np.einsum("n...k,nk->n...", cpt_bt[..., 1:], share)
+    return np.stack([cpt_bt[..., 0], active], axis=-1).astype(np.asarray(cpt_bt).dtype)
+
+
+def claims_bt(cpts: dict) -> np.ndarray:
+    """The BT table the claims read: ``cpt_BT`` for a binary HV, ``cpt_BT_binary`` (:func:`binary_bt`)
+    for an HV of cardinality K > 2."""
+    return cpts["cpt_BT_binary"] if "cpt_BT_binary" in cpts else cpts["cpt_BT"]
 
 
 def summary_arrays(cpts: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -76,7 +113,7 @@ def summary_arrays(cpts: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     which claim 4's medians read bit for bit).
     """
     hv = np.ascontiguousarray(cpts["hv"][:, :, 0:1, :, 0:1])
-    bt = np.asarray(cpts["cpt_BT"], np.float64).mean(axis=(-3, -2), keepdims=True)
+    bt = np.asarray(claims_bt(cpts), np.float64).mean(axis=(-3, -2), keepdims=True)
     return hv, bt, np.asarray(cpts["structure"], bool)
 
 
@@ -240,6 +277,7 @@ class StreamWriter:
         self.world = world
         self._hv_error: list[tuple[np.ndarray, np.ndarray]] = []
         self.n_seeds = 0
+        self.hv_card = 2  # the HV's cardinality (em.hv_card), read from the chunks' BT table
         self.closed = False
 
     def _append(self, name: str, df: pd.DataFrame, schema_name: str | None = None) -> None:
@@ -264,6 +302,7 @@ class StreamWriter:
         if chunk.traces is not None:
             self._append("steps", tables.steps_table(chunk))
         cpts = cpt_arrays(chunk)
+        self.hv_card = int(cpts["cpt_BT"].shape[-1])
         shard = self.dir / CPT_DIR / f"part-{self._part:06d}.npz"
         store.write_npz(shard, **cpts)
         self._part += 1
@@ -301,7 +340,8 @@ class StreamWriter:
         hv_error = None
         if self.world is not None:
             hv_error = tuple(np.concatenate([e[i] for e in self._hv_error]) for i in (0, 1))
-        return tables.summarise_run(seeds, hv, bt, structure, visits, control, world=self.world, hv_error=hv_error)
+        return tables.summarise_run(seeds, hv, bt, structure, visits, control, world=self.world, hv_error=hv_error,
+                                    hv_card=self.hv_card)
 
     def abort(self) -> None:
         """Close the open files after a failure (the caller discards the directory)."""

@@ -164,7 +164,7 @@ def steps_table(result, seed_offset: int | None = None) -> pd.DataFrame:
 
 def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarray,
                   structure: np.ndarray, hv_visits: np.ndarray | None = None,
-                  control: pd.DataFrame | None = None, world=None, hv_error=None) -> dict:
+                  control: pd.DataFrame | None = None, world=None, hv_error=None, hv_card: int = 2) -> dict:
     """The cross-seed summary the paper reports (SPEC §7), as measured.
 
     Args:
@@ -179,6 +179,8 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
       world: a model-world run's :class:`~acslwl_jax.output.recovery.WorldTruth` (None: the detour world).
       hv_error: with ``world``, the per-seed ``(learned, uninformed)`` HV-table errors
         (:func:`acslwl_jax.output.recovery.hv_table_error`), or None.
+      hv_card: K, the HV's cardinality (``em.hv_card``): with K > 2 ``final_hv`` is ``P(HV != 0 | x_t)``
+        and ``final_bt`` the binary view (``output.stream.binary_bt``) the claims read.
 
     Returns:
       a JSON-able dict; ``claims`` (SPEC §7 on the final model, :func:`acslwl_jax.output.claims.evaluate`),
@@ -264,7 +266,7 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
         return out
     for after_epoch, key in claims_lib.SUMMARY_KEYS.items():
         out[key] = claims_lib.as_records(claims_lib.evaluate(seeds, final_hv, final_bt, structure, hv_visits,
-                                                             control, after_epoch))
+                                                             control, after_epoch, hv_card))
     return out
 
 

@@ -261,8 +261,14 @@ def sample_transition(key: Array, truth: ddn_lib.DDN, x: Array, action: Array):
       ``(x_next int32[4], latent bool)``.
     """
     key_latent, key_obs = jax.random.split(key)
-    latent = jax.random.bernoulli(key_latent, ddn_lib.hv_probability(truth, x))
-    h = latent.astype(jnp.int32)
+    k_hv = ddn_lib.hv_card(truth)
+    if k_hv == 2:
+        latent = jax.random.bernoulli(key_latent, ddn_lib.hv_probability(truth, x))
+        h = latent.astype(jnp.int32)
+    else:  # an HV of cardinality K > 2 (em.hv_card): L ~ Categorical(P(L = . | x)), latent = L != 0
+        weights = jnp.stack(ddn_lib.hv_weights(ddn_lib.hv_probability(truth, x), k_hv))
+        h = jax.random.categorical(key_latent, jnp.log(jnp.maximum(weights, 0.0))).astype(jnp.int32)
+        latent = h > 0
     x_next = []
     for k, t in enumerate(truth.cpts):
         col = t[:, x[k], action[0], action[1], h]
