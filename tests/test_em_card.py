@@ -1,11 +1,10 @@
 """An HV of cardinality 3 (``em.hv_card``, issue 24): the DDN layout, the K-valued hard EM against NumPy
 counts and an independent NumPy loop, and a small run of the engine."""
 
-import numpy as np
-import pytest
-
 import jax
 import jax.numpy as jnp
+import numpy as np
+import pytest
 
 from acslwl_jax.config import ConfigError, load_config
 from acslwl_jax.model import ddn, em, em_card
@@ -118,7 +117,7 @@ def test_fit_equals_an_independent_numpy_loop():
     for _ in range(100):
         z = np.where(valid, np.argmax(_np_scores(hv, cpts, data, np.asarray(BT_D)), axis=1), 0)
         hv_new, cpts_new = _np_m_step(data, w, z, np.asarray(BT_D), 1.0)
-        change = max(np.abs(hv_new - hv).max(), *(np.abs(a - b).max() for a, b in zip(cpts_new, cpts)))
+        change = max(np.abs(hv_new - hv).max(), *(np.abs(a - b).max() for a, b in zip(cpts_new, cpts, strict=True)))
         hv, cpts, iterations = hv_new, cpts_new, iterations + 1
         if change <= 1e-6:
             break
@@ -160,7 +159,7 @@ def test_k3_model_with_an_unused_value_predicts_as_the_binary_model():
     np.testing.assert_array_equal(np.asarray(p2.action), np.asarray(p3.action))
     np.testing.assert_allclose(np.asarray(p2.meu), np.asarray(p3.meu), atol=1e-5)
     x, act = jnp.array([2, 4, 1, 0]), jnp.array([3, 7])
-    for a, b in zip(ddn.predictive(m2, x, act), ddn.predictive(m3, x, act)):
+    for a, b in zip(ddn.predictive(m2, x, act), ddn.predictive(m3, x, act), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
     np.testing.assert_allclose(np.asarray(ddn.predictive_joint(m2, x, act)),
                                np.asarray(ddn.predictive_joint(m3, x, act)), atol=1e-6)
@@ -170,7 +169,7 @@ def test_k3_model_with_an_unused_value_predicts_as_the_binary_model():
 def test_with_hv_card_and_the_checks():
     assert ddn.with_hv_card(PRIOR2, 2) is PRIOR2
     assert ddn.hv_card(PRIOR3) == K and PRIOR3.hv.shape == OBS_CARDS + (K - 1,)
-    for t2, t3 in zip(PRIOR2.cpts, PRIOR3.cpts):
+    for t2, t3 in zip(PRIOR2.cpts, PRIOR3.cpts, strict=True):
         np.testing.assert_array_equal(np.asarray(t3), np.repeat(np.asarray(t2[..., :1]), K, axis=-1))
     with pytest.raises(ValueError, match="em.hv_card"):
         ddn.with_hv_card(PRIOR2, 4)

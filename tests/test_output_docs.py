@@ -98,8 +98,9 @@ def test_every_aggregate_column_is_documented(tmp_path):
 
 def test_every_cpt_array_is_documented_with_its_axes():
     from acslwl_jax import api
+    from acslwl_jax.output import stream
 
-    assert set(schema.CPT_DOCS) == set(api.CPT_KEYS)
+    assert set(schema.CPT_DOCS) == set(api.CPT_KEYS) | set(stream.CPT_KEYS_K)
     text = schema.render_outputs_doc()
     assert "| `hv` | (seed, D, HA, BT, TVF) |" in text
     assert "| `cpt_BT` | (seed, BT_next, BT, SF, SA, HV) |" in text

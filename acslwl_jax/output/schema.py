@@ -158,7 +158,7 @@ TABLES = {"seeds": SEED_COLUMN_DOCS, "steps": STEP_COLUMN_DOCS}
 _OBS_DIMS = tuple(OBS_NAMES)
 CPT_DOCS: dict[str, tuple[tuple[str, ...], str]] = {
     "hv": (("seed", *_OBS_DIMS), "final P(HV_t = 1 | D_t, HA_t, BT_t, TVF_t) per seed (constant along the axes "
-           "that are not HV parents; all 0 without HV)"),
+           "that are not HV parents; all 0 without HV); with em.hv_card=3, P(HV_t != 0 | ...)"),
     **{f"cpt_{v}": (("seed", f"{v}_next", v, "SF", "SA", "HV"),
                     f"final T_{v}[{v}', {v}, SF, SA, HV] = P({v}_t+1 = {v}' | {v}_t, SF, SA, HV) per seed "
                     "(column-stochastic: sums to 1 over the {v}_next axis)".replace("{v}", v))
@@ -169,6 +169,12 @@ CPT_DOCS: dict[str, tuple[tuple[str, ...], str]] = {
     "stop_epoch": (("seed",), "the epoch at whose end the seed stopped learning; -1 when it never stopped"),
     "seed": (("seed",), "global seed index of each row"),
     "hv_visits": (("seed", *_OBS_DIMS), "transitions per state x_t in the data of the seed's last fit"),
+    # em.hv_card = 3 only (output.stream.CPT_KEYS_K)
+    "hv_values": (("seed", *_OBS_DIMS, "HV_value"), "em.hv_card=3 only: final P(HV_t = k | D_t, HA_t, BT_t, TVF_t) "
+                  "for k = 1, 2 (axis HV_value) per seed"),
+    "cpt_BT_binary": (("seed", "BT_next", "BT", "SF", "SA", "HV"), "em.hv_card=3 only: the BT table as a binary "
+                      "HV (inactive, active) that the claims read: slice 1 mixes the values 1, 2 by their share of "
+                      "the fit's data (output.stream.binary_bt)"),
 }
 
 # summary.json, key by key (nested keys joined by "."). Rates are {rate, lo, hi, k, n} (Wilson 95 %);
