@@ -50,10 +50,10 @@ STREAM_SEED_BYTES = 200
 FLOAT_BYTES = {"float32": 4, "float64": 8}
 
 
-def ddn_bytes(precision: str = "float32") -> int:
-    """Bytes of one DDN: P(HV | D, HA) and the four CPTs ``T_X[x', x, sf, sa, h]``."""
+def ddn_bytes(precision: str = "float32", hv_card: int = N_HV) -> int:
+    """Bytes of one DDN: P(HV | D, HA) and the four CPTs ``T_X[x', x, sf, sa, h]`` (h: ``em.hv_card`` values)."""
     n_a = N_SF * N_SA
-    entries = N_D * N_HA * N_HV * 2 + sum(c * c * n_a * N_HV for c in (N_D, N_HA, N_BT, N_TVF))
+    entries = N_D * N_HA * hv_card * 2 + sum(c * c * n_a * hv_card for c in (N_D, N_HA, N_BT, N_TVF))
     return entries * FLOAT_BYTES[precision]
 
 
@@ -73,7 +73,7 @@ def memory_model(cfg: Config, streamed: bool | None = None) -> tuple[int, int, i
     ex = cfg.experiment
     streamed = ex.chunk_size > 0 if streamed is None else streamed
     scale = FLOAT_BYTES[ex.precision] / 4
-    ddn = ddn_bytes(ex.precision)
+    ddn = ddn_bytes(ex.precision, cfg.em.hv_card)
     steps = ex.t_max * (1 + (ex.max_epochs if cfg.em.data == "cumulative" else 1))
     device = int(DEVICE_DDNS * ddn + STEP_BYTES * scale * steps)
     if streamed:

@@ -2,9 +2,9 @@
 
 Compares every column of ``seeds.parquet``, ``steps.parquet`` and ``control.parquet`` (whichever
 exist; ``pandas.Series.equals``, so NaN equals NaN and dtypes must match), every array of
-``cpts.npz`` (``np.array_equal``) and ``summary.json`` as a whole. Prints one line per difference
-and exits 1 if there is any, 0 if the runs are the same. Used to check that an engine change moved
-no number (docs/model-choices.md, "Determinism")::
+``cpts.npz`` or of a streamed run's ``cpts/`` shards (``np.array_equal``) and ``summary.json`` as a
+whole. Prints one line per difference and exits 1 if there is any, 0 if the runs are the same. Used
+to check that an engine change moved no number (docs/model-choices.md, "Determinism")::
 
     (cd OLD && acslwl-run experiment.n_seeds=256 output.dir=/tmp/a)
     (cd NEW && acslwl-run experiment.n_seeds=256 output.dir=/tmp/b)
@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from acslwl_jax.output import stream
 
 TABLES = ("seeds.parquet", "steps.parquet", "control.parquet")
 
@@ -39,11 +41,12 @@ def differences(a: Path, b: Path) -> list[str]:
             out.append(f"{name}: columns or row counts differ ({ta.shape} vs {tb.shape})")
             continue
         out += [f"{name}: column {c} differs" for c in ta.columns if not ta[c].equals(tb[c])]
-    ca, cb = np.load(a / "cpts.npz"), np.load(b / "cpts.npz")
-    if sorted(ca.files) != sorted(cb.files):
-        out.append("cpts.npz: the arrays differ in name")
+    # cpts.npz, or a streamed run's cpts/part-*.npz shards (read in global seed order)
+    ca, cb = stream.read_cpts(a), stream.read_cpts(b)
+    if sorted(ca) != sorted(cb):
+        out.append("cpts: the arrays differ in name")
     else:
-        out += [f"cpts.npz: {k} differs" for k in ca.files if not np.array_equal(ca[k], cb[k])]
+        out += [f"cpts: {k} differs" for k in ca if not np.array_equal(ca[k], cb[k])]
     sa, sb = (json.loads((d / "summary.json").read_text()) for d in (a, b))
     if sa != sb:
         keys = sorted(k for k in set(sa) | set(sb) if sa.get(k) != sb.get(k))

@@ -41,4 +41,21 @@ def test_same_runs_pass_and_one_ulp_fails(tmp_path):
     diff = _same_run(a, c)
     assert diff.returncode == 1 and "seeds.parquet: column rate differs" in diff.stdout, diff.stdout
     diff = _same_run(a, d)
-    assert diff.returncode == 1 and "cpts.npz: cpt_D differs" in diff.stdout, diff.stdout
+    assert diff.returncode == 1 and "cpts: cpt_D differs" in diff.stdout, diff.stdout
+
+
+def test_a_streamed_run_is_compared_by_its_shards(tmp_path):
+    """A run written in chunks keeps its CPTs in cpts/part-*.npz: read in global seed order, they compare
+    equal to the same arrays in one cpts.npz, and one changed entry is named."""
+    cpt = np.linspace(0, 1, 12, dtype=np.float32).reshape(3, 4)
+    a = _run_dir(tmp_path / "a", 0.25, cpt)
+    b = _run_dir(tmp_path / "b", 0.25, cpt)
+    (b / "cpts.npz").unlink()
+    (b / "cpts").mkdir()
+    np.savez(b / "cpts" / "part-000001.npz", cpt_D=cpt[2:], seed=np.array([2]))
+    np.savez(b / "cpts" / "part-000000.npz", cpt_D=cpt[:2], seed=np.array([0, 1]))
+    np.savez(a / "cpts.npz", cpt_D=cpt, seed=np.arange(3))
+    assert _same_run(a, b).returncode == 0
+    np.savez(b / "cpts" / "part-000001.npz", cpt_D=cpt[2:] + 1.0, seed=np.array([2]))
+    diff = _same_run(a, b)
+    assert diff.returncode == 1 and "cpts: cpt_D differs" in diff.stdout

@@ -408,7 +408,7 @@ def read_cpts(run_dir: os.PathLike, keys: Sequence[str] | None = None,
             for k in (keys or z.files):
                 if k in z.files or k == "seed":
                     parts.setdefault(k, []).append((seed if k == "seed" else z[k])[sel])
-            if keys is not None and "seed" not in keys:
+            if "seed" not in (z.files if keys is None else keys):  # asked for, or written before it existed
                 parts.setdefault("seed", []).append(seed[sel])
     out = {k: np.concatenate(v) for k, v in parts.items()}
     order = np.argsort(out["seed"], kind="stable")
