@@ -22,7 +22,6 @@ each value lives in the learned ``P(HV = k | BT_t, D_t)`` of the {D, BT} seeds.
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 
 import numpy as np
@@ -125,21 +124,12 @@ def section(df, where: dict, n_seeds: int, diffs: list[str] = ()) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seeds", type=int, default=1024)
-    parser.add_argument("--out", type=pathlib.Path, default=RUNS)
-    parser.add_argument("--doc", type=pathlib.Path, default=DOC)
-    parser.add_argument("--render-only", action="store_true")
-    args = parser.parse_args(argv)
+    args = report.section_parser(__doc__, RUNS, DOC).parse_args(argv)
     if not args.render_only:
         for name, overrides in points(args.seeds).items():
             report.ensure_run(args.out / name, overrides, log=print)
     df, where = table(args.out, args.seeds)
-    assets = args.doc.parent / "testbed"
-    assets.mkdir(parents=True, exist_ok=True)
-    df.to_csv(assets / "hv_card.csv", index=False)
-    report.write_blocks(args.doc, {"hv_card": section(df, where, args.seeds, differences(args.out))})
-    print(f"wrote {args.doc}")
+    report.publish_section(args.doc, "hv_card", df, section(df, where, args.seeds, differences(args.out)))
     return 0
 
 

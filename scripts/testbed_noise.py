@@ -19,7 +19,6 @@ the numbers to ``docs/testbed/noise.csv`` and the figure ``docs/testbed/noise.pn
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 
 from acslwl_jax.output import report
@@ -126,22 +125,14 @@ def section(df, n_seeds: int) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seeds", type=int, default=1024)
-    parser.add_argument("--out", type=pathlib.Path, default=RUNS)
-    parser.add_argument("--doc", type=pathlib.Path, default=DOC)
-    parser.add_argument("--render-only", action="store_true")
-    args = parser.parse_args(argv)
+    args = report.section_parser(__doc__, RUNS, DOC).parse_args(argv)
     if not args.render_only:
         for p in points(args.seeds):
             report.ensure_run(args.out / p["name"], p["overrides"], log=print)
     df = table(args.out, args.seeds)
-    assets = args.doc.parent / "testbed"
-    assets.mkdir(parents=True, exist_ok=True)
-    df.to_csv(assets / "noise.csv", index=False)
-    figure(df, assets / "noise.png")
-    report.write_blocks(args.doc, {"noise": section(df, args.seeds)})
-    print(f"wrote {args.doc}")
+    (args.doc.parent / "testbed").mkdir(parents=True, exist_ok=True)
+    figure(df, args.doc.parent / "testbed" / "noise.png")
+    report.publish_section(args.doc, "noise", df, section(df, args.seeds))
     return 0
 
 

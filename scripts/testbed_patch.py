@@ -23,7 +23,6 @@ so "two HVs" is 0 by construction; what is measured is which cause the one HV is
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 
 from acslwl_jax.output import report, stats
@@ -102,21 +101,12 @@ def section(df, n_seeds: int) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seeds", type=int, default=1024)
-    parser.add_argument("--out", type=pathlib.Path, default=RUNS)
-    parser.add_argument("--doc", type=pathlib.Path, default=DOC)
-    parser.add_argument("--render-only", action="store_true")
-    args = parser.parse_args(argv)
+    args = report.section_parser(__doc__, RUNS, DOC).parse_args(argv)
     if not args.render_only:
         for name, overrides in points(args.seeds).items():
             report.ensure_run(args.out / name, overrides, log=print)
     df = table(args.out, args.seeds)
-    assets = args.doc.parent / "testbed"
-    assets.mkdir(parents=True, exist_ok=True)
-    df.to_csv(assets / "patch.csv", index=False)
-    report.write_blocks(args.doc, {"patch": section(df, args.seeds)})
-    print(f"wrote {args.doc}")
+    report.publish_section(args.doc, "patch", df, section(df, args.seeds))
     return 0
 
 

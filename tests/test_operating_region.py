@@ -4,6 +4,7 @@ import importlib.util
 import pathlib
 import re
 
+import numpy as np
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -116,3 +117,25 @@ def test_testbed_patch_section_compares_each_patch_run_with_the_fence_run():
     assert "acslwl-run a" in text and "acslwl-run b" in text and "_nf_k" not in text
     line = next(ln for ln in text.splitlines() if ln.startswith("- `fence_patch` - `fence`"))
     assert "no-fence detection -60.0 pp" in line and "{D, BT} +0.0 pp" in line and "7 of 100 seeds" in line
+
+
+def test_testbed_card_shares_and_the_value_table():
+    """scripts/testbed_card.py: each value's share of a fit's active mass, and the section's tables."""
+    import pandas as pd
+
+    mod = _load("testbed_card")
+    hv_values = np.zeros((3, 5, 11, 2, 2, 2))
+    visits = np.zeros((3, 5, 11, 2, 2))
+    hv_values[0, 1, :, 1, :, 1] = 0.9  # seed 0: value 2 only, at the visited (D=1, BT=1)
+    visits[0, 1, 0, 1, 0] = 5.0
+    hv_values[1, ..., 0], hv_values[1, ..., 1] = 0.3, 0.1  # seed 1: value 1 three times value 2
+    visits[1, 2, 3, 0, 1] = 2.0
+    shares = mod.value_shares({"hv_values": hv_values, "hv_visits": visits})  # seed 2: nothing visited
+    np.testing.assert_allclose(shares[:2], [[0.0, 1.0], [0.75, 0.25]])
+    assert np.all(np.isnan(shares[2]))
+    df = pd.DataFrame([{"run": "fence3", "HV values": 3, "seeds": 3, "command": "acslwl-run x"}])
+    mean = np.full((5, 2, 2), 1.0 / 3.0)
+    mean[1, 1, 1] = 0.9
+    text = mod.section(df, {"fence3": (mean, 2)}, 3, ["- `fence3` - `fence2`, bumps, epoch 9: +1.00"])
+    assert "acslwl-run x" in text and "over its 2 {D, BT} seeds" in text
+    assert "| 2 | 1 | 0.333 | 0.900 | 0.333 | 0.333 | 0.333 |" in text and "bumps, epoch 9: +1.00" in text

@@ -177,6 +177,32 @@ def write_blocks(doc: os.PathLike, blocks: Mapping[str, str], title: str = "") -
     return doc
 
 
+def section_parser(description: str, runs: os.PathLike, doc: os.PathLike, seeds: int = 1024):
+    """The command line of a script that writes one generated section of a doc from its runs:
+    ``--seeds`` (per run), ``--out`` (the runs' directory), ``--doc`` and ``--render-only`` (read the
+    runs, run none). An ``argparse.ArgumentParser``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, default=seeds)
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path(runs))
+    parser.add_argument("--doc", type=pathlib.Path, default=pathlib.Path(doc))
+    parser.add_argument("--render-only", action="store_true")
+    return parser
+
+
+def publish_section(doc: os.PathLike, name: str, df: pd.DataFrame, text: str, assets: str = "testbed") -> pathlib.Path:
+    """Write a generated section: ``df`` as ``<doc's folder>/<assets>/<name>.csv`` and ``text`` as the
+    doc's block ``name`` (:func:`write_blocks`); prints and returns the doc's path."""
+    doc = pathlib.Path(doc)
+    folder = doc.parent / assets
+    folder.mkdir(parents=True, exist_ok=True)
+    df.to_csv(folder / f"{name}.csv", index=False)
+    write_blocks(doc, {name: text})
+    print(f"wrote {doc}")
+    return doc
+
+
 # ----------------------------------------------------------------------------------------------
 # Formatting
 
