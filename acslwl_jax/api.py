@@ -240,7 +240,8 @@ class RunResult:
         """One array of :attr:`cpts` as an ``xarray.DataArray`` with named axes (``cpt("hv")`` has dims
         ``(seed, D, HA, BT, TVF)``, ``cpt("cpt_BT")`` ``(seed, BT_next, BT, SF, SA, HV)``; every name and
         meaning: :data:`acslwl_jax.output.schema.CPT_DOCS`, docs/outputs.md). Coordinates: ``seed`` the
-        global seed indices, ``variable`` the observation names, other axes their category indices.
+        global seed indices, ``variable`` the observation names, ``HV_value`` the values k = 1..K-1
+        (``hv_values``, ``em.hv_card=3``), other axes their category indices.
 
         Raises:
           KeyError: ``name`` is not an array of the run (the message lists them).
@@ -264,7 +265,8 @@ class RunResult:
         if "seed" in self.cpts and len(self.cpts["seed"]) == values.shape[0]:
             coords["seed"] = np.asarray(self.cpts["seed"])
         for axis, dim in enumerate(dims[1:], start=1):
-            coords[dim] = list(OBS_NAMES) if dim == "variable" else np.arange(values.shape[axis])
+            start = 1 if dim == "HV_value" else 0  # hv_values holds P(HV = k) for k = 1..K-1
+            coords[dim] = list(OBS_NAMES) if dim == "variable" else np.arange(start, start + values.shape[axis])
         return xr.DataArray(values, dims=dims, coords=coords, name=name, attrs={"description": desc})
 
 

@@ -219,3 +219,6 @@ def test_a_small_run_with_three_values():
     assert np.all(c["hv"] <= 1.0 + 1e-6) and np.all(c["hv"] >= 0.0)
     assert len(r.summary["claims"]) == 8
     assert r.steps["hv_prob"].between(0.0, 1.0 + 1e-6).all()
+    da = r.cpt("hv_values")
+    assert da.dims[-1] == "HV_value" and list(da.coords["HV_value"].values) == [1, 2]
+    np.testing.assert_array_equal(da.sel(HV_value=2).values, c["hv_values"][..., 1])
