@@ -123,12 +123,39 @@ def section(df, where: dict, n_seeds: int, diffs: list[str] = ()) -> str:
     return "\n".join(lines) + "\n"
 
 
+def figure(where: dict, out: pathlib.Path) -> pathlib.Path | None:
+    """Heat maps of the learned P(HV = k | BT_t, D_t), mean over each K = 3 run's {D, BT} seeds: one row
+    of panels per run, one panel per value k."""
+    from acslwl_jax.output import plots
+
+    if not where:
+        return None
+    fig = plots.figure(7.2, 1.9 * len(where) + 0.6)
+    axes = fig.subplots(len(where), 2, squeeze=False)
+    for row, (name, (mean, k)) in zip(axes, where.items(), strict=True):
+        for ax, value in zip(row, range(mean.shape[-1]), strict=True):
+            im = ax.imshow(mean[..., value].T, vmin=0.0, vmax=1.0, cmap="viridis", origin="lower", aspect="auto")
+            ax.set_xticks(range(mean.shape[0]))
+            ax.set_yticks([0, 1])
+            ax.set_xlabel("D_t")
+            ax.set_ylabel("BT_t")
+            ax.set_title(f"{name}: P(HV = {value + 1} | BT_t, D_t), {k} seeds", fontsize=8)
+            for d in range(mean.shape[0]):
+                for bt in range(2):
+                    ax.text(d, bt, f"{mean[d, bt, value]:.2f}", ha="center", va="center", fontsize=7,
+                            color="white" if mean[d, bt, value] < 0.6 else "black")
+    fig.colorbar(im, ax=axes, shrink=0.8)
+    return plots.save_png(fig, out)
+
+
 def main(argv=None) -> int:
     args = report.section_parser(__doc__, RUNS, DOC).parse_args(argv)
     if not args.render_only:
         for name, overrides in points(args.seeds).items():
             report.ensure_run(args.out / name, overrides, log=print)
     df, where = table(args.out, args.seeds)
+    (args.doc.parent / "testbed").mkdir(parents=True, exist_ok=True)
+    figure(where, args.doc.parent / "testbed" / "hv_card.png")
     report.publish_section(args.doc, "hv_card", df, section(df, where, args.seeds, differences(args.out)))
     return 0
 
