@@ -156,7 +156,8 @@ def main(argv=None) -> int:
     df, where = table(args.out, args.seeds)
     (args.doc.parent / "testbed").mkdir(parents=True, exist_ok=True)
     figure(where, args.doc.parent / "testbed" / "hv_card.png")
-    report.publish_section(args.doc, "hv_card", df, section(df, where, args.seeds, differences(args.out)))
+    text = section(df, where, args.seeds, differences(args.out))
+    print("wrote", report.publish_section(args.doc, "hv_card", df, text))
     return 0
 
 

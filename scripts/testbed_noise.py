@@ -132,7 +132,7 @@ def main(argv=None) -> int:
     df = table(args.out, args.seeds)
     (args.doc.parent / "testbed").mkdir(parents=True, exist_ok=True)
     figure(df, args.doc.parent / "testbed" / "noise.png")
-    report.publish_section(args.doc, "noise", df, section(df, args.seeds))
+    print("wrote", report.publish_section(args.doc, "noise", df, section(df, args.seeds)))
     return 0
 
 

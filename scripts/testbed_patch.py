@@ -106,7 +106,7 @@ def main(argv=None) -> int:
         for name, overrides in points(args.seeds).items():
             report.ensure_run(args.out / name, overrides, log=print)
     df = table(args.out, args.seeds)
-    report.publish_section(args.doc, "patch", df, section(df, args.seeds))
+    print("wrote", report.publish_section(args.doc, "patch", df, section(df, args.seeds)))
     return 0
 
 

@@ -193,14 +193,12 @@ def section_parser(description: str, runs: os.PathLike, doc: os.PathLike, seeds:
 
 def publish_section(doc: os.PathLike, name: str, df: pd.DataFrame, text: str, assets: str = "testbed") -> pathlib.Path:
     """Write a generated section: ``df`` as ``<doc's folder>/<assets>/<name>.csv`` and ``text`` as the
-    doc's block ``name`` (:func:`write_blocks`); prints and returns the doc's path."""
+    doc's block ``name`` (:func:`write_blocks`); returns the doc's path."""
     doc = pathlib.Path(doc)
     folder = doc.parent / assets
     folder.mkdir(parents=True, exist_ok=True)
     df.to_csv(folder / f"{name}.csv", index=False)
-    write_blocks(doc, {name: text})
-    print(f"wrote {doc}")
-    return doc
+    return write_blocks(doc, {name: text})
 
 
 # ----------------------------------------------------------------------------------------------
