@@ -218,6 +218,8 @@ def test_a_small_run_with_three_values():
             assert np.all(np.isfinite(v))
     assert np.all(c["hv"] <= 1.0 + 1e-6) and np.all(c["hv"] >= 0.0)
     assert len(r.summary["claims"]) == 8
+    c3 = next(c for c in r.summary["claims"] if c["id"] == 3)
+    assert "P(HV!=0" in c3["name"] and "2/3" in c3["name"]  # what it tests with three values, not "> 0.5"
     assert r.steps["hv_prob"].between(0.0, 1.0 + 1e-6).all()
     da = r.cpt("hv_values")
     assert da.dims[-1] == "HV_value" and list(da.coords["HV_value"].values) == [1, 2]

@@ -152,11 +152,11 @@ def decide(ok: bool | None, lo, hi, n: int) -> tuple[str, str]:
 
 
 def _claim(cid: int, ok: bool | None, statistic=None, lo=None, hi=None, n: int = 0, measure: str = "",
-           after: str = FINAL) -> Claim:
+           after: str = FINAL, name: str | None = None) -> Claim:
     verdict, why = decide(ok, lo, hi, int(n))
     if why:
         measure = f"{measure}; undetermined: {why}" if measure else f"undetermined: {why}"
-    return Claim(cid, NAMES[cid], verdict, _num(statistic), _num(lo), _num(hi), int(n), measure, after)
+    return Claim(cid, name or NAMES[cid], verdict, _num(statistic), _num(lo), _num(hi), int(n), measure, after)
 
 
 def _rate_claim(cid: int, mask, test, measure: str, after: str = FINAL) -> Claim:
@@ -323,6 +323,8 @@ def claim3(hv: np.ndarray, structure: np.ndarray, hv_visits: np.ndarray | None =
     exact = _exact_bt_d(structure)
     n_seeds, k = len(exact), int(exact.sum())
     neutral = neutral_activity(hv_card)
+    name = None if hv_card == 2 else (f"P(HV!=0 | BT=1, D=d) > {hv_card - 1}/{hv_card} for d = 1, 2 among the "
+                                      f"{{BT, D}} seeds ({hv_card} HV values)")
     measure = "share of {D, BT} seeds with P(HV=1|BT=1,D=d) > 0.5, the smaller of d = 1, 2 (Wilson 95 %)"
     if hv_card != 2:
         measure = (f"share of {{D, BT}} seeds with P(HV!=0|BT=1,D=d) > {neutral:.4g} (the uniform prior of "
@@ -331,7 +333,7 @@ def claim3(hv: np.ndarray, structure: np.ndarray, hv_visits: np.ndarray | None =
         measure += "; final CPTs (only the final model's are kept)"
     check_unvisited_cells(hv, structure, hv_visits, hv_card)
     if k == 0:
-        return _claim(3, None, measure=measure + "; no seed with structure {D, BT}", after=after)
+        return _claim(3, None, measure=measure + "; no seed with structure {D, BT}", after=after, name=name)
     table = np.asarray(hv, np.float64)[exact][:, :, 0, :, 0]  # [k, d, bt]
     rates = [stats.rate(table[:, d, 1] > neutral + HALF_TOL) for d in (1, 2)]
     worst = min(rates, key=lambda r: r["lo"])
@@ -340,7 +342,7 @@ def claim3(hv: np.ndarray, structure: np.ndarray, hv_visits: np.ndarray | None =
         ok = None
         measure += (f"; undetermined: {k} of {n_seeds} seeds have {{D, BT}} (needs >= {MIN_SUBPOPULATION} "
                     f"and >= {100 * MIN_SUBPOPULATION_SHARE:g} % of the seeds)")
-    return _claim(3, ok, worst["rate"], worst["lo"], worst["hi"], worst["n"], measure, after)
+    return _claim(3, ok, worst["rate"], worst["lo"], worst["hi"], worst["n"], measure, after, name)
 
 
 def marginal_bt_table(cpt_bt: np.ndarray) -> np.ndarray:
