@@ -349,7 +349,9 @@ def initial_ddn(cfg: Config, progress: Any = None):
     from acslwl_jax.model import ddn as ddn_lib
 
     kind = cfg.agent.initial_ddn
-    k = cfg.em.hv_card  # the HV's cardinality (em.hv_card): 2 leaves every prior as it is
+    # The HV's slots: em.hv_card values (2 leaves every prior as it is), or with em.max_hidden = 2 the
+    # joint layout of two binary HVs (ddn.TWO_HV_CARD).
+    k = cfg.em.hv_card if cfg.em.max_hidden == 1 else ddn_lib.TWO_HV_CARD
     if kind == "paper":
         return ddn_lib.with_hv_card(params.paper_prior(cfg), k), None, None
     if kind == "file":
@@ -474,7 +476,7 @@ def _run(cfg: Config, overrides: list[str], progress: Any, stream_dir: pathlib.P
 
             hv_error = recovery.hv_table_error(cpts["hv"], cpts["hv_visits"], world.hv)
         summary = tables.summarise_run(seeds, cpts["hv"], stream.claims_bt(cpts), structure, cpts["hv_visits"], control,
-                                       world=world, hv_error=hv_error, hv_card=int(cpts["cpt_BT"].shape[-1]))
+                                       world=world, hv_error=hv_error, hv_card=stream.claims_hv_card(cpts))
     else:
         from acslwl_jax.output import stream
 
@@ -571,7 +573,7 @@ def write_files(result: RunResult, directory: os.PathLike) -> None:
     if seeds is not None:
         store.write_parquet(seeds, out / "seeds.parquet", table="seeds")
         store.write_parquet(steps, out / "steps.parquet", table="steps")
-        keys = (*CPT_KEYS, *stream.CPT_KEYS_K)  # the second: em.hv_card > 2 only
+        keys = (*CPT_KEYS, *stream.CPT_KEYS_K, *stream.CPT_KEYS_TWO)  # em.hv_card > 2 / em.max_hidden = 2 only
         store.write_npz(out / "cpts.npz", **{k: result.cpts[k] for k in keys if k in result.cpts})
         if result.control is not None:
             store.write_parquet(result.control, out / "control.parquet", table="seeds")

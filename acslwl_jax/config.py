@@ -159,6 +159,7 @@ class EMConfig:
     tie_lr: float = 1.0  # shared/hierarchical: L-BFGS step size along its direction (1 = the quasi-Newton step)
     refit_every: int = 0  # refit EM and rebuild the policy every K steps of an epoch with the HV (0: once per epoch)
     hv_card: int = 2  # cardinality of the hidden variable: 2 (the paper) | 3 (issue 24; em.method=hard, em.tying=none)
+    max_hidden: int = 1  # hidden variables the agent may add: 1 (the paper) | 2 (issue 24; em.method=hard)
 
 
 @dataclass
@@ -433,6 +434,13 @@ def _validate(cfg: Config) -> None:
     _check(em.hv_card == 2 or (em.method == "hard" and em.tying == "none" and em.data != "posterior"),
            "em.hv_card", em.hv_card,
            "3 needs em.method=hard, em.tying=none and em.data=epoch or cumulative (the K-valued EM builds these)")
+    _check(isinstance(em.max_hidden, int) and not isinstance(em.max_hidden, bool) and em.max_hidden in (1, 2),
+           "em.max_hidden", em.max_hidden, "must be 1 (the paper's one HV) or 2")
+    _check(em.max_hidden == 1 or (em.hv_card == 2 and em.method == "hard" and em.tying == "none"
+                                  and em.data != "posterior"),
+           "em.max_hidden", em.max_hidden,
+           "2 needs em.hv_card=2, em.method=hard, em.tying=none and em.data=epoch or cumulative "
+           "(the two-HV EM builds these)")
     _check(isinstance(em.refit_every, int) and not isinstance(em.refit_every, bool) and 0 <= em.refit_every <= 100_000,
            "em.refit_every", em.refit_every, "must be an integer in [0, 100000] (0: once per epoch)")
 

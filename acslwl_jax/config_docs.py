@@ -167,6 +167,8 @@ ALLOWED: dict[str, Allowed] = {
                               good=(0, 25, 100_000)),
     "em.hv_card": Allowed("2 or 3 (3 needs em.method=hard, em.tying=none, em.data=epoch or cumulative)",
                           bad=(1, 4, 2.5), good=(2, 3)),
+    "em.max_hidden": Allowed("1 or 2 (2 needs em.hv_card=2, em.method=hard, em.tying=none, em.data=epoch or "
+                             "cumulative)", bad=(0, 3, 1.5), good=(1, 2)),
     # experiment
     "experiment.name": Allowed("a plain directory name: 1 to 100 letters, digits and `. _ - + = ,`, not "
                                "starting with `.` (no `/`, no `..`: it names the output directories)",

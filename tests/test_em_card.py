@@ -172,7 +172,8 @@ def test_with_hv_card_and_the_checks():
     for t2, t3 in zip(PRIOR2.cpts, PRIOR3.cpts, strict=True):
         np.testing.assert_array_equal(np.asarray(t3), np.repeat(np.asarray(t2[..., :1]), K, axis=-1))
     with pytest.raises(ValueError, match="em.hv_card"):
-        ddn.with_hv_card(PRIOR2, 4)
+        ddn.with_hv_card(PRIOR2, 5)
+    assert ddn.hv_card(ddn.with_hv_card(PRIOR2, ddn.TWO_HV_CARD)) == 4  # the slots of two binary HVs
     bad = PRIOR3._replace(hv=jnp.full(OBS_CARDS + (2,), 0.6))
     with pytest.raises(ValueError, match="sums to more than 1"):
         ddn.check_ddn(bad)

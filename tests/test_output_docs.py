@@ -100,7 +100,7 @@ def test_every_cpt_array_is_documented_with_its_axes():
     from acslwl_jax import api
     from acslwl_jax.output import stream
 
-    assert set(schema.CPT_DOCS) == set(api.CPT_KEYS) | set(stream.CPT_KEYS_K)
+    assert set(schema.CPT_DOCS) == set(api.CPT_KEYS) | set(stream.CPT_KEYS_K) | set(stream.CPT_KEYS_TWO)
     text = schema.render_outputs_doc()
     assert "| `hv` | (seed, D, HA, BT, TVF) |" in text
     assert "| `cpt_BT` | (seed, BT_next, BT, SF, SA, HV) |" in text

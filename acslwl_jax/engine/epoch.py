@@ -47,7 +47,7 @@ import jax.numpy as jnp
 from acslwl_jax.engine import rollout, summary, worlds
 from acslwl_jax.engine.worlds import model_world
 from acslwl_jax.model import ddn as ddn_lib
-from acslwl_jax.model import detection, em, em_card, planning
+from acslwl_jax.model import detection, em, em_card, em_two, planning
 from acslwl_jax.model import tables as tables_lib
 from acslwl_jax.types import Array
 from acslwl_jax.vocab import N_SA, OBS_CARDS
@@ -79,6 +79,7 @@ class Static:
     refit_every: int = 0  # em.refit_every: refit and rebuild the tables every K executed steps (0: once per epoch)
     patch_box: tuple | None = None  # env.patch_box when env.patch (detour world): (x0, y0, x1, y1); None: no patch
     patch_factor: float = 1.0  # env.patch_factor: share of a forward step carried out inside the patch
+    max_hidden: int = 1  # em.max_hidden: 1 (the paper) | 2 (a second binary HV, issue 24; the joint layout)
 
     @property
     def n_data(self) -> int:
@@ -94,6 +95,37 @@ class PhaseParams(NamedTuple):
     epoch_tol: Array
     world: model_world.WorldParams  # the model world (built for every kind, so the pytree is the same)
     gamma: Array = 0.9  # float: discount of the planning backups (agent.gamma; unused when horizon = 1)
+
+
+class SecondHV(NamedTuple):
+    """The second hidden variable of one seed (``em.max_hidden = 2``; :mod:`acslwl_jax.model.em_two`)."""
+
+    on: Array  # bool: HV2 has been added
+    detect_epoch: Array  # int32: epoch whose detection added HV2 (-1: none yet)
+    related: Array  # bool[4]: HV2's parents = children (XM), R2
+
+
+def no_second_hv() -> SecondHV:
+    """A seed without HV2."""
+    return SecondHV(jnp.array(False), jnp.array(-1, jnp.int32), jnp.zeros(4, bool))
+
+
+def second_structure(second: SecondHV, learning, hv_on, related1, related, epoch) -> tuple[SecondHV, Array]:
+    """The structure step of HV2 (docs/model-choices.md, "Two hidden variables"): at the end of an epoch
+    played with HV1 and without HV2, latent events whose related set ``related`` is non-empty and does
+    not coincide with HV1's (``related != related1``: "two latent variables will be distinct if they do
+    not completely coincide in the observed variables with surprises") add HV2 with the XM structure
+    on ``related``; it is then kept, as HV1's.
+
+    Args:
+      second: the seed's :class:`SecondHV`; learning, hv_on: bool (the seed learns; HV1 was on during the
+      epoch); related1, related: bool[4], HV1's set and this epoch's; epoch: int32.
+    Returns:
+      ``(second, add2)``: the next :class:`SecondHV` and bool, HV2 added at the end of this epoch.
+    """
+    add2 = learning & hv_on & ~second.on & jnp.any(related) & jnp.any(related != related1)
+    return SecondHV(second.on | add2, jnp.where(add2, epoch, second.detect_epoch).astype(jnp.int32),
+                    jnp.where(add2, related, second.related)), add2
 
 
 class SeedCarry(NamedTuple):
@@ -114,6 +146,7 @@ class SeedCarry(NamedTuple):
     visits: em.Visits  # visit counts of the last epoch played (visited_tv, policy)
     counts: em.Counts | None  # em.data=posterior: the previous fits' weighted counts (else None)
     em_visits: Array  # float[5, 11, 2, 2]: transitions per state x_t in the data of the last fit
+    second: SecondHV | None = None  # em.max_hidden = 2: the second HV (None with one HV)
 
 
 class EpochSummary(NamedTuple):
@@ -204,7 +237,7 @@ def init_carry(prior: ddn_lib.DDN, static: Static, params: rollout.RolloutParams
     agent = rollout.agent_of(prior, params) if agent is None else agent
     return SeedCarry(prior, agent, jnp.array(False), jnp.array(-1, jnp.int32), jnp.zeros(4, bool),
                      jnp.array(False), empty_transitions(static.n_data), jnp.array(-1, jnp.int32),
-                     visits, counts, jnp.zeros(OBS_CARDS, dtype))
+                     visits, counts, jnp.zeros(OBS_CARDS, dtype), no_second_hv() if static.max_hidden == 2 else None)
 
 
 def policy_actions(policy: ddn_lib.Policy) -> Array:
@@ -230,6 +263,8 @@ class Pending(NamedTuple):
     run_em: Array  # bool: EM runs at the end of this epoch (learning and HV on)
     new: em.Transitions  # this epoch's transitions (t_max)
     visits: em.Visits  # visit counts of this epoch's transitions
+    second: SecondHV | None = None  # em.max_hidden = 2: HV2 after this epoch's structure step
+    add2: Array | None = None  # em.max_hidden = 2: bool, this epoch adds HV2
 
 
 class FitOutcome(NamedTuple):
@@ -290,15 +325,33 @@ def observe_epoch(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParam
                                           pooled_critical=params.rollout.pooled_critical)
     stats = summary.summarise(trace, rec, related, params.rollout.alpha)
 
-    # Structure (§5.1.4): the first epoch whose latent events relate a variable adds the HV.
-    add = learning & ~carry.hv_on & jnp.any(related)
-    hv_on = carry.hv_on | add
-    mask = jnp.where(add, related, carry.related)
+    add, hv_on, mask, second, add2 = structure_step(carry, learning, related, epoch)
 
     new = trace_transitions(trace)
     visits = em.visit_counts(new, carry.model.hv.dtype)
-    pending = Pending(key_em, learning, add, hv_on, mask, learning & hv_on, new, visits)
+    pending = Pending(key_em, learning, add, hv_on, mask, learning & hv_on, new, visits, second, add2)
     return trace, stats, pending
+
+
+def structure_step(carry: SeedCarry, learning, related, epoch):
+    """Step 3 of an epoch, the structure (§5.1.4): the first epoch whose latent events relate a variable
+    adds the HV with the XM structure on them (then kept); with ``em.max_hidden = 2`` a later epoch may
+    add HV2 (:func:`second_structure`).
+
+    Args:
+      carry: the seed's :class:`SeedCarry` before the epoch; learning: bool; related: bool[4], this
+      epoch's related variables (:func:`acslwl_jax.model.detection.related_variables`); epoch: int32.
+    Returns:
+      ``(add, hv_on, mask, second, add2)``: HV1 added now, HV1 on, HV1's set; HV2's :class:`SecondHV`
+      and whether it is added now (both None with one HV).
+    """
+    add = learning & ~carry.hv_on & jnp.any(related)
+    hv_on = carry.hv_on | add
+    mask = jnp.where(add, related, carry.related)
+    second, add2 = carry.second, None
+    if second is not None:  # em.max_hidden = 2
+        second, add2 = second_structure(second, learning, carry.hv_on, carry.related, related, epoch)
+    return add, hv_on, mask, second, add2
 
 
 def n_segments(static: Static) -> int:
@@ -355,7 +408,8 @@ def refit_rollout(carry: SeedCarry, key_roll: Array, key_em: Array, epoch: Array
             new = trace_transitions(played)
             data = epoch_data(carry.data, new, epoch, static)
             pend = Pending(jax.random.fold_in(key_em, j + 1), ~carry.stopped, jnp.array(False), carry.hv_on,
-                           carry.related, refits, new, em.visit_counts(new, carry.model.hv.dtype))
+                           carry.related, refits, new, em.visit_counts(new, carry.model.hv.dtype), carry.second,
+                           None if carry.second is None else jnp.array(False))
             fit = fit_epoch(carry, pend, data, prior, params, static, epoch)
             pick = lambda a, b: jnp.where(refits, a, b)  # noqa: E731
             return jax.tree.map(pick, fit.model, model), jax.tree.map(pick, fit.agent, agent)
@@ -402,13 +456,20 @@ def fit_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, prior: d
     mask = pending.mask
     data = widen(data)
     prefix = em.Prefix(epoch + 1, static.t_max) if static.em_data == "cumulative" else None
-    fit = em.fit if ddn_lib.hv_card(prior) == 2 else em_card.fit  # em.hv_card (issue 24)
-    fitted, result = fit(pending.key_em, prior, data, mask, mask, params.em, method=static.em_method,
-                            init=static.em_init, max_iters=static.em_max_iters,
-                            update_hv0=static.em_update_hv0, steps=static.em_steps,
-                            learning_rate=static.em_learning_rate, track_objective=False,
-                            extra=carry.counts, hv_estimator=static.em_hv_estimator,
-                            tying=static.em_tying, tie_steps=static.em_tie_steps, prefix=prefix)
+    if pending.second is not None:  # em.max_hidden = 2: two binary HVs in the joint layout (issue 24)
+        em_two.fit_check(static.em_method, static.em_tying, carry.counts)
+        fitted, result = em_two.fit(pending.key_em, prior, data, mask, pending.second.related, pending.second.on,
+                                    params.em, init=static.em_init, max_iters=static.em_max_iters,
+                                    update_hv0=static.em_update_hv0, hv_estimator=static.em_hv_estimator,
+                                    prefix=prefix)
+    else:
+        fit = em.fit if ddn_lib.hv_card(prior) == 2 else em_card.fit  # em.hv_card (issue 24)
+        fitted, result = fit(pending.key_em, prior, data, mask, mask, params.em, method=static.em_method,
+                             init=static.em_init, max_iters=static.em_max_iters,
+                             update_hv0=static.em_update_hv0, steps=static.em_steps,
+                             learning_rate=static.em_learning_rate, track_objective=False,
+                             extra=carry.counts, hv_estimator=static.em_hv_estimator,
+                             tying=static.em_tying, tie_steps=static.em_tie_steps, prefix=prefix)
     dtype = fitted.hv.dtype
     counts = carry.counts
     fit_visits = em.visit_counts(data, dtype, prefix).hv  # the states the fit saw (claim 3)
@@ -492,6 +553,8 @@ def finish_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, fit: 
     metric = jnp.where(run_em, metric, -1.0)
     # A seed stops after a fit made with the HV already on (the first fit compares with no HV).
     stop_now = pending.learning & carry.hv_on & run_em & converged
+    if pending.add2 is not None:  # nor after the first fit with HV2 (em.max_hidden = 2)
+        stop_now = stop_now & ~pending.add2
     stopped = carry.stopped | stop_now
 
     row = EpochSummary(
@@ -504,7 +567,7 @@ def finish_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, fit: 
                           jnp.where(pending.add, epoch, carry.detect_epoch).astype(jnp.int32), pending.mask,
                           stopped, data if static.em_data == "cumulative" else carry.data,
                           jnp.where(stop_now, epoch, carry.stop_epoch).astype(jnp.int32), pending.visits,
-                          fit.counts, fit.em_visits)
+                          fit.counts, fit.em_visits, pending.second)
     return new_carry, row
 
 

@@ -227,7 +227,7 @@ def _validate_tables_np(cpts, hv, atol: float, where: str) -> None:
     cardinality K in :data:`HV_CARDS`, read from ``cpts[D]``'s last axis)."""
     batch = None
     k = int(np.shape(cpts[0])[-1]) if np.ndim(cpts[0]) else N_HV
-    k = k if k in HV_CARDS else N_HV  # an unknown K fails the shape check below
+    k = k if k in HV_CARDS + (TWO_HV_CARD,) else N_HV  # an unknown K fails the shape check below
     for name, t, shape in zip(OBS_NAMES, cpts, CPT_SHAPES, strict=True):
         shape = shape[:-1] + (k,)
         label = f"{where} table cpts[{name}] (T_{name}[x_next, x_prev, sf, sa, h])"
@@ -327,6 +327,12 @@ def paper_prior(p: float | PriorConstants = 0.2, dtype=None, hv_card: int = N_HV
 
 
 HV_CARDS = (2, 3)  # the HV cardinalities the engine builds (em.hv_card)
+TWO_HV_CARD = 4
+"""K = 4 is the joint layout of **two binary HVs** (``em.max_hidden = 2``, issue 24): slot
+``j = h1 + 2 h2`` holds ``(HV1, HV2) = (h1, h2)``, ``hv[..., j - 1] = P(j | x) = P(h1 | x) P(h2 | x)``,
+and a CPT's slice j is the child's table given the HVs it is a child of (:func:`two_hv_joint`). Every
+inference function reads it as an HV of four values, so the predictive, policy, planner, surprise
+tables and model world need no code of their own. :func:`two_hv_marginals` gives back P(h1), P(h2)."""
 
 
 def hv_card(model: DDN) -> int:
@@ -343,17 +349,35 @@ def with_hv_card(model: DDN, k: int) -> DDN:
 
     Args:
       model: a DDN with a binary HV slot and no HV (the prior: paper, file or phase 1).
-      k: int in :data:`HV_CARDS`.
+      k: int in :data:`HV_CARDS`, or :data:`TWO_HV_CARD` (the slots of two binary HVs, ``em.max_hidden = 2``).
     Raises:
-      ValueError: ``k`` not in :data:`HV_CARDS`.
+      ValueError: ``k`` not in :data:`HV_CARDS` or 4.
     """
-    if int(k) not in HV_CARDS:
+    if int(k) not in HV_CARDS + (TWO_HV_CARD,):
         raise ValueError(f"em.hv_card must be one of {HV_CARDS}, got {k!r}")
     if int(k) == hv_card(model):
         return model
     cpts = tuple(jnp.repeat(t[..., :1], int(k), axis=-1) for t in model.cpts)
     base = model.hv if hv_card(model) == N_HV else model.hv[..., 0]
     return model._replace(cpts=cpts, hv=jnp.zeros(base.shape + (int(k) - 1,), base.dtype))
+
+
+def two_hv_joint(p1, p2) -> Array:
+    """``hv`` of the joint layout (:data:`TWO_HV_CARD`) from the two HVs' tables, independent given x_t:
+    ``[P(1 | x), P(2 | x), P(3 | x)] = [p1 (1 - p2), (1 - p1) p2, p1 p2]`` (j = h1 + 2 h2).
+
+    Args:
+      p1, p2: float[..., 5, 11, 2, 2], ``P(HV1 = 1 | x)`` and ``P(HV2 = 1 | x)``.
+    Returns:
+      float[..., 5, 11, 2, 2, 3].
+    """
+    return jnp.stack([p1 * (1.0 - p2), (1.0 - p1) * p2, p1 * p2], axis=-1)
+
+
+def two_hv_marginals(hv) -> tuple[Array, Array]:
+    """``(P(HV1 = 1 | x), P(HV2 = 1 | x))`` of a joint-layout ``hv`` float[..., 3] (:func:`two_hv_joint`):
+    ``P(h1 = 1) = P(j = 1) + P(j = 3)``, ``P(h2 = 1) = P(j = 2) + P(j = 3)``. Host- or trace-side."""
+    return hv[..., 0] + hv[..., 2], hv[..., 1] + hv[..., 2]
 
 
 def hv_weights(ph, k: int) -> list:

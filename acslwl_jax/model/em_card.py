@@ -176,17 +176,30 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
       ``(model, EMResult)`` as :func:`acslwl_jax.model.em.fit_hard` (``objective`` = ``loglik``).
     """
     k = ddn_lib.hv_card(prior)
-    dtype = prior.cpts[0].dtype
-    tol = jnp.asarray(params.tol, dtype)
-    weights = em_lib.transition_weights(data.utility, data.valid, data.first).astype(dtype)
+    weights = em_lib.transition_weights(data.utility, data.valid, data.first).astype(prior.cpts[0].dtype)
 
     def m_step_of(z):
         return m_step(prior, data, weights, z, parents, children, params.kappa, update_hv0, hv_estimator)
 
+    z0 = initial_assignment(key, data.ip_hv, data.valid, k, init)
+    return hard_em(m_step_of, z0, data, weights, params.tol, max_iters)
+
+
+def hard_em(m_step_of, z0, data: Transitions, weights, tol, max_iters: int):
+    """The loop of hard EM over K imputed values (module docstring, items 3-5), from the imputation ``z0``.
+
+    Args:
+      m_step_of: ``z -> DDN``, the M-step of an imputation int32[N] (the model's E-step is :func:`scores`);
+      z0: int32[N], E-step 0; data: Transitions [N]; weights: float[N]; tol: float; max_iters: static int.
+    Returns:
+      ``(model, EMResult)`` (``objective`` = ``loglik``, the weighted complete-data log-likelihood).
+    """
+    dtype = weights.dtype
+    tol = jnp.asarray(tol, dtype)
+
     def picked(s, z):
         return jnp.sum(weights * jnp.take_along_axis(s, z[:, None], axis=1)[:, 0])
 
-    z0 = initial_assignment(key, data.ip_hv, data.valid, k, init)
     m0 = m_step_of(z0)
     s0 = scores(m0, data)
     steps = jnp.arange(max_iters + 1)
@@ -223,4 +236,5 @@ def fit(key, prior: DDN, data: Transitions, parents, children, params: EMParams,
     return fit_hard(key, prior, data, parents, children, params, **keep)
 
 
-__all__ = ["CardCounts", "counts", "e_step", "fit", "fit_hard", "initial_assignment", "m_step", "scores"]
+__all__ = ["CardCounts", "counts", "e_step", "fit", "fit_hard", "hard_em", "initial_assignment", "m_step",
+           "scores"]

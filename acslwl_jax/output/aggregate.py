@@ -522,7 +522,7 @@ def merge_shards(job_dirs: Iterable[os.PathLike], verify: bool = True) -> tuple[
             hv_error = recovery.hv_table_error(cat["hv"], cat["hv_visits"], world.hv)
     summary = tables.summarise_run(seeds, cat["hv"], stream.claims_bt(cat), cat["structure"].astype(bool),
                                    cat.get("hv_visits"), control, world=world, hv_error=hv_error,
-                                   hv_card=int(cat["cpt_BT"].shape[-1]))
+                                   hv_card=stream.claims_hv_card(cat))
     return seeds, summary
 
 

@@ -170,11 +170,20 @@ CPT_DOCS: dict[str, tuple[tuple[str, ...], str]] = {
     "seed": (("seed",), "global seed index of each row"),
     "hv_visits": (("seed", *_OBS_DIMS), "transitions per state x_t in the data of the seed's last fit"),
     # em.hv_card = 3 only (output.stream.CPT_KEYS_K)
-    "hv_values": (("seed", *_OBS_DIMS, "HV_value"), "em.hv_card=3 only: final P(HV_t = k | D_t, HA_t, BT_t, TVF_t) "
-                  "for k = 1, 2 (axis HV_value) per seed"),
+    "hv_values": (("seed", *_OBS_DIMS, "HV_value"), "em.hv_card=3 (or em.max_hidden=2) only: final "
+                  "P(HV_t = k | D_t, HA_t, BT_t, TVF_t) for k = 1..K-1 (axis HV_value) per seed"),
     "cpt_BT_binary": (("seed", "BT_next", "BT", "SF", "SA", "HV"), "em.hv_card=3 only: the BT table as a binary "
                       "HV (inactive, active) that the claims read: slice 1 mixes the values 1, 2 by their share of "
-                      "the fit's data (output.stream.binary_bt)"),
+                      "the fit's data (output.stream.binary_bt); with em.max_hidden=2, HV1's view of the joint "
+                      "table (output.stream.first_hv_bt)"),
+    # em.max_hidden = 2 only (output.stream.CPT_KEYS_TWO); the cpt_X tables then have 4 joint slots
+    # HV = h1 + 2 h2, hv is HV1's P(HV1_t = 1 | ...) and hv_values the joint P(HV = j | ...), j = 1, 2, 3
+    "hv2": (("seed", *_OBS_DIMS), "em.max_hidden=2 only: final P(HV2_t = 1 | D_t, HA_t, BT_t, TVF_t) of the second "
+            "HV (all 0 without it); the cpt_X tables then hold 4 joint slots HV = h1 + 2 h2 and hv is HV1's"),
+    "structure2": (("seed", "variable"), "em.max_hidden=2 only: the second HV's parents (= children) over D, HA, "
+                   "BT, TVF; all false without it"),
+    "detect2_epoch": (("seed",), "em.max_hidden=2 only: the epoch whose detection added the second HV; -1 when it "
+                      "never was"),
 }
 
 # summary.json, key by key (nested keys joined by "."). Rates are {rate, lo, hi, k, n} (Wilson 95 %);

@@ -42,6 +42,7 @@ from acslwl_jax.output import store, tables
 CPT_KEYS = ("hv", "cpt_D", "cpt_HA", "cpt_BT", "cpt_TVF", "structure", "detect_epoch", "seed", "hv_visits",
             "stop_epoch")
 CPT_KEYS_K = ("hv_values", "cpt_BT_binary")  # also written when em.hv_card > 2 (cpt_arrays)
+CPT_KEYS_TWO = ("hv2", "structure2", "detect2_epoch")  # also written when em.max_hidden = 2 (cpt_arrays)
 CPT_DIR = "cpts"
 SUMMARY_COLUMNS = ("seed", "epoch", "detected", "related_set", "hv_active", "reached", "bumps", "steps",
                    "right_share", "aside_share", "mean_forward", "mean_cs_D", "mean_cs_HA", "mean_cs_BT",
@@ -58,6 +59,13 @@ def cpt_arrays(batch) -> dict[str, np.ndarray]:
     ``cpt_X`` float[n, |X|, |X|, 5, 11, K]; ``structure`` bool[n, 4] (the final HV parents = children);
     ``detect_epoch`` int[n]; ``seed`` int[n] (global indices). With ``em.hv_card = K > 2`` also
     ``hv_values`` float[n, 5, 11, 2, 2, K - 1], ``P(HV = k | x)`` for k = 1..K-1.
+
+    With ``em.max_hidden = 2`` (``final.second`` set) the CPTs are in the joint layout of two binary HVs
+    (K = 4 slots, ``j = h1 + 2 h2``, ``hv_values`` the joint ``P(j | x)``), and ``hv`` is HV1's
+    ``P(HV1 = 1 | x)``, so that the claims read HV1 as the paper's binary HV; also ``hv2`` float[n, 5,
+    11, 2, 2] (``P(HV2 = 1 | x)``), ``structure2`` bool[n, 4] (HV2's parents = children, all False
+    without HV2), ``detect2_epoch`` int[n] (-1: none) and ``cpt_BT_binary``, HV1's view of the BT table
+    (:func:`first_hv_bt`).
     """
     final = batch.final
     structure = np.asarray(final.related) & np.asarray(final.hv_on)[:, None]
@@ -72,7 +80,44 @@ def cpt_arrays(batch) -> dict[str, np.ndarray]:
     if not binary:
         out["hv_values"] = hv
         out["cpt_BT_binary"] = binary_bt(cpts[2], hv, out["hv_visits"])
+    second = getattr(final, "second", None)
+    if second is not None:  # em.max_hidden = 2: two binary HVs, j = h1 + 2 h2
+        out["hv"], out["hv2"] = hv[..., 0] + hv[..., 2], hv[..., 1] + hv[..., 2]  # ddn.two_hv_marginals
+        out["cpt_BT_binary"] = first_hv_bt(cpts[2], hv, out["hv_visits"])
+        out["structure2"] = np.asarray(second.related) & np.asarray(second.on)[:, None]
+        out["detect2_epoch"] = np.asarray(second.detect_epoch)
     return out
+
+
+def claims_hv_card(cpts: dict) -> int:
+    """The cardinality of the HV the claims read: 2 for two binary HVs (``hv2`` present; the claims read
+    HV1), else the CPTs' last axis (``em.hv_card``)."""
+    return 2 if "hv2" in cpts else int(cpts["cpt_BT"].shape[-1])
+
+
+def first_hv_bt(cpt_bt: np.ndarray, hv_values: np.ndarray, visits: np.ndarray) -> np.ndarray:
+    """HV1's binary view of a joint-layout BT table (``em.max_hidden = 2``; the claims read it, claim 4).
+
+    Slice h1 mixes the joint slots ``j = h1 + 2 h2`` of HV2's two values by their share of the fit's
+    data, ``m_j = sum_x n(x) P(j | x)`` (equal shares where both are 0). When BT is not a child of HV2
+    the two slots are equal and the view is exact.
+
+    Args:
+      cpt_bt: float[n, 2, 2, 5, 11, 4]; hv_values: float[n, 5, 11, 2, 2, 3]; visits: float[n, 5, 11, 2, 2].
+    Returns:
+      float[n, 2, 2, 5, 11, 2].
+    """
+    t = np.asarray(cpt_bt, np.float64)
+    hv_values = np.asarray(hv_values, np.float64)
+    joint = np.concatenate([1.0 - hv_values.sum(axis=-1, keepdims=True), hv_values], axis=-1)  # [n, ..., 4]
+    m = (np.asarray(visits, np.float64)[..., None] * joint).sum(axis=(1, 2, 3, 4))  # [n, 4]
+    views = []
+    for h1 in (0, 1):
+        w = m[:, [h1, h1 + 2]]
+        total = w.sum(axis=-1, keepdims=True)
+        share = np.where(total > 0, w / np.where(total > 0, total, 1.0), 0.5)
+        views.append(np.einsum("n...k,nk->n...", t[..., [h1, h1 + 2]], share))
+    return np.stack(views, axis=-1).astype(np.asarray(cpt_bt).dtype)
 
 
 def binary_bt(cpt_bt: np.ndarray, hv_values: np.ndarray, visits: np.ndarray) -> np.ndarray:
@@ -302,7 +347,7 @@ class StreamWriter:
         if chunk.traces is not None:
             self._append("steps", tables.steps_table(chunk))
         cpts = cpt_arrays(chunk)
-        self.hv_card = int(cpts["cpt_BT"].shape[-1])
+        self.hv_card = claims_hv_card(cpts)
         shard = self.dir / CPT_DIR / f"part-{self._part:06d}.npz"
         store.write_npz(shard, **cpts)
         self._part += 1
