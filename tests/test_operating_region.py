@@ -139,3 +139,25 @@ def test_testbed_card_shares_and_the_value_table():
     text = mod.section(df, {"fence3": (mean, 2)}, 3, ["- `fence3` - `fence2`, bumps, epoch 9: +1.00"])
     assert "acslwl-run x" in text and "over its 2 {D, BT} seeds" in text
     assert "| 2 | 1 | 0.333 | 0.900 | 0.333 | 0.333 | 0.333 |" in text and "bumps, epoch 9: +1.00" in text
+
+
+def test_testbed_two_names_the_sets_and_their_pairs():
+    """scripts/testbed_two.py: each seed's HV1 / HV2 sets, and the (HV1, HV2) pair shares."""
+    mod = _load("testbed_two")
+    st1 = np.array([[1, 0, 1, 0], [1, 0, 1, 0], [0, 0, 1, 0], [1, 0, 1, 0]], bool)
+    st2 = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [1, 0, 1, 0], [0, 0, 0, 0]], bool)
+    two = mod.second_hv({"structure": st1, "structure2": st2, "detect2_epoch": np.array([2, 1, 3, -1])})
+    np.testing.assert_array_equal(two["added"], [True, True, True, False])
+    assert list(two["first"]) == ["D+BT", "D+BT", "BT", "D+BT"] and two["second"][3] == "none"
+    text = mod.pair_shares(two)
+    assert text.startswith("{D, BT} + {D} 33.3%") and "{BT} + {D, BT} 33.3%" in text and "none" not in text
+    assert mod.pair_shares({**two, "added": np.zeros(4, bool)}) == "–"
+    assert list(two["holds_d"]) == [True, False, True, False] and list(two["new"]) == [False, False, True, False]
+    visits = np.zeros((4, 5, 11, 2, 2))
+    visits[:, 1, 0, 1, 0], visits[:, 2, 0, 0, 0] = 3.0, 1.0
+    hv, hv2 = np.zeros((4, 5, 11, 2, 2)), np.zeros((4, 5, 11, 2, 2))
+    hv[:, 1, :, 1, :], hv2[:, 2] = 0.8, 0.5
+    act = mod.second_hv({"structure": st1, "structure2": st2, "detect2_epoch": np.array([2, 1, 3, -1]), "hv": hv,
+                         "hv2": hv2, "hv_visits": visits})
+    np.testing.assert_allclose(act["active1"], 0.6)  # (3 * 0.8) / 4
+    np.testing.assert_allclose(act["active2"], 0.125)  # (1 * 0.5) / 4

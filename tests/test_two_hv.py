@@ -40,7 +40,7 @@ def _epoch_trace(latent_steps, rejected, noise_step=None, t=8):
     return jnp.asarray(reject), jnp.zeros((t, 4)), jnp.asarray(events)
 
 
-def _structures(epochs, max_hidden=2):
+def _structures(epochs, max_hidden=2, rule="differs"):
     """Feed hand-made epochs through detection and the engine's structure step; the HVs' sets after each."""
     static = epoch.Static(t_max=8, max_epochs=len(epochs), test="per_step", min_rejections=1, em_method="hard",
                           em_init="threshold", em_max_iters=5, em_update_hv0=False, em_data="epoch", em_steps=1,
@@ -50,7 +50,7 @@ def _structures(epochs, max_hidden=2):
     out = []
     for e, (reject, s, events) in enumerate(epochs):
         related = detection.related_variables(reject, s, events, 0.05)
-        add, hv_on, mask, second, add2 = epoch.structure_step(carry, jnp.array(True), related, jnp.int32(e))
+        add, hv_on, mask, second, add2 = epoch.structure_step(carry, jnp.array(True), related, jnp.int32(e), rule)
         carry = carry._replace(hv_on=hv_on, related=mask, second=second,
                                detect_epoch=jnp.where(add, e, carry.detect_epoch))
         out.append((np.asarray(mask) & bool(hv_on), None if second is None else np.asarray(second.related)
@@ -81,6 +81,14 @@ def test_a_set_that_coincides_adds_no_second_hv_and_one_hv_never_does():
     subset = [_epoch_trace([1], (D, BT)), _epoch_trace([4], (D,))]  # "do not completely coincide": {D} != {D, BT}
     _, out = _structures(subset)
     np.testing.assert_array_equal(out[1][1], _mask(D))
+    # em.hv2_rule=new_variable: a subset of HV1's set adds nothing; a set with a new variable does.
+    _, out = _structures(subset, rule="new_variable")
+    assert out[1][1].sum() == 0
+    _, out = _structures([_epoch_trace([1], (D, BT)), _epoch_trace([4], (D,)), _epoch_trace([2], (BT, HA))],
+                         rule="new_variable")
+    assert out[1][1].sum() == 0
+    np.testing.assert_array_equal(out[2][1], _mask(HA, BT))
+    assert config_lib.HV2_RULES == epoch.HV2_RULES
     disjoint = [_epoch_trace([1, 3], (D, BT)), _epoch_trace([2, 6], (HA,))]
     carry, out = _structures(disjoint, max_hidden=1)
     assert carry.second is None and all(o[1] is None for o in out)
@@ -206,6 +214,7 @@ def test_the_fit_without_hv2_is_the_one_hv_fit_and_hv2_starts_with_what_hv1_leav
     ({"em.max_hidden": 2, "em.tying": "shared"}, "em.max_hidden"),
     ({"em.max_hidden": 2, "em.data": "posterior"}, "em.max_hidden"),
     ({"em.max_hidden": 2, "em.method": "gradient"}, "em.max_hidden"),
+    ({"em.max_hidden": 2, "em.hv2_rule": "subset"}, "em.hv2_rule"),
 ])
 def test_the_config_refuses_what_two_hvs_do_not_build(overrides, match):
     with pytest.raises(ConfigError, match=match):

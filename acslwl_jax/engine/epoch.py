@@ -10,7 +10,9 @@ Per seed and epoch e:
 2. latent events and the related variables of the epoch (``detection``);
 3. the first epoch whose latent events relate at least one variable switches the hidden variable on
    with the XM structure (parents = children = related variables; §5.1.4); the structure is then
-   kept (the paper's step "repeat (a) and (b), skipping (b.i)");
+   kept (the paper's step "repeat (a) and (b), skipping (b.i)"). With ``em.max_hidden = 2`` a later
+   epoch whose related set does not coincide with the first HV's adds a second HV
+   (:func:`second_structure`; EM: :mod:`acslwl_jax.model.em_two`);
 4. while the HV is on, EM re-estimates its CPTs from the prior on the data of ``em.data``
    (``epoch``: this epoch; ``cumulative``: every epoch so far, a buffer of ``t_max * max_epochs``
    transitions per seed; ``posterior``: this epoch, with the previous fits' counts in the prior);
@@ -80,6 +82,7 @@ class Static:
     patch_box: tuple | None = None  # env.patch_box when env.patch (detour world): (x0, y0, x1, y1); None: no patch
     patch_factor: float = 1.0  # env.patch_factor: share of a forward step carried out inside the patch
     max_hidden: int = 1  # em.max_hidden: 1 (the paper) | 2 (a second binary HV, issue 24; the joint layout)
+    hv2_rule: str = "differs"  # em.hv2_rule: when a set adds HV2, differs (R2 != R1) | new_variable (R2 not within R1)
 
     @property
     def n_data(self) -> int:
@@ -110,20 +113,33 @@ def no_second_hv() -> SecondHV:
     return SecondHV(jnp.array(False), jnp.array(-1, jnp.int32), jnp.zeros(4, bool))
 
 
-def second_structure(second: SecondHV, learning, hv_on, related1, related, epoch) -> tuple[SecondHV, Array]:
+HV2_RULES = ("differs", "new_variable")  # em.hv2_rule
+
+
+def second_structure(second: SecondHV, learning, hv_on, related1, related, epoch,
+                     rule: str = "differs") -> tuple[SecondHV, Array]:
     """The structure step of HV2 (docs/model-choices.md, "Two hidden variables"): at the end of an epoch
     played with HV1 and without HV2, latent events whose related set ``related`` is non-empty and does
-    not coincide with HV1's (``related != related1``: "two latent variables will be distinct if they do
-    not completely coincide in the observed variables with surprises") add HV2 with the XM structure
-    on ``related``; it is then kept, as HV1's.
+    not coincide with HV1's add HV2 with the XM structure on ``related``; it is then kept, as HV1's.
+
+    "Do not coincide" (``rule``, ``em.hv2_rule``): ``differs`` (default), ``related != related1``, the
+    paper's "two latent variables will be distinct if they do not completely coincide in the observed
+    variables with surprises"; ``new_variable``, ``related`` holds a variable ``related1`` does not (a
+    proper subset of HV1's set, which HV1 may explain, adds nothing).
 
     Args:
       second: the seed's :class:`SecondHV`; learning, hv_on: bool (the seed learns; HV1 was on during the
-      epoch); related1, related: bool[4], HV1's set and this epoch's; epoch: int32.
+      epoch); related1, related: bool[4], HV1's set and this epoch's; epoch: int32; rule: static.
     Returns:
       ``(second, add2)``: the next :class:`SecondHV` and bool, HV2 added at the end of this epoch.
     """
-    add2 = learning & hv_on & ~second.on & jnp.any(related) & jnp.any(related != related1)
+    if rule == "differs":
+        distinct = jnp.any(related != related1)
+    elif rule == "new_variable":
+        distinct = jnp.any(related & ~related1)
+    else:
+        raise ValueError(f"em.hv2_rule must be one of {HV2_RULES}, got {rule!r}")
+    add2 = learning & hv_on & ~second.on & jnp.any(related) & distinct
     return SecondHV(second.on | add2, jnp.where(add2, epoch, second.detect_epoch).astype(jnp.int32),
                     jnp.where(add2, related, second.related)), add2
 
@@ -325,7 +341,7 @@ def observe_epoch(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParam
                                           pooled_critical=params.rollout.pooled_critical)
     stats = summary.summarise(trace, rec, related, params.rollout.alpha)
 
-    add, hv_on, mask, second, add2 = structure_step(carry, learning, related, epoch)
+    add, hv_on, mask, second, add2 = structure_step(carry, learning, related, epoch, static.hv2_rule)
 
     new = trace_transitions(trace)
     visits = em.visit_counts(new, carry.model.hv.dtype)
@@ -333,14 +349,15 @@ def observe_epoch(carry: SeedCarry, key: Array, epoch: Array, params: PhaseParam
     return trace, stats, pending
 
 
-def structure_step(carry: SeedCarry, learning, related, epoch):
+def structure_step(carry: SeedCarry, learning, related, epoch, hv2_rule: str = "differs"):
     """Step 3 of an epoch, the structure (§5.1.4): the first epoch whose latent events relate a variable
     adds the HV with the XM structure on them (then kept); with ``em.max_hidden = 2`` a later epoch may
     add HV2 (:func:`second_structure`).
 
     Args:
       carry: the seed's :class:`SeedCarry` before the epoch; learning: bool; related: bool[4], this
-      epoch's related variables (:func:`acslwl_jax.model.detection.related_variables`); epoch: int32.
+      epoch's related variables (:func:`acslwl_jax.model.detection.related_variables`); epoch: int32;
+      hv2_rule: static, ``em.hv2_rule`` (:func:`second_structure`).
     Returns:
       ``(add, hv_on, mask, second, add2)``: HV1 added now, HV1 on, HV1's set; HV2's :class:`SecondHV`
       and whether it is added now (both None with one HV).
@@ -350,7 +367,7 @@ def structure_step(carry: SeedCarry, learning, related, epoch):
     mask = jnp.where(add, related, carry.related)
     second, add2 = carry.second, None
     if second is not None:  # em.max_hidden = 2
-        second, add2 = second_structure(second, learning, carry.hv_on, carry.related, related, epoch)
+        second, add2 = second_structure(second, learning, carry.hv_on, carry.related, related, epoch, hv2_rule)
     return add, hv_on, mask, second, add2
 
 
