@@ -135,7 +135,8 @@ STEP_COLUMN_DOCS: dict[str, tuple[str, str]] = {
     "c_u": ("utility surprise coefficient C_U (eq:Utility_surprise): signed, < 0 when worse than expected",
             "1"),
     "ip_hv": ("IP_HV = P(HV=1 | C_U), the evidence for a latent cause", "probability"),
-    "hv_prob": ("the model's P(HV=1 | x_t) (0 while the model has no HV)", "probability"),
+    "hv_prob": ("the model's P(HV=1 | x_t) (0 while the model has no HV); with em.hv_card=3 P(HV != 0 | x_t), with "
+                "em.max_hidden=2 P(HV1 = 1 or HV2 = 1 | x_t)", "probability"),
     "latent": ("latent event: C_U < 0 and IP_HV >= the detection threshold (SPEC §4)", "bool"),
     "reached": ("target reached at the end of this step", "bool"),
 }
