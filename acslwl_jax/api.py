@@ -476,7 +476,8 @@ def _run(cfg: Config, overrides: list[str], progress: Any, stream_dir: pathlib.P
 
             hv_error = recovery.hv_table_error(cpts["hv"], cpts["hv_visits"], world.hv)
         summary = tables.summarise_run(seeds, cpts["hv"], stream.claims_bt(cpts), structure, cpts["hv_visits"], control,
-                                       world=world, hv_error=hv_error, hv_card=stream.claims_hv_card(cpts))
+                                       world=world, hv_error=hv_error, hv_card=stream.claims_hv_card(cpts),
+                                       structure2=cpts.get("structure2"))
     else:
         from acslwl_jax.output import stream
 

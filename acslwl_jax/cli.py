@@ -447,6 +447,11 @@ def format_summary(summary: dict, run_info: dict, out_dir: pathlib.Path) -> str:
              f"  hidden variable added: {pct(summary['hv_added_rate'])}"]
     sets = sorted(summary["structure_sets"].items(), key=lambda kv: -kv[1]["k"])[:5]
     lines.append("  structures: " + ", ".join(f"{k} {100 * v['rate']:.1f}%" for k, v in sets))
+    if summary.get("second_hv"):  # em.max_hidden = 2
+        two = summary["second_hv"]
+        sets2 = sorted(two["structure_sets"].items(), key=lambda kv: -kv[1]["k"])[:5]
+        lines.append(f"  second hidden variable added: {pct(two['added_rate'])}; its structures: "
+                     + ", ".join(f"{k} {100 * v['rate']:.1f}%" for k, v in sets2))
     b, a = summary["before"], summary["after"]
     lines.append(f"  epoch 0: bumps {b['bumps']['mean']:.2f}, steps {b['steps']['mean']:.1f}, "
                  f"reached {100 * b['reached']['rate']:.1f}%")

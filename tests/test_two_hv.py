@@ -3,6 +3,8 @@ against NumPy counts, the fit's E-step 0, and the engine playing the one-HV bits
 
 from __future__ import annotations
 
+import pathlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -254,3 +256,38 @@ def test_the_engine_plays_the_one_hv_bits_until_hv2_is_added():
         if np.asarray(v).dtype.kind == "f":
             assert np.all(np.isfinite(v))
     ddn.check_ddn(jax.tree.map(np.asarray, two.final.model))
+
+
+def test_the_summary_reports_the_second_hv_and_shards_merge_to_the_single_run(tmp_path):
+    """``summary.json["second_hv"]`` from the CPTs, printed by the CLI; shards of a two-HV run merge to the
+    single run's summary (the claims read HV1 there too)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from acslwl_jax.output import aggregate
+
+    def cli(*args):
+        env = dict(os.environ)
+        env["PYTHONPATH"] = str(pathlib.Path(__file__).resolve().parents[1])
+        env.setdefault("JAX_COMPILATION_CACHE_DIR",
+                       env.get("ACSLWL_TEST_CACHE", str(pathlib.Path.home() / ".cache" / "acslwl-jax-tests")))
+        proc = subprocess.run([sys.executable, "-m", "acslwl_jax.cli", *args], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+        return proc.stdout
+
+    tiny = ["experiment.t_max=30", "experiment.max_epochs=3", "em.max_iters=5", "output.progress=false",
+            "em.max_hidden=2", "env.patch=true"]
+    out = cli("experiment.n_seeds=64", f"output.dir={tmp_path / 'one'}", *tiny)
+    summary = json.loads((tmp_path / "one" / "summary.json").read_text())
+    structure2 = stream.read_cpts(tmp_path / "one", keys=("structure2",))["structure2"]
+    two = summary["second_hv"]
+    assert two["added_rate"]["k"] == int(structure2.any(axis=1).sum()) and two["added_rate"]["n"] == 64
+    assert sum(v["k"] for v in two["structure_sets"].values()) == 64
+    assert "second hidden variable added:" in out
+    for start in (0, 32):
+        cli("experiment.n_seeds=32", f"experiment.seed_start={start}", f"output.dir={tmp_path / f's{start}'}", *tiny)
+    _, merged = aggregate.merge_shards([tmp_path / "s32", tmp_path / "s0"])
+    assert json.loads(json.dumps(merged)) == summary

@@ -488,7 +488,8 @@ def merge_shards(job_dirs: Iterable[os.PathLike], verify: bool = True) -> tuple[
         try:
             from acslwl_jax.output import stream
 
-            cpts = stream.read_cpts(d, keys=("hv", "cpt_BT", "cpt_BT_binary", "structure", "hv_visits"))
+            cpts = stream.read_cpts(d, keys=("hv", "cpt_BT", "cpt_BT_binary", "structure", "hv_visits", "hv2",
+                                             "structure2"))
             if "seed" not in cpts or len(cpts["seed"]) != seeds.seed.nunique():
                 cpts["seed"] = np.sort(seeds.seed.unique())
         except Exception as err:  # noqa: BLE001
@@ -504,7 +505,8 @@ def merge_shards(job_dirs: Iterable[os.PathLike], verify: bool = True) -> tuple[
     seeds = pd.concat([p[0] for p in parts], ignore_index=True)
     seeds = seeds.sort_values(["seed", "epoch"], kind="stable").reset_index(drop=True)
     order = np.argsort(seed_ids, kind="stable")
-    keys = ["hv", "cpt_BT", "structure"] + [k for k in ("hv_visits", "cpt_BT_binary") if all(k in p[1] for p in parts)]
+    keys = ["hv", "cpt_BT", "structure"] + [k for k in ("hv_visits", "cpt_BT_binary", "hv2", "structure2")
+                                            if all(k in p[1] for p in parts)]
     cat = {k: np.concatenate([p[1][k] for p in parts])[order] for k in keys}
     controls = [p[3] for p in parts]
     control = (pd.concat(controls, ignore_index=True).sort_values("seed", kind="stable").reset_index(drop=True)
@@ -522,7 +524,7 @@ def merge_shards(job_dirs: Iterable[os.PathLike], verify: bool = True) -> tuple[
             hv_error = recovery.hv_table_error(cat["hv"], cat["hv_visits"], world.hv)
     summary = tables.summarise_run(seeds, cat["hv"], stream.claims_bt(cat), cat["structure"].astype(bool),
                                    cat.get("hv_visits"), control, world=world, hv_error=hv_error,
-                                   hv_card=stream.claims_hv_card(cat))
+                                   hv_card=stream.claims_hv_card(cat), structure2=cat.get("structure2"))
     return seeds, summary
 
 

@@ -235,6 +235,8 @@ SUMMARY_DOCS: dict[str, str] = {
 }
 # Keys another part of the engine may add (read where present; documented here so the page lists them).
 SUMMARY_OPTIONAL_DOCS: dict[str, str] = {
+    "second_hv": f"em.max_hidden=2: the second HV, {{added_rate: {RATE}, structure_sets: {{SET: rate}} over its "
+                 "final parents (= children) sets (`none`: no second HV)}",
     "recovery": "a model-world run (env.kind=model_world): the known truth recovered, records {id (size | "
                 "power | related_set | hv_table), name, verdict, statistic, lo, hi, n, measure} "
                 "(acslwl_jax/output/recovery.py)",

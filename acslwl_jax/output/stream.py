@@ -319,6 +319,7 @@ class StreamWriter:
         self._bt: list[np.ndarray] = []
         self._structure: list[np.ndarray] = []
         self._visits: list[np.ndarray] = []
+        self._structure2: list[np.ndarray] = []  # em.max_hidden = 2 only
         self.world = world
         self._hv_error: list[tuple[np.ndarray, np.ndarray]] = []
         self.n_seeds = 0
@@ -362,6 +363,8 @@ class StreamWriter:
         self._hv.append(hv)
         self._bt.append(bt)
         self._structure.append(structure)
+        if "structure2" in cpts:
+            self._structure2.append(np.asarray(cpts["structure2"], bool))
         self.n_seeds += len(structure)
 
     def close(self) -> dict:
@@ -385,8 +388,9 @@ class StreamWriter:
         hv_error = None
         if self.world is not None:
             hv_error = tuple(np.concatenate([e[i] for e in self._hv_error]) for i in (0, 1))
+        structure2 = np.concatenate(self._structure2) if self._structure2 else None
         return tables.summarise_run(seeds, hv, bt, structure, visits, control, world=self.world, hv_error=hv_error,
-                                    hv_card=self.hv_card)
+                                    hv_card=self.hv_card, structure2=structure2)
 
     def abort(self) -> None:
         """Close the open files after a failure (the caller discards the directory)."""

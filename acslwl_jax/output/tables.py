@@ -164,7 +164,8 @@ def steps_table(result, seed_offset: int | None = None) -> pd.DataFrame:
 
 def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarray,
                   structure: np.ndarray, hv_visits: np.ndarray | None = None,
-                  control: pd.DataFrame | None = None, world=None, hv_error=None, hv_card: int = 2) -> dict:
+                  control: pd.DataFrame | None = None, world=None, hv_error=None, hv_card: int = 2,
+                  structure2: np.ndarray | None = None) -> dict:
     """The cross-seed summary the paper reports (SPEC §7), as measured.
 
     Args:
@@ -181,6 +182,8 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
         (:func:`acslwl_jax.output.recovery.hv_table_error`), or None.
       hv_card: K, the HV's cardinality (``em.hv_card``): with K > 2 ``final_hv`` is ``P(HV != 0 | x_t)``
         and ``final_bt`` the binary view (``output.stream.binary_bt``) the claims read.
+      structure2: ``em.max_hidden = 2`` only: bool[n_seeds, 4], the second HV's parents (= children) per
+        seed (all False without it); gives ``second_hv``.
 
     Returns:
       a JSON-able dict; ``claims`` (SPEC §7 on the final model, :func:`acslwl_jax.output.claims.evaluate`),
@@ -212,6 +215,11 @@ def summarise_run(seeds: pd.DataFrame, final_hv: np.ndarray, final_bt: np.ndarra
     for name in sorted(set(names)):
         sets[name] = rate(names == name)
     out["structure_sets"] = sets
+    if structure2 is not None:  # em.max_hidden = 2
+        structure2 = np.asarray(structure2, bool)
+        names2 = np.array([set_name(m) for m in structure2])
+        out["second_hv"] = {"added_rate": rate(structure2.any(axis=1)),
+                            "structure_sets": {k: rate(names2 == k) for k in sorted(set(names2))}}
     # str, object or categorical alike (the streamed summary reads it back as a categorical)
     related0 = np.asarray(_column(seeds, "related_set", first).to_numpy(), dtype=object)
     out["related_sets_epoch0"] = {k: rate(related0 == k) for k in sorted(pd.unique(related0))}
