@@ -166,3 +166,20 @@ def test_paired_test_reports_the_mean_where_the_median_is_degenerate():
     regular = stats.paired_test(np.zeros(50), np.linspace(1, 2, 50))
     assert not regular["median_degenerate"] and regular["headline"] == "median"
     assert regular["diff"] == regular["median_diff"]
+
+
+def test_the_second_hv_is_compared_when_both_runs_have_one():
+    from acslwl_jax.output.compare import Sample, compare_samples
+
+    a, b = synthetic_seeds(detected=40), synthetic_seeds(detected=40)
+
+    def two(k):
+        return {"claims": [], "second_hv": {"added_rate": {"rate": k / N, "lo": 0.0, "hi": 1.0, "k": k, "n": N},
+                                            "structure_sets": {}}}
+
+    df = compare_samples(Sample("A", a, two(50)), [Sample("B", b, two(150))]).set_index("metric")
+    row = df.loc["second HV added (em.max_hidden=2)"]
+    assert row["diff"] == pytest.approx(100 / N) and row.test == "Fisher exact"
+    assert (row.diff_lo, row.diff_hi) == pytest.approx(newcombe(50, N, 150, N), abs=1e-9)
+    one = compare_samples(Sample("A", a, {"claims": []}), [Sample("B", b, two(150))])
+    assert "second HV added (em.max_hidden=2)" not in set(one.metric)

@@ -5,7 +5,8 @@ no-fence control; :func:`acslwl_jax.api.compare` builds them from RunResults, ru
 rows). For each comparison of a sample B with the baseline A, one row per metric:
 
 * **proportions** over seeds (independent samples): detection in epoch 0 and in any epoch, the HV
-  added, each related-variable set of epoch 0, each final structure set, the target reached per
+  added (and the second HV added when both runs have ``em.max_hidden=2``), each related-variable
+  set of epoch 0, each final structure set, the target reached per
   epoch, learning stopped (``stop_epoch >= 0``) and the no-fence control's detection. Difference
   ``p_B - p_A`` with Newcombe's hybrid score interval and Fisher's exact test
   (:func:`acslwl_jax.output.stats.two_proportions`);
@@ -152,6 +153,11 @@ def compare_pair(a: Sample, b: Sample, epochs: Sequence[int] | None = None) -> p
     if "stop_epoch" in sa.columns and "stop_epoch" in sb.columns:
         rows.append(_proportion_row("converged (experiment.stop; stop_epoch >= 0)", _per_seed(sa, "stop_epoch") >= 0,
                                     _per_seed(sb, "stop_epoch") >= 0))
+    two_a, two_b = ((x.summary or {}).get("second_hv") for x in (a, b))
+    if two_a and two_b:  # em.max_hidden = 2 in both runs: the share of seeds that end with a second HV
+        ka, kb = two_a["added_rate"], two_b["added_rate"]
+        rows.append(_proportion_row("second HV added (em.max_hidden=2)", np.arange(ka["n"]) < ka["k"],
+                                    np.arange(kb["n"]) < kb["k"]))
     if a.control is not None and b.control is not None and len(a.control) and len(b.control):
         rows.append(_proportion_row("no-fence control: detected", a.control.detected, b.control.detected, 0))
     common = sorted(set(sa.epoch.unique()) & set(sb.epoch.unique()))
