@@ -291,3 +291,30 @@ def test_the_summary_reports_the_second_hv_and_shards_merge_to_the_single_run(tm
         cli("experiment.n_seeds=32", f"experiment.seed_start={start}", f"output.dir={tmp_path / f's{start}'}", *tiny)
     _, merged = aggregate.merge_shards([tmp_path / "s32", tmp_path / "s0"])
     assert json.loads(json.dumps(merged)) == summary
+
+
+def test_the_joint_layout_is_the_mixture_over_both_hvs():
+    """The predictive and the MEU tables of a two-HV model read the 4 slots as the mixture
+    ``sum_{h1, h2} P(h1 | x) P(h2 | x) prod_c T_c[x'_c | x_c, a, (h1, h2)]`` (NumPy, by the HVs' own tables)."""
+    data = _hand_made()
+    w = em.transition_weights(data.utility, data.valid, data.first)
+    z = jnp.asarray(np.random.default_rng(2).integers(0, 4, data.valid.shape[0]), jnp.int32)
+    model = em_two.m_step(PRIOR4, data, w, z, _mask(D, BT), _mask(D, HA), 1.0)
+    p1, p2 = (np.asarray(p, np.float64) for p in ddn.two_hv_marginals(model.hv))
+    cpts = [np.asarray(t, np.float64) for t in model.cpts]
+    for x, a in (((2, 4, 0, 1), (3, 5)), ((1, 7, 1, 0), (0, 9)), ((4, 0, 0, 0), (4, 2))):
+        got = np.asarray(ddn.predictive_joint(model, jnp.asarray(x), jnp.asarray(a)), np.float64)
+        want = np.zeros(OBS_CARDS)
+        for h1 in (0, 1):
+            for h2 in (0, 1):
+                j = h1 + 2 * h2
+                weight = (p1[x] if h1 else 1 - p1[x]) * (p2[x] if h2 else 1 - p2[x])
+                cols = [cpts[c][:, x[c], a[0], a[1], j] for c in range(4)]
+                want += weight * np.einsum("a,b,c,d->abcd", *cols)
+        np.testing.assert_allclose(got, want, atol=1e-6)
+        assert abs(got.sum() - 1.0) < 1e-5
+    # The one-HV model in the joint layout (HV2 absent) decides and predicts as the binary model.
+    one = em_two.binary_slots(em_two.embed(em_two.binary_slots(model)))
+    two = em_two.embed(one)
+    for a, b in zip(jax.tree.leaves(ddn.policy_of(one)), jax.tree.leaves(ddn.policy_of(two)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
