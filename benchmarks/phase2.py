@@ -69,6 +69,12 @@ def main() -> None:
     cfg = load_config(overrides=overrides)
     static, phase, spec = params.phase2_inputs(cfg)
     prior = params.paper_prior(cfg)
+    # The HV slots em.hv_card / em.max_hidden need (an older engine, without these keys, keeps its prior).
+    slots = 4 if getattr(cfg.em, "max_hidden", 1) == 2 else getattr(cfg.em, "hv_card", 2)
+    if slots != 2:
+        from acslwl_jax.model import ddn
+
+        prior = ddn.with_hv_card(prior, slots)
     control = params.control_params(cfg, phase)
 
     marks: list[float] = []

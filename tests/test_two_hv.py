@@ -318,3 +318,13 @@ def test_the_joint_layout_is_the_mixture_over_both_hvs():
     two = em_two.embed(one)
     for a, b in zip(jax.tree.leaves(ddn.policy_of(one)), jax.tree.leaves(ddn.policy_of(two)), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_run_phase2_refuses_a_prior_without_the_slots_of_two_hvs():
+    cfg = config_lib.load_config(overrides={"experiment.n_seeds": 32, "em.max_hidden": 2})
+    static, phase_params, spec = params_lib.phase2_inputs(cfg)
+    with pytest.raises(ValueError, match="em.max_hidden=2 needs a prior"):
+        experiment.run_phase2(static, phase_params, spec, prior=PRIOR2)
+    one = params_lib.phase2_static(config_lib.load_config(overrides={"experiment.n_seeds": 32}))
+    with pytest.raises(ValueError, match="needs em.max_hidden=2"):
+        experiment.run_phase2(one, phase_params, spec, prior=PRIOR4)

@@ -166,6 +166,13 @@ def run_phase2(static: Static, params: PhaseParams, batch: BatchSpec, prior: ddn
     if (prior is None) == (priors_per_seed is None):
         raise ValueError("run_phase2 needs exactly one of prior and priors_per_seed (the initial DDN "
                          "is chosen by acslwl_jax.api)")
+    slots = ddn_lib.hv_card(prior if prior is not None else priors_per_seed)
+    if static.max_hidden == 2 and slots != ddn_lib.TWO_HV_CARD:
+        raise ValueError(f"em.max_hidden=2 needs a prior with the {ddn_lib.TWO_HV_CARD} slots of two binary HVs "
+                         f"(ddn.with_hv_card(prior, {ddn_lib.TWO_HV_CARD}); acslwl_jax.api.initial_ddn does it), "
+                         f"got {slots}")
+    if static.max_hidden == 1 and slots == ddn_lib.TWO_HV_CARD:
+        raise ValueError("a prior with the slots of two HVs needs em.max_hidden=2")
     mesh = seed_mesh() if batch.shard and jax.device_count() > 1 else None
     plan = ChunkPlan.of(batch, 1 if mesh is None else mesh.size)
     loop = _ChunkLoop(static, params, control_params, batch, plan, mesh, prior, priors_per_seed, progress)
