@@ -94,11 +94,7 @@ def differences(runs: pathlib.Path) -> list[str]:
     for a, b in (("fence2", "fence3"), ("patch2", "patch3")):
         if not all(report.read_summary(runs / n) is not None for n in (a, b)):
             continue
-        df = ax.compare(runs / a, runs / b, labels=[a, b], epochs=[9])
-        for _, r in df[df.metric.isin(COMPARED)].iterrows():
-            scale, unit = (1, "") if r.metric.startswith("bumps") else (100, " pp")
-            lines.append(f"- `{b}` - `{a}`, {r.metric}: {scale * r['diff']:+.2f}{unit} "
-                         f"[{scale * r.diff_lo:+.2f}, {scale * r.diff_hi:+.2f}] (Holm p = {r.p_holm:.2g})")
+        lines += report.difference_lines(ax.compare(runs / a, runs / b, labels=[a, b], epochs=[9]), COMPARED)
     return lines
 
 

@@ -127,3 +127,21 @@ def test_an_unfinished_run_goes_to_the_cli(tmp_path, monkeypatch):
 
 def test_command_text_quotes_lists():
     assert report.command_text(["a=1", "b=[x,y]"], "out/d") == 'acslwl-run a=1 "b=[x,y]" output.dir=out/d'
+
+
+def test_difference_lines_format_the_chosen_rows_of_a_comparison():
+    import pandas as pd
+
+    from acslwl_jax.output import report
+
+    df = pd.DataFrame([
+        {"a_label": "one", "b_label": "two", "metric": "bumps, epoch 9", "diff": -0.32, "diff_lo": -2.73,
+         "diff_hi": 2.09, "p_holm": 1.0},
+        {"a_label": "one", "b_label": "two", "metric": "reached, epoch 9", "diff": 0.002, "diff_lo": -0.0176,
+         "diff_hi": 0.0216, "p_holm": 0.48},
+        {"a_label": "one", "b_label": "two", "metric": "detected, epoch 0", "diff": 0.0, "diff_lo": 0.0,
+         "diff_hi": 0.0, "p_holm": 1.0},
+    ])
+    lines = report.difference_lines(df, ("bumps, epoch 9", "reached, epoch 9"))
+    assert lines == ["- `two` - `one`, bumps, epoch 9: -0.32 [-2.73, +2.09] (Holm p = 1)",
+                     "- `two` - `one`, reached, epoch 9: +0.20 pp [-1.76, +2.16] (Holm p = 0.48)"]

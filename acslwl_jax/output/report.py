@@ -209,6 +209,18 @@ def _cell(value) -> str:
     return str(value).replace("|", "\\|").replace("\n", " ")
 
 
+def difference_lines(df: pd.DataFrame, metrics: Sequence[str]) -> list[str]:
+    """Markdown bullets of the rows of a comparison table (``acslwl_jax.compare``) whose metric is in
+    ``metrics``: ``- `B` - `A`, METRIC: +d [lo, hi] (Holm p = p)``; bumps as they are, proportions in
+    percentage points."""
+    lines = []
+    for _, r in df[df.metric.isin(list(metrics))].iterrows():
+        scale, unit = (1, "") if r.metric.startswith("bumps") else (100, " pp")
+        lines.append(f"- `{r.b_label}` - `{r.a_label}`, {r.metric}: {scale * r['diff']:+.2f}{unit} "
+                     f"[{scale * r.diff_lo:+.2f}, {scale * r.diff_hi:+.2f}] (Holm p = {r.p_holm:.2g})")
+    return lines
+
+
 def md_table(df: pd.DataFrame) -> str:
     """A GitHub markdown table of ``df`` (``|`` inside a cell escaped, newlines as spaces)."""
     cols = list(df.columns)
