@@ -767,6 +767,41 @@ def _where_any_of(fn, absent: tuple):
     return where
 
 
+def where_any_tree(pred, fn, otherwise, inputs):
+    """:func:`where_any` for a pytree: ``tree_map(where(pred, ., .), fn(inputs), otherwise)``, with ``fn``
+    skipped under ``vmap`` when no element of the batch has ``pred`` (the same bits as the plain ``where``).
+
+    Args:
+      pred: bool scalar; fn: ``inputs -> pytree`` shaped like ``otherwise``; otherwise: a pytree of
+      arrays; inputs: a pytree of arrays (None allowed), everything ``fn`` reads that may be batched.
+    """
+    out_leaves, out_def = jax.tree.flatten(otherwise)
+    in_leaves, in_def = jax.tree.flatten(inputs)
+    n = len(out_leaves)
+
+    def select(p, xs):
+        new = jax.tree.leaves(fn(jax.tree.unflatten(in_def, xs[n:])))
+        return tuple(jnp.where(p, a, b) for a, b in zip(new, xs[:n], strict=True))
+
+    @jax.custom_batching.custom_vmap
+    def where(p, *xs):
+        return select(p, xs)
+
+    @where.def_vmap
+    def where_vmap(axis_size, in_batched, p, *xs):
+        def compute():
+            axes = tuple(0 if b else None for b in in_batched)
+            return jax.vmap(lambda q, *x: select(q, x), in_axes=axes, axis_size=axis_size)(p, *xs)
+
+        def skip():
+            return tuple(x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
+                         for x, b in zip(xs[:n], in_batched[1:n + 1], strict=True))
+
+        return jax.lax.cond(jnp.any(p) if in_batched[0] else p, compute, skip), (True,) * n
+
+    return jax.tree.unflatten(out_def, where(pred, *out_leaves, *in_leaves))
+
+
 def e_step(model: DDN, data: Transitions, prefix: Prefix | None = None) -> Array:
     """E-step t of Algorithm 1 (SPEC §5): the most probable HV of each transition.
 

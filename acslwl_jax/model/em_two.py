@@ -146,17 +146,21 @@ def fit(key, prior: DDN, data: Transitions, r1, r2, hv2_on, params: EMParams, *,
     one, res1 = em_lib.fit(key, binary_slots(prior), data, r1, r1, params, method="hard", init=init,
                            max_iters=max_iters, update_hv0=update_hv0, track_objective=False,
                            hv_estimator=hv_estimator, prefix=prefix)
-    weights = em_lib.transition_weights(data.utility, data.valid, data.first).astype(prior.cpts[0].dtype)
-    z1 = res1.hv_assign
-    z0 = z1 + 2 * initial_hv2(key, data, z1, init)
 
-    def m_step_of(z):
-        return m_step(prior, data, weights, z, r1, r2, params.kappa, update_hv0, hv_estimator)
+    def joint(inputs):
+        key, prior, data, r1, r2, params, z1 = inputs
+        weights = em_lib.transition_weights(data.utility, data.valid, data.first).astype(prior.cpts[0].dtype)
+        z0 = z1 + 2 * initial_hv2(key, data, z1, init)
 
-    two, res2 = em_card.hard_em(m_step_of, z0, data, weights, params.tol, max_iters)
-    one = embed(one)
-    on = jnp.asarray(hv2_on, bool)
-    return jax.tree.map(lambda a, b: jnp.where(on, a, b), (two, res2), (one, res1))
+        def m_step_of(z):
+            return m_step(prior, data, weights, z, r1, r2, params.kappa, update_hv0, hv_estimator)
+
+        return em_card.hard_em(m_step_of, z0, data, weights, params.tol, max_iters)
+
+    # The joint fit only where HV2 is on; under vmap skipped when no seed of the batch has it.
+    return em_lib.where_any_tree(jnp.asarray(hv2_on, bool), joint, (embed(one), res1),
+                                 (key, prior, data, jnp.asarray(r1, bool), jnp.asarray(r2, bool), params,
+                                  res1.hv_assign))
 
 
 def fit_check(method: str, tying: str, extra) -> None:
