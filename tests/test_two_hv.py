@@ -328,3 +328,27 @@ def test_run_phase2_refuses_a_prior_without_the_slots_of_two_hvs():
     one = params_lib.phase2_static(config_lib.load_config(overrides={"experiment.n_seeds": 32}))
     with pytest.raises(ValueError, match="needs em.max_hidden=2"):
         experiment.run_phase2(one, phase_params, spec, prior=PRIOR4)
+
+
+def test_where_any_tree_is_the_plain_where_under_vmap():
+    calls = []
+
+    def fn(inputs):
+        calls.append(1)  # traced once per trace of the branch that computes it
+        a, b = inputs
+        return {"s": a * 2.0 + b, "t": (a - b, jnp.sin(a))}
+
+    def plain(p, a, b):
+        new = fn((a, b))
+        return jax.tree.map(lambda x, y: jnp.where(p, x, y), new, {"s": a, "t": (b, a)})
+
+    def tree(p, a, b):
+        return em.where_any_tree(p, fn, {"s": a, "t": (b, a)}, (a, b))
+
+    a, b = jnp.linspace(0.0, 1.0, 6), jnp.linspace(2.0, 3.0, 6)
+    for p in (jnp.array([True, False, True, False, False, True]), jnp.zeros(6, bool), jnp.ones(6, bool)):
+        got, want = jax.jit(jax.vmap(tree))(p, a, b), jax.jit(jax.vmap(plain))(p, a, b)
+        for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    one = em.where_any_tree(jnp.array(False), fn, {"s": a[0], "t": (b[0], a[0])}, (a[0], b[0]))
+    assert float(one["s"]) == float(a[0])  # unbatched: the plain where
