@@ -34,6 +34,7 @@ EM_DATA = ("epoch", "cumulative", "posterior")
 HV_ESTIMATORS = ("map", "mle")
 EM_TYINGS = ("none", "shared", "hierarchical")
 HV2_RULES = ("differs", "new_variable")  # em.hv2_rule (engine.epoch.HV2_RULES)
+HV2_INITS = ("residual", "influenced")  # em.hv2_init (model.em_two.HV2_INITS)
 MAX_NOISE = 10.0  # env.sensor_noise (bins) and env.actuator_noise (distance units): beyond this the signal is gone
 MAX_HORIZON = 100  # agent.horizon: backups per fit (each about 5e5 multiply-adds per seed)
 STOP_RULES = ("stable", "policy", "visited_tv", "max_change")
@@ -162,6 +163,7 @@ class EMConfig:
     hv_card: int = 2  # cardinality of the hidden variable: 2 (the paper) | 3 (issue 24; em.method=hard, em.tying=none)
     max_hidden: int = 1  # hidden variables the agent may add: 1 (the paper) | 2 (issue 24; em.method=hard)
     hv2_rule: str = "differs"  # max_hidden=2: R2 adds HV2 when R2 != R1 | new_variable: R2 holds a variable R1 does not
+    hv2_init: str = "residual"  # max_hidden=2: HV2 starts on the influenced rows HV1 leaves | influenced: on all
 
 
 @dataclass
@@ -444,6 +446,7 @@ def _validate(cfg: Config) -> None:
            "2 needs em.hv_card=2, em.method=hard, em.tying=none and em.data=epoch or cumulative "
            "(the two-HV EM builds these)")
     _choice("em.hv2_rule", em.hv2_rule, HV2_RULES)
+    _choice("em.hv2_init", em.hv2_init, HV2_INITS)
     _check(isinstance(em.refit_every, int) and not isinstance(em.refit_every, bool) and 0 <= em.refit_every <= 100_000,
            "em.refit_every", em.refit_every, "must be an integer in [0, 100000] (0: once per epoch)")
 

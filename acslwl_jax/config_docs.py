@@ -168,6 +168,7 @@ ALLOWED: dict[str, Allowed] = {
     "em.hv_card": Allowed("2 or 3 (3 needs em.method=hard, em.tying=none, em.data=epoch or cumulative)",
                           bad=(1, 4, 2.5), good=(2, 3)),
     "em.hv2_rule": choice("HV2_RULES"),
+    "em.hv2_init": choice("HV2_INITS"),
     "em.max_hidden": Allowed("1 or 2 (2 needs em.hv_card=2, em.method=hard, em.tying=none, em.data=epoch or "
                              "cumulative)", bad=(0, 3, 1.5), good=(1, 2)),
     # experiment

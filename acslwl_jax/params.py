@@ -103,7 +103,7 @@ def phase2_static(cfg: Config) -> epoch.Static:
         refit_every=cfg.em.refit_every,
         patch_box=tuple(map(float, cfg.env.patch_box)) if cfg.env.patch else None,
         patch_factor=float(cfg.env.patch_factor) if cfg.env.patch else 1.0,
-        max_hidden=int(cfg.em.max_hidden), hv2_rule=str(cfg.em.hv2_rule),
+        max_hidden=int(cfg.em.max_hidden), hv2_rule=str(cfg.em.hv2_rule), hv2_init=str(cfg.em.hv2_init),
     )
 
 

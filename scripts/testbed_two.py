@@ -1,15 +1,21 @@
 """docs/testbed.md, section "Two hidden variables" (issue #24 item 2, ``em.max_hidden``).
 
-Six runs of the SPEC defaults on the same 1,024 seeds: the fence alone and the fence with the
+Eight runs of the SPEC defaults on the same 1,024 seeds: the fence alone and the fence with the
 invisible patch (``env.patch=true``), each with the paper's one HV (``em.max_hidden=1``) and with up
-to two (``em.max_hidden=2``) under each rule for adding the second (``em.hv2_rule=differs``, the
-default, and ``new_variable``; docs/model-choices.md, "Two hidden variables")::
+to two (``em.max_hidden=2``): under the default rules, with the stricter rule for adding the second
+(``em.hv2_rule=new_variable``), and with the second HV started on every influenced transition
+(``em.hv2_init=influenced``; docs/model-choices.md, "Two hidden variables")::
 
     acslwl-run experiment.n_seeds=1024 output.trace_seeds=0 output.dir=outputs/testbed_two/fence_one
     acslwl-run experiment.n_seeds=1024 output.trace_seeds=0 em.max_hidden=2 output.dir=outputs/testbed_two/fence_two
     acslwl-run experiment.n_seeds=1024 output.trace_seeds=0 em.max_hidden=2 em.hv2_rule=new_variable \\
         output.dir=outputs/testbed_two/fence_new
-    (the same three with env.patch=true: patch_one, patch_two, patch_new)
+    acslwl-run experiment.n_seeds=1024 output.trace_seeds=0 em.max_hidden=2 em.hv2_init=influenced \\
+        output.dir=outputs/testbed_two/fence_inf
+    (the same four with env.patch=true: patch_one, patch_two, patch_new, patch_inf)
+
+and, on seeds no other run used (``experiment.seed=1``), ``patch_one_seed1`` and ``patch_inf_seed1``:
+the confirmation of what ``patch_inf`` showed on the first seeds.
 
 Read from each run: the verdicts on the final model (they read HV1, the paper's HV) and the behaviour;
 from the ``em.max_hidden=2`` runs' ``cpts.npz``: how often a second HV is added, when, and the related
@@ -39,9 +45,13 @@ def points(n_seeds: int) -> dict[str, list[str]]:
     """name -> overrides."""
     base = [f"experiment.n_seeds={n_seeds}", "output.trace_seeds=0"]
     two, new = ["em.max_hidden=2"], ["em.max_hidden=2", "em.hv2_rule=new_variable"]
-    return {"fence_one": base, "fence_two": [*base, *two], "fence_new": [*base, *new],
+    inf = ["em.max_hidden=2", "em.hv2_init=influenced"]
+    return {"fence_one": base, "fence_two": [*base, *two], "fence_new": [*base, *new], "fence_inf": [*base, *inf],
             "patch_one": [*base, "env.patch=true"], "patch_two": [*base, "env.patch=true", *two],
-            "patch_new": [*base, "env.patch=true", *new]}
+            "patch_new": [*base, "env.patch=true", *new], "patch_inf": [*base, "env.patch=true", *inf],
+            # seeds no other run used (experiment.seed=1): the confirmation of patch_inf's reach
+            "patch_one_seed1": [*base, "env.patch=true", "experiment.seed=1"],
+            "patch_inf_seed1": [*base, "env.patch=true", *inf, "experiment.seed=1"]}
 
 
 def set_names(structure: np.ndarray) -> np.ndarray:
@@ -91,7 +101,9 @@ def table(runs: pathlib.Path, n_seeds: int):
         row = {
             "run": name, "max HVs": 2 if "em.max_hidden=2" in overrides else 1,
             "HV2 rule": "new_variable" if "em.hv2_rule=new_variable" in overrides else
-                        "differs" if "em.max_hidden=2" in overrides else "", "seeds": s["n_seeds"],
+                        "differs" if "em.max_hidden=2" in overrides else "",
+            "HV2 start": "influenced" if "em.hv2_init=influenced" in overrides else
+                         "residual" if "em.max_hidden=2" in overrides else "", "seeds": s["n_seeds"],
             "HV1 added": report.rate_text(s.get("hv_added_rate"), counts=False),
             "HV1 final sets": report.sets_text(s.get("structure_sets"), most=3),
             "HV2 added": "", "HV2 added in epoch (median)": "", "(HV1, HV2) sets, seeds with two HVs": "",
@@ -129,8 +141,9 @@ def differences(runs: pathlib.Path) -> list[str]:
     import acslwl_jax as ax
 
     lines = []
-    for a, b in (("fence_one", "fence_two"), ("fence_one", "fence_new"), ("patch_one", "patch_two"),
-                 ("patch_one", "patch_new")):
+    for a, b in (("fence_one", "fence_two"), ("fence_one", "fence_new"), ("fence_one", "fence_inf"),
+                 ("patch_one", "patch_two"), ("patch_one", "patch_new"), ("patch_one", "patch_inf"),
+                 ("patch_one_seed1", "patch_inf_seed1")):
         if not all(report.read_summary(runs / n) is not None for n in (a, b)):
             continue
         lines += report.difference_lines(ax.compare(runs / a, runs / b, labels=[a, b], epochs=[9]), COMPARED)
@@ -141,7 +154,9 @@ def section(df, n_seeds: int, diffs: list[str] = ()) -> str:
     lines = [f"{n_seeds:,} seeds a run, SPEC defaults otherwise (10 epochs, the paper's learner), the same seeds in "
              "every run. A second HV is added at the end of an epoch played with HV1 whose latent events relate a "
              "non-empty set that differs from HV1's (`em.hv2_rule=differs`, the default) or that holds a variable "
-             "HV1's does not (`new_variable`; docs/model-choices.md, \"Two hidden variables\"). The claims read "
+             "HV1's does not (`new_variable`). HV2 starts on the influenced transitions HV1's fit leaves (`em.hv2_init="
+             "residual`, the default) or on all of them (`influenced`; docs/model-choices.md, \"Two hidden "
+             "variables\"). The claims read "
              "HV1. `P(HVk = 1) on the fit's data`: the HV's activity averaged over the transitions of each seed's "
              "last fit (`sum_x n(x) P(HVk = 1 | x) / sum_x n(x)`), mean over the seeds with two HVs. "
              "The `fence_*` runs are the control: the fence is the only latent cause there, so every second "

@@ -90,7 +90,7 @@ def test_a_set_that_coincides_adds_no_second_hv_and_one_hv_never_does():
                          rule="new_variable")
     assert out[1][1].sum() == 0
     np.testing.assert_array_equal(out[2][1], _mask(HA, BT))
-    assert config_lib.HV2_RULES == epoch.HV2_RULES
+    assert config_lib.HV2_RULES == epoch.HV2_RULES and config_lib.HV2_INITS == em_two.HV2_INITS
     disjoint = [_epoch_trace([1, 3], (D, BT)), _epoch_trace([2, 6], (HA,))]
     carry, out = _structures(disjoint, max_hidden=1)
     assert carry.second is None and all(o[1] is None for o in out)
@@ -201,6 +201,10 @@ def test_the_fit_without_hv2_is_the_one_hv_fit_and_hv2_starts_with_what_hv1_leav
     z1 = np.asarray(res.hv_assign)
     z2 = (np.asarray(data.ip_hv) > 0.5) & (z1 == 0) & np.asarray(data.valid)
     np.testing.assert_array_equal(np.asarray(em_two.initial_hv2(key, data, res.hv_assign)), z2)
+    influenced = (np.asarray(data.ip_hv) > 0.5) & np.asarray(data.valid)  # em.hv2_init=influenced
+    np.testing.assert_array_equal(np.asarray(em_two.initial_hv2(key, data, res.hv_assign, start="influenced")),
+                                  influenced)
+    assert (influenced & (z1 == 1)).any()  # rows HV1 explains: the variants differ there
     assert z2.any() and (z1 == 1).any()  # the hand-made data exercise both
     full, full_res = em_two.fit(key, PRIOR4, data, r1, r2, True, params)
     ddn.check_ddn(full)
@@ -217,6 +221,7 @@ def test_the_fit_without_hv2_is_the_one_hv_fit_and_hv2_starts_with_what_hv1_leav
     ({"em.max_hidden": 2, "em.data": "posterior"}, "em.max_hidden"),
     ({"em.max_hidden": 2, "em.method": "gradient"}, "em.max_hidden"),
     ({"em.max_hidden": 2, "em.hv2_rule": "subset"}, "em.hv2_rule"),
+    ({"em.max_hidden": 2, "em.hv2_init": "all"}, "em.hv2_init"),
 ])
 def test_the_config_refuses_what_two_hvs_do_not_build(overrides, match):
     with pytest.raises(ConfigError, match=match):

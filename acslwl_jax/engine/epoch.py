@@ -83,6 +83,7 @@ class Static:
     patch_factor: float = 1.0  # env.patch_factor: share of a forward step carried out inside the patch
     max_hidden: int = 1  # em.max_hidden: 1 (the paper) | 2 (a second binary HV, issue 24; the joint layout)
     hv2_rule: str = "differs"  # em.hv2_rule: when a set adds HV2, differs (R2 != R1) | new_variable (R2 not within R1)
+    hv2_init: str = "residual"  # em.hv2_init: E-step 0 of HV2, residual (what HV1 leaves) | influenced (IP_HV > 0.5)
 
     @property
     def n_data(self) -> int:
@@ -478,7 +479,7 @@ def fit_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, prior: d
         fitted, result = em_two.fit(pending.key_em, prior, data, mask, pending.second.related, pending.second.on,
                                     params.em, init=static.em_init, max_iters=static.em_max_iters,
                                     update_hv0=static.em_update_hv0, hv_estimator=static.em_hv_estimator,
-                                    prefix=prefix)
+                                    prefix=prefix, hv2_init=static.hv2_init)
     else:
         fit = em.fit if ddn_lib.hv_card(prior) == 2 else em_card.fit  # em.hv_card (issue 24)
         fitted, result = fit(pending.key_em, prior, data, mask, mask, params.em, method=static.em_method,

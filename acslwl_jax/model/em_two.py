@@ -16,7 +16,9 @@ SPEC is silent on how to fit two HVs; the choices (docs/model-choices.md, "Two h
 2. **E-step 0 of HV2: what HV1 does not explain.** IP_HV_i says only that *some* influence acted at
    transition i. HV2 starts with the influenced transitions HV1's fit leaves at 0:
    ``z2_i = 1[IP_HV_i > 0.5 and z1_i = 0]`` (``init = sample``: ``Bernoulli(IP_HV_i)`` on the rows
-   with ``z1_i = 0``, key ``fold_in(key, 2)``).
+   with ``z1_i = 0``, key ``fold_in(key, 2)``). The variant ``em.hv2_init = influenced`` starts HV2 on
+   every influenced transition (``z2_i = 1[IP_HV_i > 0.5]``), so that the joint fit, not HV1's, splits
+   them.
 3. **Factored M-step** (:func:`m_step`) on the joint imputation ``j = z1 + 2 z2``: each HV's table
    from its own marginal counts over its own parents, with SPEC §5's MAP blend
    (``P(h = 1 | pa) = (n_1 + kappa / 2) / (n + kappa)``, 1/2 where ``n = 0``; ``mle``: ``n_1 / n``), and
@@ -120,26 +122,38 @@ def _learned(n, t0, kappa, update_hv0):
     return jnp.concatenate([h0, learned[..., 1:]], axis=-1)
 
 
-def initial_hv2(key, data: Transitions, z1, init: str = "threshold") -> Array:
-    """E-step 0 of HV2 (module docstring, item 2): int32[N] in {0, 1}, only where ``z1 = 0``."""
+HV2_INITS = ("residual", "influenced")  # em.hv2_init
+
+
+def initial_hv2(key, data: Transitions, z1, init: str = "threshold", start: str = "residual") -> Array:
+    """E-step 0 of HV2 (module docstring, item 2): int32[N] in {0, 1}.
+
+    ``start`` (``em.hv2_init``): ``residual`` (default), the influenced rows HV1's fit leaves at 0;
+    ``influenced``, every influenced row, whatever HV1's imputation (both HVs start on them and the
+    joint fit splits them)."""
+    if start not in HV2_INITS:
+        raise ValueError(f"em.hv2_init must be one of {HV2_INITS}, got {start!r}")
     if init == "threshold":
         on = data.ip_hv > 0.5
     elif init == "sample":
         on = jax.random.bernoulli(jax.random.fold_in(key, 2), jnp.clip(data.ip_hv, 0.0, 1.0))
     else:
         raise ValueError(f"em.init must be one of {em_lib.INITS}, got {init!r}")
-    return (on & (z1 == 0) & jnp.asarray(data.valid, bool)).astype(jnp.int32)
+    free = (z1 == 0) if start == "residual" else jnp.ones_like(on)
+    return (on & free & jnp.asarray(data.valid, bool)).astype(jnp.int32)
 
 
 def fit(key, prior: DDN, data: Transitions, r1, r2, hv2_on, params: EMParams, *, init: str = "threshold",
-        max_iters: int = 100, update_hv0=False, hv_estimator: str = "map", prefix=None):
+        max_iters: int = 100, update_hv0=False, hv_estimator: str = "map", prefix=None,
+        hv2_init: str = "residual"):
     """Two-HV EM (module docstring): HV1 by :func:`acslwl_jax.model.em.fit`, then, where ``hv2_on``, the
     joint fit of both HVs from (HV1's imputation, :func:`initial_hv2`).
 
     Args:
       key: PRNG key; prior: DDN in the joint layout without HV (``ddn.with_hv_card(prior, 4)``);
       data: Transitions [N]; r1, r2: bool[4]; hv2_on: bool (traced); params: EMParams;
-      init, max_iters, hv_estimator: static; update_hv0: bool; prefix: :class:`~acslwl_jax.model.em.Prefix`.
+      init, max_iters, hv_estimator: static; update_hv0: bool; prefix: :class:`~acslwl_jax.model.em.Prefix`;
+      hv2_init: static, ``em.hv2_init`` (:func:`initial_hv2`).
     Returns:
       ``(model, EMResult)``: the joint-layout model, and ``hv_assign`` the joint imputation j.
     """
@@ -150,7 +164,7 @@ def fit(key, prior: DDN, data: Transitions, r1, r2, hv2_on, params: EMParams, *,
     def joint(inputs):
         key, prior, data, r1, r2, params, z1 = inputs
         weights = em_lib.transition_weights(data.utility, data.valid, data.first).astype(prior.cpts[0].dtype)
-        z0 = z1 + 2 * initial_hv2(key, data, z1, init)
+        z0 = z1 + 2 * initial_hv2(key, data, z1, init, hv2_init)
 
         def m_step_of(z):
             return m_step(prior, data, weights, z, r1, r2, params.kappa, update_hv0, hv_estimator)
@@ -170,4 +184,4 @@ def fit_check(method: str, tying: str, extra) -> None:
                          f"(got method={method}, tying={tying}, posterior counts={extra is not None})")
 
 
-__all__ = ["K", "binary_slots", "embed", "fit", "fit_check", "initial_hv2", "m_step"]
+__all__ = ["HV2_INITS", "K", "binary_slots", "embed", "fit", "fit_check", "initial_hv2", "m_step"]
