@@ -1,4 +1,4 @@
-"""benchmarks/throughput.py --smoke runs end to end and writes the documented JSON (no speed).
+"""benchmarks/throughput.py and benchmarks/ablation.py run end to end and write the documented JSON (no speed).
 
 The fields checked here are the ones documented in benchmarks/README.md ("JSON fields").
 """
@@ -20,9 +20,9 @@ TOP = {"schema", "command", "smoke", "complete", "machine", "settings", "runs", 
 MACHINE = {"python", "platform", "cpu_count", "jax", "numpy", "backend", "device", "loadavg_start",
            "loadavg_end"}
 SETTINGS = {"sizes", "reps", "t_max", "ref_seeds", "em_seeds", "em_ref_seeds", "pipeline_seeds",
-            "profile_seeds", "layouts", "skip", "ablation", "compilation_cache", "model", "dtype"}
+            "profile_seeds", "layouts", "skip", "compilation_cache", "model", "dtype"}
 RUN = {"isa", "xla_flags", "deterministic", "backend", "device_kind", "step", "em", "pipeline",
-       "profile", "ablation", "peak_rss_mb"}
+       "profile", "peak_rss_mb"}
 STEP = {"n_seeds", "layout", "t_max", "policy", "lower_s", "compile_s", "warmup_s", "times_s", "median_s",
         "min_s", "seed_steps_per_s", "best_seed_steps_per_s", "active_fraction", "bump_rate",
         "peak_rss_mb", "device_peak_bytes", "compiled_bytes", "ratio_vs_numpy"}
@@ -54,7 +54,7 @@ def test_smoke_json_has_documented_fields(tmp_path):
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     res = json.loads(out.read_text())
     _has(res, TOP, "top level")
-    assert res["schema"] == "acslwl-throughput/1" and res["smoke"] is True and res["complete"]
+    assert res["schema"] == "acslwl-throughput/2" and res["smoke"] is True and res["complete"]
     _has(res["machine"], MACHINE, "machine")
     _has(res["settings"], SETTINGS, "settings")
     # Two rows: the AVX pin of acslwl_jax (this process) and ACSLWL_DETERMINISTIC=0 (subprocess).
@@ -87,3 +87,54 @@ def test_smoke_json_has_documented_fields(tmp_path):
         assert pg["max_abs_eu_diff_vs_engine"] < 1e-4 and pg["median_s"] > 0
         assert res["runs"][0]["step"][0]["ratio_vs_pgmpy"] > 0
     assert "Phase-2 step" in proc.stdout and "NumPy reference" in proc.stdout
+
+
+def test_every_stand_in_of_the_ablation_changes_the_traced_step():
+    """A stand-in that no longer reaches the step (the engine stopped calling the function it
+    replaces) would make its row measure nothing: each one must change the lowered step loop."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import ablation
+    import common
+
+    from acslwl_jax.engine import batching, rollout
+    from acslwl_jax.model import env
+
+    params = rollout.make_rollout_params(env.EnvParams())
+    keys = batching.seed_keys(0, 0, 32)
+    models = common.per_seed(common.benchmark_model(), 32)
+
+    def lowered(replacements):
+        with ablation.patched(replacements):
+            return common.rollout_fn("blocked", params, 3).lower(keys, models).as_text()
+
+    variants = ablation.step_variants()
+    assert set(variants) == {"engine", "all stand-ins"} | {f"stand-in: {k}" for k in ablation.STEP_PARTS}
+    engine = lowered(variants["engine"])
+    for name, replacements in variants.items():
+        if name != "engine":
+            assert lowered(replacements) != engine, f"{name} does not change the step"
+    assert lowered(variants["engine"]) == engine  # the patches are undone
+
+
+def test_ablation_smoke_json_has_documented_fields(tmp_path):
+    out = tmp_path / "ablation.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "ablation.py"), "--smoke", "--parts", "env.step", "--no-em",
+         "--out", str(out), "--cache-dir", CACHE],
+        cwd=ROOT, env=dict(os.environ), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    res = json.loads(out.read_text())
+    _has(res, {"schema", "command", "smoke", "machine", "settings", "step", "em", "peak_rss_mb", "wall_s"}, "top")
+    assert res["schema"] == "acslwl-ablation/1" and res["smoke"] is True and res["em"] is None
+    _has(res["settings"], {"n_seeds", "t_max", "em_seeds", "rounds", "layout", "parts", "em", "compilation_cache",
+                           "xla_flags"}, "settings")
+    _has(res["step"], {"n_seeds", "t_max", "layout", "rounds", "variants"}, "step")
+    rows = res["step"]["variants"]
+    assert list(rows) == ["engine", "stand-in: env.step", "all stand-ins"]
+    for row in rows.values():
+        _has(row, {"us_per_seed_step", "seed_steps_per_s", "saves_us", "bit_identical"}, "step row")
+    assert rows["engine"]["bit_identical"] and rows["engine"]["saves_us"] == 0.0
+    assert not rows["stand-in: env.step"]["bit_identical"] and not rows["all stand-ins"]["bit_identical"]
+    bad = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "ablation.py"), "--parts", "tables"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--parts: unknown part(s) tables" in bad.stderr
