@@ -138,3 +138,23 @@ def test_ablation_smoke_json_has_documented_fields(tmp_path):
     bad = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "ablation.py"), "--parts", "tables"],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--parts: unknown part(s) tables" in bad.stderr
+
+
+def test_em_blocks_counts_the_lane_iterations_of_each_block_order():
+    """benchmarks/em_blocks.py: a block costs lanes x its slowest seed; the orders on a hand-made table."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import em_blocks
+    import numpy as np
+    import pandas as pd
+
+    assert em_blocks.lane_iterations(np.array([1, 5, 2, 2]), 2) == 2 * 5 + 2 * 2
+    # k = 2: the first pass costs 2 x min(2, max) per block; the second re-gathers [3] (5 - 2): 2 x 3
+    assert em_blocks.two_pass(np.array([1, 5, 2, 2]), 2, 2) == 2 * 2 + 2 * 2 + 2 * 3
+    # two epochs, five seeds, blocks of two; seed 4 does not fit in epoch 1
+    seeds = pd.DataFrame({"seed": [0, 1, 2, 3, 4] * 2, "epoch": [0] * 5 + [1] * 5,
+                          "em_ran": [True] * 9 + [False], "em_iterations": [1, 3, 1, 3, 2, 1, 4, 1, 4, 0]})
+    c = em_blocks.costs(seeds, lanes=2, ks=(2,))
+    assert c["iterations"] == 10 + 10
+    assert c["seed order"] == (6 + 6 + 4) + (8 + 8)  # [1, 3] [1, 3] [2]; [1, 4] [1, 4]
+    assert c["last fit order"] == (6 + 6 + 4) + (8 + 2)  # epoch 1 by the last fits: seeds 1, 3, 0, 2
+    assert c["oracle"] == (6 + 4 + 2) + (8 + 2)

@@ -156,19 +156,36 @@ def test_batched_epoch_runs_em_only_where_needed_and_equals_the_per_seed_epoch(p
     else:
         one = batching.blocked(lambda c, k, e, p, q: epoch.epoch_step(c, k, e, p, static, q))
         reference = jax.jit(lambda c, k, e, p, q: one((c, k), e, p, q))
-    fitting = []
+    fitting, reordered = [], False
     for e in range(static.max_epochs):
         e_now = jnp.asarray(e, jnp.int32)
+        last_iterations = np.asarray(carry_a.em_iterations)  # the EM blocks' order (carry_a is donated)
         carry_a, sum_a, trace_a = batched(carry_a, keys, e_now, phase, prior_arg)
         carry_b, sum_b, trace_b = reference(carry_b, keys, e_now, phase, prior_arg)
+        ran = np.asarray(sum_a.em_ran)
+        np.testing.assert_array_equal(np.asarray(carry_a.em_iterations),
+                                      np.where(ran, np.asarray(sum_a.em_iterations), last_iterations))
+        reordered |= not np.array_equal(batching.block_order(ran, last_iterations), batching.block_order(ran))
         for name, a, b in zip(sum_a._fields, sum_a, sum_b, strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f"epoch {e} {name}")
         for a, b in zip(jax.tree.leaves(carry_a), jax.tree.leaves(carry_b), strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f"epoch {e} carry")
         np.testing.assert_array_equal(np.asarray(trace_a.c_u), np.asarray(trace_b.c_u))
         fitting.append(float(np.mean(sum_a.em_ran)))
-    # the comparison covered epochs where only part of the seeds fit
+    # the comparison covered epochs where only part of the seeds fit, and blocks that the last fits'
+    # iteration counts reordered
     assert any(0 < f < 1 for f in fitting), fitting
+    assert reordered
+
+
+def test_block_order_puts_the_flagged_seeds_first_by_descending_priority():
+    """batching.block_order: flagged seeds first (by descending priority, ties in seed order), the
+    rest after them in seed order; without a priority, the flagged seeds in seed order."""
+    flags = np.array([True, False, True, True, False, True, True])
+    priority = np.array([2, 9, 5, 2, 7, 0, 5])
+    np.testing.assert_array_equal(batching.block_order(flags, priority), [2, 6, 0, 3, 5, 1, 4])
+    np.testing.assert_array_equal(batching.block_order(flags), [0, 2, 3, 5, 6, 1, 4])
+    np.testing.assert_array_equal(batching.block_order(np.zeros(3, bool), np.array([3, 1, 2])), [0, 1, 2])
 
 
 def test_seed_keys_are_the_root_key_folded_with_each_global_index():

@@ -67,10 +67,24 @@ def blocked(fn: Callable) -> Callable:
     return run
 
 
-def compacted(fn: Callable, flags: Array, mapped, *shared, default):
+def block_order(flags: Array, priority: Array | None = None) -> Array:
+    """The order in which :func:`compacted` gathers seeds: int32[n], a permutation of ``arange(n)``.
+
+    The flagged seeds (bool[n]) come first, in seed order, or with ``priority`` (int[n]) by
+    descending priority and, among equal priorities, in seed order; the other seeds follow in seed
+    order.
+    """
+    if priority is None:
+        return jnp.argsort(~flags, stable=True).astype(jnp.int32)
+    key = jnp.where(flags, -priority.astype(jnp.int32), jnp.iinfo(jnp.int32).max)
+    return jnp.argsort(key, stable=True).astype(jnp.int32)
+
+
+def compacted(fn: Callable, flags: Array, mapped, *shared, default, priority: Array | None = None):
     """``fn`` for the flagged seeds only, in blocks of :data:`LANES`: the rows of ``default`` elsewhere.
 
-    The flagged seeds (bool[n]) are gathered, in seed order, into ``ceil(sum(flags) / LANES)``
+    The flagged seeds (bool[n]) are gathered, in seed order or (``priority``, int[n]) by descending
+    priority and then seed order, into ``ceil(sum(flags) / LANES)``
     vmapped blocks (a ``lax.fori_loop`` with that many trips), and each block's rows are written
     back into ``default`` (a pytree of arrays with leading axis n), which is also the loop's state:
     ``fn(current, *mapped, *shared)`` receives a seed's row of it as ``current`` (not yet written,
@@ -80,13 +94,15 @@ def compacted(fn: Callable, flags: Array, mapped, *shared, default):
     AVX pin elementwise rounding does not depend on the lane), so the result equals
     ``where(flags, vmap(fn)(default, mapped), default)`` bit for bit, at the cost of the flagged
     seeds only (e.g. EM after most seeds stopped). ``mapped`` leaves have leading axis n;
-    ``shared`` are broadcast.
+    ``shared`` are broadcast. The order changes no number, only which seeds share a block: a vmapped
+    while loop (EM) runs a block until its slowest seed stops, so blocks of seeds that need similar
+    numbers of iterations (``priority``: the last fit's) waste fewer.
 
     Returns:
       a pytree like ``default``.
     """
     n = flags.shape[0]
-    order = jnp.argsort(~flags, stable=True)  # flagged seeds first, in seed order
+    order = block_order(flags, priority)
     n_blocks = (jnp.sum(flags).astype(jnp.int32) + LANES - 1) // LANES
     order = jnp.concatenate([order, order[:LANES]])  # room for a whole last block (never written)
     valid_sorted = jnp.arange(n + LANES) < jnp.sum(flags)  # the flagged positions of ``order``
@@ -158,10 +174,12 @@ def _build_batched_epoch(static: Static, mesh: jax.sharding.Mesh | None, prior_p
         default = jax.vmap(epoch_lib.no_fit)(carry)
         rest = carry._replace(model=None, agent=None, counts=None, em_visits=None, data=None)
         if prior_per_seed:
-            fit = compacted(fit_one, pending.run_em, (rest, pending, data, prior), params, epoch, default=default)
+            fit = compacted(fit_one, pending.run_em, (rest, pending, data, prior), params, epoch, default=default,
+                            priority=carry.em_iterations)
         else:
             fit = compacted(lambda cur, c, p, d, q, prm, e: fit_one(cur, c, p, d, q, prm, e), pending.run_em,
-                            (rest, pending, data), prior, params, epoch, default=default)
+                            (rest, pending, data), prior, params, epoch, default=default,
+                            priority=carry.em_iterations)
         finish = functools.partial(epoch_lib.finish_epoch, epoch=epoch, params=params, static=static)
         new_carry, summary = jax.vmap(finish)(carry, pending, data, fit, stats)
         return new_carry, summary, (trace if with_trace else None)

@@ -163,6 +163,7 @@ class SeedCarry(NamedTuple):
     visits: em.Visits  # visit counts of the last epoch played (visited_tv, policy)
     counts: em.Counts | None  # em.data=posterior: the previous fits' weighted counts (else None)
     em_visits: Array  # float[5, 11, 2, 2]: transitions per state x_t in the data of the last fit
+    em_iterations: Array  # int32: EM iterations of the last fit (0 before the first): the order of EM's blocks
     second: SecondHV | None = None  # em.max_hidden = 2: the second HV (None with one HV)
 
 
@@ -254,7 +255,8 @@ def init_carry(prior: ddn_lib.DDN, static: Static, params: rollout.RolloutParams
     agent = rollout.agent_of(prior, params) if agent is None else agent
     return SeedCarry(prior, agent, jnp.array(False), jnp.array(-1, jnp.int32), jnp.zeros(4, bool),
                      jnp.array(False), empty_transitions(static.n_data), jnp.array(-1, jnp.int32),
-                     visits, counts, jnp.zeros(OBS_CARDS, dtype), no_second_hv() if static.max_hidden == 2 else None)
+                     visits, counts, jnp.zeros(OBS_CARDS, dtype), jnp.zeros((), jnp.int32),
+                     no_second_hv() if static.max_hidden == 2 else None)
 
 
 def policy_actions(policy: ddn_lib.Policy) -> Array:
@@ -585,7 +587,8 @@ def finish_epoch(carry: SeedCarry, pending: Pending, data: em.Transitions, fit: 
                           jnp.where(pending.add, epoch, carry.detect_epoch).astype(jnp.int32), pending.mask,
                           stopped, data if static.em_data == "cumulative" else carry.data,
                           jnp.where(stop_now, epoch, carry.stop_epoch).astype(jnp.int32), pending.visits,
-                          fit.counts, fit.em_visits, pending.second)
+                          fit.counts, fit.em_visits, jnp.where(run_em, fit.iterations, carry.em_iterations),
+                          pending.second)
     return new_carry, row
 
 
