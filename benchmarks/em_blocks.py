@@ -13,8 +13,10 @@ counts the lane-iterations of the fitting seeds of each epoch when they are gath
 * ``oracle``: by descending iterations of this very fit (a bound no order known before the fit reaches);
 
 for blocks of ``--lanes`` seeds (the engine's ``batching.LANES`` by default), and prints the ratio
-to ``seed order``. Iterations are not all of a fit (its set-up, the distinct transitions and flat
-cells, does not depend on the order), so the saving in time is smaller than in lane-iterations::
+to ``seed order`` and, per epoch, the correlation of a fit's iteration count with the seed's last
+fit (how well the order the engine uses predicts). Iterations are not all of a fit (its set-up, the
+distinct transitions and flat cells, does not depend on the order), so the saving in time is
+smaller than in lane-iterations::
 
     acslwl-run experiment.n_seeds=1024 output.dir=/tmp/r1024
     python benchmarks/em_blocks.py /tmp/r1024
@@ -48,11 +50,14 @@ def costs(seeds: pd.DataFrame, lanes: int, ks=(2, 3, 4)) -> dict:
         seeds.pivot(index="seed", columns="epoch", values="em_ran"))
     out = {"seed order": 0, "last fit order": 0, **{f"two passes, k={k}": 0 for k in ks}, "oracle": 0,
            "iterations": 0}
+    corr = {}
     last = pd.Series(0, index=fits.index)
     for e in fits.columns:
         ran = fits[e].notna()
         it = fits[e][ran].to_numpy(int)
         prev = last[ran].to_numpy(int)
+        if e > fits.columns[0] and it.std() > 0 and prev.std() > 0:
+            corr[int(e)] = round(float(np.corrcoef(prev, it)[0, 1]), 2)
         out["seed order"] += lane_iterations(it, lanes)
         out["last fit order"] += lane_iterations(it[np.argsort(-prev, kind="stable")], lanes)
         for k in ks:
@@ -60,7 +65,7 @@ def costs(seeds: pd.DataFrame, lanes: int, ks=(2, 3, 4)) -> dict:
         out["oracle"] += lane_iterations(np.sort(it)[::-1], lanes)
         out["iterations"] += int(it.sum())
         last[ran] = it
-    return out
+    return {**out, "correlation_with_last_fit": corr}
 
 
 def main() -> None:
@@ -73,6 +78,9 @@ def main() -> None:
     res = costs(seeds, args.lanes)
     base = res["seed order"]
     for name, v in res.items():
+        if name == "correlation_with_last_fit":
+            print(f"correlation of a fit's iterations with the seed's last fit, by epoch: {v}")
+            continue
         ratio = "" if name == "iterations" else f"  ({v / base:.3f} of seed order)"
         print(f"{name:18s} {v:9d} lane-iterations{ratio}")
     print(json.dumps({"run": args.run, "lanes": args.lanes, **res}))
