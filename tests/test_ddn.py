@@ -411,6 +411,42 @@ def test_argmax_action_equals_first_maximum_on_many_ties():
     np.testing.assert_array_equal(np.asarray(m), np.asarray(jnp.max(flat, axis=-1)))
 
 
+def test_argmax_by_action_equals_argmax_action_on_many_ties():
+    # The policy table's running maximum over the action axis (first) against the one-pass
+    # reduction over the last: the same first maximum, the same MEU bits (-0 vs +0 included).
+    rng = np.random.default_rng(11)
+    eu = jnp.asarray(rng.integers(0, 3, size=(4, 300, 5, 11)).astype(np.float32) * 0.5 - 1.0)
+    eu = eu.at[0, :, 0, 0].set(-0.0).at[0, :, 0, 1].set(0.0).at[2, :, 4, 10].set(0.5)
+    eu = eu.at[1].set(-jnp.inf)
+    a, m = jax.jit(ddn.argmax_action)(eu)
+    a2, m2 = jax.jit(ddn.argmax_by_action)(jnp.moveaxis(eu.reshape(4, 300, 55), -1, 0))
+    np.testing.assert_array_equal(np.asarray(a2), np.asarray(a))
+    np.testing.assert_array_equal(np.asarray(m2), np.asarray(m))
+    np.testing.assert_array_equal(np.signbit(np.asarray(m2)), np.signbit(np.asarray(m)))
+    assert a2.dtype == jnp.int32 and a2.shape == (4, 300, 2)
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_eu_by_action_is_eu_table_bit_for_bit(rand_model, k):
+    """The action-first EU table holds eu_table's entries, bit for bit, for a binary and a ternary HV,
+    alone and vmapped over models; its policy is argmax_action of eu_table."""
+    model = rand_model if k == 2 else ddn.with_hv_card(rand_model, k)
+    if k == 3:
+        hv = np.random.default_rng(3).uniform(0.0, 0.5, size=(5, 11, 2, 2, 2)).astype(np.float32)
+        cpts = tuple(t.at[..., 2].set(jnp.roll(t[..., 1], 1, axis=-1)) for t in model.cpts)
+        model = model._replace(hv=jnp.asarray(hv), cpts=cpts)
+    batch = jax.tree.map(lambda a: jnp.stack([a, a[::-1] if a.ndim > 1 and a.dtype != jnp.bool_ else a]), model)
+    for m, fn in ((model, jax.jit), (batch, lambda f: jax.jit(jax.vmap(f)))):
+        by_action = fn(lambda q: ddn.eu_by_action(ddn.step_tables(q)))(m)
+        last = fn(lambda q: ddn.eu_table(ddn.step_tables(q)))(m)
+        want = np.moveaxis(np.asarray(last).reshape(last.shape[:-2] + (55,)), -1, -5)
+        np.testing.assert_array_equal(np.asarray(by_action), want)
+        policy = fn(ddn.policy_of)(m)
+        a, meu = fn(lambda q: ddn.argmax_action(ddn.eu_table(ddn.step_tables(q))))(m)
+        np.testing.assert_array_equal(np.asarray(policy.action), np.asarray(a))
+        np.testing.assert_array_equal(np.asarray(policy.meu), np.asarray(meu))
+
+
 def test_select_action_exact_tie_in_a_model():
     """Only (0,4) and (0,6) avoid the bump; they tie exactly (E_SA symmetric): lowest index wins."""
     d = np.zeros((5, 5, 5, 11, 2))

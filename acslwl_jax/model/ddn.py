@@ -733,12 +733,50 @@ def eu_table(tables: StepTables, w: _u.Utility = _u.PAPER_UTILITY) -> Array:
     return eu - jnp.asarray(w.tables().energy, dtype=eu.dtype)
 
 
+def eu_by_action(tables: StepTables, w: _u.Utility = _u.PAPER_UTILITY) -> Array:
+    """``EU_1[a, x_t]`` with the action first, float[55, 5, 11, 2, 2] (``a = sf * 11 + sa``; d, ha, bt,
+    tvf): the entries of :func:`eu_table`, by the same elementwise operations in the same order (the
+    same bits), laid out so that :func:`argmax_by_action` reads 55 contiguous slices of the 220 states.
+    (With the actions last, XLA:CPU fuses the EU computation into the scalar loop of the argmax
+    reduction: 2x slower for the policy table, docs/performance.md.)"""
+    def by_h_action(t):  # [X, 5, 11, K] -> [K, 55, X]
+        return jnp.transpose(t.reshape(t.shape[0], N_ACTIONS, t.shape[-1]), (2, 1, 0))
+
+    depth, heading, bt0, tvf1 = (by_h_action(t) for t in (tables.depth, tables.heading, tables.bt0, tables.tvf1))
+
+    def eu_given(h):
+        good = (depth[h][:, :, None, None, None] + heading[h][:, None, :, None, None]
+                + (w.tvf * tvf1[h])[:, None, None, None, :])  # [55, 5, 11, 1, 2]
+        p_bt0 = bt0[h][:, None, None, :, None]  # [55, 1, 1, 2, 1]
+        return p_bt0 * good + (1.0 - p_bt0) * w.bump  # [55, 5, 11, 2, 2]
+
+    k = tables.bt0.shape[-1]
+    eu = mix([eu_given(h) for h in range(k)], tables.hv[None])
+    energy = jnp.asarray(w.tables().energy, dtype=eu.dtype).reshape(N_ACTIONS, 1, 1, 1, 1)
+    return eu - energy
+
+
+def argmax_by_action(eu) -> tuple:
+    """:func:`argmax_action` of an EU table with the action first (float[55, ...], :func:`eu_by_action`):
+    ``(action int32[..., 2], meu float[...])``, bit for bit.
+
+    An elementwise running maximum over the 55 slices in action order, replaced only by a strictly
+    larger EU: of equal EU the lowest flat index wins (SPEC §2), and MEU is the EU of that action.
+    """
+    best, index = eu[0], jnp.zeros(eu.shape[1:], jnp.int32)
+    for a in range(1, eu.shape[0]):
+        take = eu[a] > best
+        best = jnp.where(take, eu[a], best)
+        index = jnp.where(take, jnp.int32(a), index)
+    return jnp.stack([index // N_SA, index % N_SA], axis=-1).astype(jnp.int32), best
+
+
 def policy_table(tables: StepTables, w: _u.Utility = _u.PAPER_UTILITY) -> Policy:
     """:class:`Policy` of the model behind ``tables`` (``step_tables(model, w)``): for every x_t,
     ``a*(x_t) = argmax_a EU(a | x_t)`` and ``MEU(x_t)`` (eq:MEU), each entry the same EU row as
-    :func:`expected_utility_from_tables` gives for that x_t (:func:`eu_table`)."""
-    action, meu = argmax_action(eu_table(tables, w))
-    return Policy(action, meu)
+    :func:`expected_utility_from_tables` gives for that x_t (:func:`eu_by_action`, the same bits as
+    ``argmax_action(eu_table(tables, w))``)."""
+    return Policy(*argmax_by_action(eu_by_action(tables, w)))
 
 
 def policy_of(model: DDN, w: _u.Utility = _u.PAPER_UTILITY) -> Policy:

@@ -383,7 +383,7 @@ def _flat_scatter_of(table: int, size: int):
 
     @jax.custom_batching.custom_vmap
     def scatter(cells, vals, chunks, init):
-        return init.at[cells.reshape(-1)].add(vals.reshape(-1), mode="drop")
+        return init.at[cells.reshape(-1)].add(vals.reshape(-1), mode="drop", wrap_negative_indices=False)
 
     @scatter.def_vmap
     def scatter_vmap(axis_size, in_batched, cells, vals, chunks, init):
@@ -404,7 +404,7 @@ def _flat_scatter_of(table: int, size: int):
         def add(i, flat):
             c = jax.lax.dynamic_slice_in_dim(cells, i * size, size, axis=2)
             v = jax.lax.dynamic_slice_in_dim(vals, i * size, size, axis=2)
-            return flat.at[c.reshape(-1)].add(v.reshape(-1), mode="drop")
+            return flat.at[c.reshape(-1)].add(v.reshape(-1), mode="drop", wrap_negative_indices=False)
 
         flat = jax.lax.fori_loop(0, chunks, add, init.reshape(-1))
         return flat.reshape(axis_size, table), True
