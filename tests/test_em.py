@@ -596,11 +596,8 @@ def _steps_reference(key, prior, data, mask, p, max_iters=100):
     return model, it, ll, em.marginal_loglik(model, data, w)
 
 
-def test_fit_reads_only_the_written_prefix_and_reuses_each_models_scores(prior):
-    """em.Prefix (em.data=cumulative: the epochs played so far) gives the fit of the whole buffer bit for
-    bit, and the carried per-transition scores give what the E-step and log-likelihoods computed
-    from each model give (the loop written out from the public steps). Vmapped over 8 data sets, as
-    the engine fits its seeds (unbatched, XLA may compile the whole-buffer scatters differently)."""
+def _prefix_sets(constant_utility=False):
+    """8 data sets of 600 rows with five epochs of 50 played (the rest of the buffer empty)."""
     sets = []
     for seed in range(8):
         d, _ = make_scripted(seed, n=600, ep=50)
@@ -609,8 +606,19 @@ def test_fit_reads_only_the_written_prefix_and_reuses_each_models_scores(prior):
         d = {**d, "valid": valid}
         for k in ("x", "x_next", "action"):
             d[k][250:] = 0
+        if constant_utility:  # every weight 1 (em.transition_weights): every count an exact integer
+            d["utility"] = np.zeros_like(d["utility"])
         sets.append(to_transitions(d))
-    data = jax.tree.map(lambda *a: jnp.stack(a), *sets)
+    return jax.tree.map(lambda *a: jnp.stack(a), *sets)
+
+
+def test_fit_reads_only_the_written_prefix_and_reuses_each_models_scores(prior):
+    """em.Prefix (em.data=cumulative: the epochs played so far) gives the fit of the whole buffer bit for
+    bit, and the loop written out from the public row-by-row steps (e_step, m_step, complete_loglik)
+    gives the same fit up to the order of the additions: the same iterations, the models and
+    log-likelihoods within float32 round-off. Vmapped over 8 data sets, as the engine fits its seeds
+    (unbatched, XLA may compile the whole-buffer scatters differently)."""
+    data = _prefix_sets()
     mask = jnp.asarray([True, False, True, False])
     p = params(1.0)
     key = jax.random.key(3)
@@ -624,14 +632,36 @@ def test_fit_reads_only_the_written_prefix_and_reuses_each_models_scores(prior):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     model, it, ll, marginal = jax.jit(jax.vmap(lambda d: _steps_reference(key, prior, d, mask, p)))(data)
     for a, b in zip(jax.tree.leaves(whole[0]), jax.tree.leaves(model), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=0, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(whole[1].iterations), np.asarray(it))
     assert np.asarray(it).min() >= 1
-    np.testing.assert_array_equal(np.asarray(whole[1].final_loglik), np.asarray(ll))
-    np.testing.assert_array_equal(np.asarray(whole[1].marginal_loglik), np.asarray(marginal))
+    np.testing.assert_allclose(np.asarray(whole[1].final_loglik), np.asarray(ll), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(whole[1].marginal_loglik), np.asarray(marginal), rtol=1e-6)
     visits = jax.jit(jax.vmap(lambda d, n: em.visit_counts(d, jnp.float32, em.Prefix(n, 50)).hv,
                               in_axes=(0, None)))(data, jnp.int32(5))
     np.testing.assert_array_equal(np.asarray(visits), np.asarray(jax.vmap(lambda d: em.visit_counts(d).hv)(data)))
+
+
+def test_summed_weights_give_the_row_by_row_m_steps_when_every_sum_is_exact(prior):
+    """The M-steps after the first add each distinct transition once with its rows' summed weight
+    (em.distinct_weights): with every weight 1 each count is an exact integer whatever the order, so
+    the fit equals the row-by-row loop bit for bit (any error in which rows a distinct transition
+    stands for, or in the imputation it carries, would move a count by a whole weight)."""
+    data = _prefix_sets(constant_utility=True)
+    w = np.asarray(jax.vmap(em.transition_weights)(data.utility, data.valid, data.first))
+    assert np.all(w[np.asarray(data.valid)] == 1.0)
+    mask = jnp.asarray([True, True, True, True])
+    p = params(0.3)
+    key = jax.random.key(5)
+    fitted, res = jax.jit(jax.vmap(lambda d: em.fit_hard(key, prior, d, mask, mask, p, track_objective=False,
+                                                         prefix=em.Prefix(jnp.int32(5), 50))))(data)
+    model, it, _, _ = jax.jit(jax.vmap(lambda d: _steps_reference(key, prior, d, mask, p)))(data)
+    assert np.asarray(it).min() >= 2
+    np.testing.assert_array_equal(np.asarray(res.iterations), np.asarray(it))
+    for a, b in zip(jax.tree.leaves(fitted), jax.tree.leaves(model), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert res.hv_assign.shape == data.valid.shape  # the last imputation comes back row by row
+    assert not np.any(np.asarray(res.hv_assign)[~np.asarray(data.valid)])
 
 
 def test_distinct_transitions_give_the_scores_bit_for_bit(prior):

@@ -283,16 +283,19 @@ def _golden_data(seed, n=300):
                           jnp.asarray(r.random(n) < 0.9), jnp.asarray(np.arange(n) % 100 == 0))
 
 
-# SHA-256 of float32 fits and policy tables computed by the engine at b09cb49 (before em.tying and
-# agent.horizon existed), CPU with the package's AVX pin. tying=none and horizon=1 must reproduce
-# them bit for bit. An intended change of the EM arithmetic (e.g. another summation order) changes
-# them: regenerate with the code of this test on the new engine and say why in the commit.
+# SHA-256 of float32 fits and policy tables, CPU with the package's AVX pin: the policies of the two
+# priors computed by the engine at b09cb49 (before em.tying and agent.horizon existed), the fits and
+# their policies by the engine whose M-steps after the first add each distinct transition's summed
+# weight (issue 21, 2026-12-24: another summation order than b09cb49's, so new fit digests; the
+# policy of the hv0_mle fit kept its bits). tying=none and horizon=1 must reproduce them bit for bit.
+# An intended change of the EM arithmetic changes them: regenerate with the code of this test on the
+# new engine and say why in the commit.
 GOLDEN = {
-    "fit_map": "4aa17b392aa3cdbd23467a2263ad9d6863fd64ef4c08dfcb2b650ba4b21afe03",
-    "policy_map": "0f9024c91c4817260028bd565e673315890200249ab62dfe272b45354b2d8084",
-    "fit_hv0_mle": "09d0e569059403901af434edb2321da744613c2dcf99ec2a92732c699dd9a67b",
+    "fit_map": "be8334fedd3c9b3280117bf7070530eec410467c707151392902320fc11c410d",
+    "policy_map": "c9e5e8310a989339270910ee3b37f72c7b6e717f971281927923fb08a0636425",
+    "fit_hv0_mle": "779526798a162b8fa72122ea0b01807b5e475f9643e71195d36a12a4079d6db8",
     "policy_hv0_mle": "8529809b331342e86745f53f29a72faa0759fcda3b2048e761582fed04a4ac4c",
-    "fit_posterior": "51646beeb6f7f63ecf6d0770cf6d7e37b55f8b16913e939e7d8a2c11be89b773",
+    "fit_posterior": "1218d9d6dde342da17441b6206692f7378aef7cb43c6edd53e2c8f358add18bd",
     "policy_prior": "a2244f5a72b1a3c917352ffab7bbe703f2168e5a4cb3193046f27bc554bd8633",
     "policy_prior_p065": "76c4a9b4befdadff178df4dba1f7b85c99a46b7cc1d0dbf455dae8a527a3066e",
 }

@@ -474,9 +474,10 @@ class Distinct(NamedTuple):
 
     Hard EM's E-step is a function of ``(x_i, a_i, x'_i)`` alone under a fixed model, so it is
     computed once per distinct transition and gathered back (:func:`_distinct_scores`): the same
-    elementwise operations on the same integers, so the same bits as :func:`_scores`. The M-step's
-    weighted counts still add the rows one by one, in row order (summing weights per distinct
-    transition first would round differently).
+    elementwise operations on the same integers, so the same bits as :func:`_scores`. Its imputation
+    is then one value per distinct transition, so the M-steps after the first add each distinct
+    transition once with the summed weight of its rows (:func:`distinct_weights`): the same counts,
+    up to the order of the float additions (docs/model-choices.md, "Determinism").
 
     Attributes:
       rows: :class:`Rows` [M] (M = N rounded up to whole ``DISTINCT_CHUNK``), the distinct
@@ -540,11 +541,36 @@ def distinct(data: Transitions, prefix: Prefix | None = None) -> Distinct:
     return Distinct(rows, inverse, inside, chunks)
 
 
+def _distinct_row_scores(model: DDN, dist: Distinct):
+    """The scores of each distinct transition of ``dist``, float[M, 2] (0 past its ``chunks``): the rows of
+    :func:`_score_rows` of ``dist.rows``."""
+    return _per_transition(lambda d: _score_rows(model, d), dist.rows, Prefix(dist.chunks, DISTINCT_CHUNK),
+                           jax.ShapeDtypeStruct((2,), model.hv.dtype))
+
+
+def _rows_of(dist: Distinct, per_distinct, fill):
+    """A per-distinct-transition array [M, ...] gathered back to the data set's rows [N, ...] (``fill``
+    past the :class:`Prefix`)."""
+    inside = dist.inside.reshape(dist.inside.shape + (1,) * (per_distinct.ndim - 1))
+    return jnp.where(inside, per_distinct[dist.inverse], jnp.asarray(fill, per_distinct.dtype))
+
+
 def _distinct_scores(model: DDN, dist: Distinct):
     """:func:`_scores` of the data set of ``dist`` (the same bits), scoring each distinct transition once."""
-    s = _per_transition(lambda d: _score_rows(model, d), dist.rows, Prefix(dist.chunks, DISTINCT_CHUNK),
-                        jax.ShapeDtypeStruct((2,), model.hv.dtype))
-    return jnp.where(dist.inside[:, None], s[dist.inverse], jnp.zeros((), s.dtype))
+    return _rows_of(dist, _distinct_row_scores(model, dist), 0)
+
+
+def distinct_weights(dist: Distinct, weights) -> Array:
+    """float[M]: the summed weight of the rows of each distinct transition of ``dist`` (0 for the padding).
+
+    ``W_d = sum_{i: d(i) = d} w_i`` over the rows before the :class:`Prefix`, added in row order.
+    A hard imputation is one value per distinct transition after E-step 0, so the M-step's weighted
+    counts ``sum_i w_i 1[cell_i = cell]`` (SPEC §5) equal ``sum_d W_d 1[cell_d = cell]``: 1,000 rows
+    become about 100-150 additions per table (issue 21), the sums in another order.
+    """
+    m = dist.rows.x.shape[0]
+    w = jnp.where(dist.inside, weights, jnp.zeros((), weights.dtype))
+    return jnp.zeros((m,), weights.dtype).at[dist.inverse].add(w, wrap_negative_indices=False)
 
 
 def _log_prior_from_logs(log_hv0, log_hv1, log_cpts, prior: DDN, parents, children, kappa,
@@ -910,8 +936,8 @@ def _change_of_children(a: DDN, b: DDN) -> Array:
 
 class _HardCarry(NamedTuple):
     model: DDN
-    scores: Array  # float[N, 2]: the per-transition scores of ``model`` (its E-step and log-likelihoods)
-    hv_assign: Array  # int32[N]
+    scores: Array  # float[M, 2]: the scores of ``model`` per distinct transition (its E-step and log-likelihoods)
+    hv_assign: Array  # int32[M]: the last imputation per distinct transition (before the loop: 0)
     iterations: Array  # int32
     change: Array  # float
     running: Array  # bool
@@ -944,10 +970,14 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
     ``jnp.where`` on its own ``running`` flag, so vmapped and per-seed fits agree.
 
     What no imputation changes is computed once per fit (issue 21): the distinct transitions
-    (:func:`distinct`; each E-step scores every distinct ``(x, a, x')`` once and gathers the rows'
-    scores back) and every row's cells in one flat table of counts (:func:`flat_index`; each M-step
-    is one scatter, :func:`_flat_counts`, then :func:`m_step`'s blend). Both give the bits of
-    :func:`e_step` and :func:`m_step` (``tests/test_em.py``).
+    (:func:`distinct`; each E-step scores every distinct ``(x, a, x')`` once, the bits of
+    :func:`e_step`), every row's and every distinct transition's cells in one flat table of counts
+    (:func:`flat_index`; each M-step is one scatter, :func:`_flat_counts`, then :func:`m_step`'s
+    blend) and the summed weight of each distinct transition (:func:`distinct_weights`). M-step 0
+    imputes from IP_HV row by row and adds every row (the bits of :func:`m_step`); the later M-steps,
+    whose imputation is one value per distinct transition, add each distinct transition once with its
+    summed weight: the same counts with the additions in another order, so they and the
+    log-likelihoods may differ from :func:`m_step`'s in the last bits (``tests/test_em.py``).
 
     Args:
       key: PRNG key (``init = "sample"``); prior: DDN (the CPTs before the HV, h = 0 slices);
@@ -989,26 +1019,39 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
     index = flat_index(data, prefix)
     weights = transition_weights(data.utility, data.valid, data.first).astype(dtype)
     hv_total = _flat_total(index, weights, dtype, prefix, extra)  # extra's counts start the scatters
+    # The M-steps after the first: each distinct transition once, with its rows' summed weight (the
+    # HV table's totals too, so that a state whose rows all impute HV = 1 gets ones == total exactly).
+    summed = distinct_weights(dist, weights)
+    by_distinct = Prefix(dist.chunks, DISTINCT_CHUNK)
+    cells = flat_index(dist.rows, by_distinct)
+    summed_total = _flat_total(cells, summed, dtype, by_distinct, extra)
 
-    def m_step_of(z):
-        """:func:`m_step` (the same bits) from the flat counts of the imputation ``z``."""
-        ones, counts = _flat_counts(index, weights, z, dtype, prefix, extra)
-        return _blend(prior, hv_total, ones, counts, parents, children, kappa, update_hv0, None, hv_estimator,
+    def blend(total, ones, counts):
+        return _blend(prior, total, ones, counts, parents, children, kappa, update_hv0, None, hv_estimator,
                       *tying_args)
 
-    z0 = initial_assignment(key, data.ip_hv, data.valid, init)  # E-step 0, M-step 0 (as _start)
+    def m_step_of(z):
+        """:func:`m_step` (the same bits) from the flat counts of the row imputation ``z`` (int32[N])."""
+        return blend(hv_total, *_flat_counts(index, weights, z, dtype, prefix, extra))
+
+    def m_step_distinct(z):
+        """:func:`m_step` of the imputation ``z`` (int32[M]) of the distinct transitions (the same counts,
+        added in another order: :func:`distinct_weights`)."""
+        return blend(summed_total, *_flat_counts(cells, summed, z, dtype, by_distinct, extra))
+
+    z0 = initial_assignment(key, data.ip_hv, data.valid, init)  # E-step 0, M-step 0 (as _start), row by row
     m0 = m_step_of(z0)
-    # Each model's per-transition scores are computed once: its log-likelihood, then the next
+    # Each model's scores are computed once per distinct transition: its log-likelihood, then the next
     # E-step (and, for the last model, the marginal log-likelihood) read them.
-    s0 = _distinct_scores(m0, dist)
-    ll0 = _picked_sum(s0, weights, z0)
+    s0 = _distinct_row_scores(m0, dist)
+    ll0 = _picked_sum(_rows_of(dist, s0, 0), weights, z0)
     obj0 = ll0 + prior_term(m0)
     steps = jnp.arange(max_iters + 1)
 
     carry = _HardCarry(
         model=m0,
         scores=s0,
-        hv_assign=z0,
+        hv_assign=jnp.zeros(summed.shape, jnp.int32),
         iterations=jnp.zeros((), jnp.int32),
         change=jnp.full((), jnp.inf, dtype),
         running=jnp.asarray(max_iters > 0),
@@ -1017,12 +1060,14 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
     )
 
     def body(c: _HardCarry) -> _HardCarry:
-        z = _assign(c.scores, data)  # e_step(c.model, data)
-        model = m_step_of(z)
+        z = (c.scores[:, 1] > c.scores[:, 0]).astype(jnp.int32)  # e_step(c.model, data), per distinct transition
+        model = m_step_distinct(z)
         change = _change_of_children(model, c.model)  # max_parameter_change(model, c.model)
         it = c.iterations + 1
-        scores = _distinct_scores(model, dist)
-        ll = _picked_sum(scores, weights, z)  # complete_loglik(model, data, weights, z)
+        scores = _distinct_row_scores(model, dist)
+        # complete_loglik(model, data, weights, z), row by row (a sum over the distinct transitions would
+        # depend on which rows past a Prefix are read: their order, not their zero weights).
+        ll = _picked_sum(_rows_of(dist, scores, 0), weights, _rows_of(dist, z, 0))
         obj = ll + prior_term(model)
         new = _HardCarry(
             model=model,
@@ -1042,11 +1087,13 @@ def fit_hard(key, prior: DDN, data: Transitions, parents, children, params: EMPa
         iterations=out.iterations,
         loglik=out.loglik,
         final_loglik=out.loglik[-1],
-        marginal_loglik=jnp.sum(weights * jax.nn.logsumexp(out.scores, axis=1)),  # of out.model
+        marginal_loglik=jnp.sum(weights * jax.nn.logsumexp(_rows_of(dist, out.scores, 0), axis=1)),  # of out.model
         converged=out.change <= tol,
         max_change=out.change,
         objective=out.objective,
-        hv_assign=out.hv_assign,
+        # The last imputation row by row (E-step 0's if the loop ran no iteration).
+        hv_assign=jnp.where(out.iterations > 0, _rows_of(dist, out.hv_assign, 0) * jnp.asarray(data.valid, jnp.int32),
+                            z0),
     )
     return out.model, result
 
