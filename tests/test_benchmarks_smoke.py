@@ -158,3 +158,52 @@ def test_em_blocks_counts_the_lane_iterations_of_each_block_order():
     assert c["seed order"] == (6 + 6 + 4) + (8 + 8)  # [1, 3] [1, 3] [2]; [1, 4] [1, 4]
     assert c["last fit order"] == (6 + 6 + 4) + (8 + 2)  # epoch 1 by the last fits: seeds 1, 3, 0, 2
     assert c["oracle"] == (6 + 4 + 2) + (8 + 2)
+
+
+def test_compile_split_reads_the_stages_of_each_function_from_the_logs():
+    """benchmarks/compile_split.py: JAX's compile log (tracing, MLIR) and XLA:CPU's timers (HLO passes,
+    LLVM) of the same function add up per function, a message logged twice counts once, and another
+    function's lines stay apart."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import compile_split
+
+    log = "\n".join([
+        "WARNING:2026-12-24 07:18:47,497:jax._src.dispatch:204: Finished tracing fn for jit in 2.5 sec",
+        "Finished tracing fn for jit in 2.5 sec",  # JAX's logging prints the message twice: counted once
+        "Finished jaxpr to MLIR module conversion jit(fn) in 0.5 sec",
+        "I1224 07:23:42.487711 13124 cpu_compiler.cc:1269] Running HLO passes on [jit_fn] for CPU time: "
+        "1.71 s (1707472 us) (cumulative: 1.85 s, max: 1.71 s, #called: 21)",
+        "I1224 07:23:49.883007 13124 cpu_compiler.cc:2094] Compiling [jit_fn] for CPU using JIT time: "
+        "7.4 s (7395025 us) (cumulative: 8.91 s, max: 7.4 s, #called: 21)",
+        "Finished tracing reset for jit in 0.25 sec",
+    ])
+    got = compile_split.parse(log)
+    assert set(got) == {"fn", "reset"}
+    assert got["fn"]["trace"] == 2.5 and got["fn"]["mlir"] == 0.5
+    assert abs(got["fn"]["hlo_passes"] - 1.707472) < 1e-9 and abs(got["fn"]["llvm"] - 7.395025) < 1e-9
+    assert abs(got["fn"]["total"] - (2.5 + 0.5 + 1.707472 + 7.395025)) < 1e-9
+    assert got["reset"] == {"trace": 0.25, "total": 0.25}
+
+
+
+def test_op_profile_takes_each_events_time_less_the_events_it_encloses():
+    """benchmarks/op_profile.py: self time on one thread, nested events subtracted, threads apart; and
+    only the compiled module's instructions are listed, by self time, with their shape and op_name."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import op_profile
+
+    events = [  # while.1 [0, 100) holds fusion.2 [10, 40) and scatter.3 [50, 60); thread 2 another scatter.3
+        {"ph": "X", "pid": 1, "tid": 1, "name": "while.1", "ts": 0, "dur": 100},
+        {"ph": "X", "pid": 1, "tid": 1, "name": "fusion.2", "ts": 10, "dur": 30},
+        {"ph": "X", "pid": 1, "tid": 1, "name": "scatter.3", "ts": 50, "dur": 10},
+        {"ph": "X", "pid": 1, "tid": 2, "name": "scatter.3", "ts": 20, "dur": 5},
+        {"ph": "i", "pid": 1, "tid": 1, "name": "marker", "ts": 5},
+    ]
+    own, count = op_profile.self_times(events)
+    assert own == {"while.1": 60, "fusion.2": 30, "scatter.3": 15} and count["scatter.3"] == 2
+    hlo = ('  %fusion.2 = f32[32,64]{1,0} fusion(%p), kind=kLoop, metadata={op_name="jit(run)/while/body/add"}\n'
+           '  %scatter.3 = f32[100]{0} scatter(%a, %b, %c), metadata={op_name="jit(run)/scatter-add"}\n')
+    rows = op_profile.summarise(hlo, events, top=5)
+    assert [r["instruction"] for r in rows] == ["fusion.2", "scatter.3"]  # while.1 is not in this module text
+    assert rows[0]["shape"] == "f32[32,64]{1,0}" and rows[0]["op_name"].endswith("/add")
+    assert abs(rows[0]["share"] - 30 / 45) < 1e-4 and rows[1]["count"] == 2
