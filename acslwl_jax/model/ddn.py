@@ -760,14 +760,19 @@ def argmax_by_action(eu) -> tuple:
     """:func:`argmax_action` of an EU table with the action first (float[55, ...], :func:`eu_by_action`):
     ``(action int32[..., 2], meu float[...])``, bit for bit.
 
-    An elementwise running maximum over the 55 slices in action order, replaced only by a strictly
-    larger EU: of equal EU the lowest flat index wins (SPEC §2), and MEU is the EU of that action.
+    An elementwise maximum over the 55 slices, as a balanced tree of pairwise choices between
+    neighbouring runs of actions (6 levels, not a chain of 54: a fused chain that deep makes deep
+    code for XLA to emit): the right run wins only with a strictly larger EU, so of equal EU the
+    lowest flat index wins (SPEC §2), and MEU is the EU of that action.
     """
-    best, index = eu[0], jnp.zeros(eu.shape[1:], jnp.int32)
-    for a in range(1, eu.shape[0]):
-        take = eu[a] > best
-        best = jnp.where(take, eu[a], best)
-        index = jnp.where(take, jnp.int32(a), index)
+    pairs = [(eu[a], jnp.full(eu.shape[1:], a, jnp.int32)) for a in range(eu.shape[0])]
+    while len(pairs) > 1:
+        merged = []
+        for (va, ia), (vb, ib) in zip(pairs[0::2], pairs[1::2], strict=False):  # a's indices are below b's
+            take = vb > va
+            merged.append((jnp.where(take, vb, va), jnp.where(take, ib, ia)))
+        pairs = merged + pairs[len(merged) * 2:]  # an odd run out joins the next level as it is
+    best, index = pairs[0]
     return jnp.stack([index // N_SA, index % N_SA], axis=-1).astype(jnp.int32), best
 
 
