@@ -40,8 +40,9 @@ def test_same_runs_pass_and_one_ulp_fails(tmp_path):
     d = _run_dir(tmp_path / "d", 0.25, cpt2)
     diff = _same_run(a, c)
     assert diff.returncode == 1 and "seeds.parquet: column rate differs" in diff.stdout, diff.stdout
+    assert "max relative 1.2e-07" in diff.stdout  # one float32 ulp of 0.25, relative
     diff = _same_run(a, d)
-    assert diff.returncode == 1 and "cpts: cpt_D differs" in diff.stdout, diff.stdout
+    assert diff.returncode == 1 and "cpts: cpt_D differs (max relative" in diff.stdout, diff.stdout
 
 
 def test_a_streamed_run_is_compared_by_its_shards(tmp_path):
