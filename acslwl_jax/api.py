@@ -38,6 +38,7 @@ import numpy as np
 import pandas as pd
 
 from acslwl_jax.config import Config, ConfigError, config_to_dict, load_config
+from acslwl_jax.engine import compiled
 from acslwl_jax.output.aggregate import AggregateError, format_table  # noqa: F401  (public here)
 from acslwl_jax.output.store import DONE, RunDirError
 
@@ -286,6 +287,7 @@ def run_phase1(config: Any = None, overrides: Sequence[str] = (), *, progress: A
     """
     cfg = resolve(config, overrides)
     set_precision(cfg)
+    compiled.release_if_near_map_limit()
     return _phase1(cfg, _printer(progress))
 
 
@@ -425,6 +427,9 @@ def _run(cfg: Config, overrides: list[str], progress: Any, stream_dir: pathlib.P
     rows and CPTs into that directory (:func:`acslwl_jax.output.stream.run_streaming`: memory grows
     with ``experiment.chunk_size``, not with ``n_seeds``) and the result holds no tables (None)."""
     set_precision(cfg)
+    # Before this run compiles: a long-lived process (an in-process sweep, a notebook) drops the
+    # executables of earlier runs once it nears the kernel's limit on memory maps (engine/compiled.py).
+    compiled.release_if_near_map_limit()
     import jax
 
     from acslwl_jax import params
