@@ -14,7 +14,8 @@ configurations of different shapes, or a notebook, reaches the limit after a few
 ``fraction`` of its limit it drops JAX's caches of traced and compiled functions
 (``jax.clear_caches``), so their kernels are unmapped. A function used again is compiled again
 (or loaded from the persistent cache) into the same executable: results do not change, only the
-time of that first call. Where ``/proc`` is not there (not Linux) nothing is done.
+time of that first call. Where ``/proc`` is not there (not Linux) nothing is done. The module
+reads the kernel's counters of this process, never a run's files (engine/ knows no files).
 """
 from __future__ import annotations
 
