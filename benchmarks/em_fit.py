@@ -5,9 +5,10 @@ default run (all seeds traced), each with the run's final related set as parents
 For each number of epochs played E in ``--epochs``, the rows past E epochs are emptied (as the
 engine's buffer before epoch E) and ``em.fit_hard`` runs with ``em.Prefix(E, 100)`` (the engine's
 settings: kappa, tol and max_iters of the default configuration, ``track_objective=False``)
-through ``batching.blocked`` (blocks of 32 vmapped seeds, as ``run_phase2``), one worker; median
+through ``batching.blocked`` (blocks of 32 vmapped seeds, as ``run_phase2``; ``--lanes`` sets another
+block size, ``batching.LANES``, for this process only), one worker; median
 and minimum of ``--reps`` calls after a warm-up. Each row also gives the fits' iterations (mean,
-maximum, the mean over blocks of 32 of the block's maximum: the vmapped while loop runs a block
+maximum, the mean over blocks of the block's maximum: the vmapped while loop runs a block
 to its slowest seed, and the histogram: seeds per iteration count) and the time of the agent's
 tables of the fitted models (``engine.epoch.agent_of``: the MEU policy and the surprise tables,
 built after every fit), timed the same way. Prints one JSON line, also written to ``--out``.
@@ -38,6 +39,7 @@ def main() -> None:
     ap.add_argument("--epochs", default="1,3,10", help="epochs played (prefix chunks), comma-separated")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--out", default="benchmarks/results/em_fit.json")
+    ap.add_argument("--lanes", type=int, default=None, help="seeds per vmapped block (default: the engine's LANES)")
     a = ap.parse_args()
 
     import jax
@@ -50,6 +52,9 @@ def main() -> None:
     from acslwl_jax.model import em
 
     data, mask, _ = real_data(a.seeds, tying="none")
+    if a.lanes is not None:  # after the default run that real_data plays, before the fits compile
+        batching.LANES = a.lanes
+    lanes = batching.LANES
     cfg = load_config(overrides={"experiment.n_seeds": a.seeds})
     static, phase, _ = params.phase2_inputs(cfg)
     prior = params.paper_prior(cfg)
@@ -81,15 +86,16 @@ def main() -> None:
         times = timed(fit, (keys, d, mask), jnp.int32(epochs))
         agent_times = timed(tables, (out[0],))
         it = np.asarray(out[1].iterations)
+        whole = it[: it.size // lanes * lanes]  # the full blocks
         rows.append(dict(epochs=epochs, median_s=statistics.median(times), min_s=min(times),
                          per_fit_ms=1e3 * statistics.median(times) / a.seeds,
                          iterations_mean=float(it.mean()), iterations_max=int(it.max()),
-                         iterations_block_max_mean=float(it[: it.size // 32 * 32].reshape(-1, 32).max(1).mean()),
+                         iterations_block_max_mean=float(whole.reshape(-1, lanes).max(1).mean()),
                          iterations_histogram=np.bincount(it).tolist(),
                          agent_tables_median_s=statistics.median(agent_times), agent_tables_min_s=min(agent_times),
                          agent_tables_per_seed_ms=1e3 * statistics.median(agent_times) / a.seeds))
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    doc = dict(n_seeds=a.seeds, commit=commit, engine=acslwl_jax.__file__, rows=rows)
+    doc = dict(n_seeds=a.seeds, lanes=lanes, commit=commit, engine=acslwl_jax.__file__, rows=rows)
     print(json.dumps(doc))
     with open(a.out, "w") as f:
         json.dump(doc, f, indent=1)
