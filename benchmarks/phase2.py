@@ -49,6 +49,16 @@ def memoised() -> bool:
     return False
 
 
+def threefry_lowering() -> str:
+    """Which CPU lowering of JAX's Threefry hash the engine registered (an engine before
+    ``acslwl_jax.model.threefry`` used JAX's own, the rolled loop)."""
+    try:
+        from acslwl_jax.model import threefry
+    except ImportError:
+        return "rolled"
+    return "unrolled" if threefry.UNROLLED else "rolled"
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", type=int, default=2048)
@@ -102,7 +112,8 @@ def main() -> None:
            "cpu_per_wall": cpu_s / sum(walls),
            "epoch_s": epoch_s, "epochs_1_on_s": float(sum(epoch_s[1:])),
            "seed_epochs_per_s": seed_epochs / wall, "seed_steps_per_s": seed_epochs * static.t_max / wall,
-           "em_share_per_epoch": np.asarray(batch.summary.em_ran).mean(axis=0).round(3).tolist()}
+           "em_share_per_epoch": np.asarray(batch.summary.em_ran).mean(axis=0).round(3).tolist(),
+           "threefry": threefry_lowering()}
     line = json.dumps(out)
     print(line)
     if args.out:

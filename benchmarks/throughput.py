@@ -78,10 +78,13 @@ def engine_run(args, isa_label: str, run: dict | None = None, checkpoint=lambda:
     Parts listed in ``args.skip`` are left out (their fields are then empty or null);
     ``checkpoint()`` is called after each part (the caller writes the partial JSON).
     """
-    print(f"engine, {isa_label}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}", flush=True)
+    from acslwl_jax.model import threefry
+
+    lowering = "unrolled" if threefry.UNROLLED else "rolled"
+    print(f"engine, {isa_label}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, Threefry {lowering}", flush=True)
     run = {} if run is None else run
     run.update({"isa": isa_label, "xla_flags": os.environ.get("XLA_FLAGS", ""),
-                "deterministic": os.environ.get("ACSLWL_DETERMINISTIC", "1") != "0",
+                "deterministic": os.environ.get("ACSLWL_DETERMINISTIC", "1") != "0", "threefry": lowering,
                 "backend": jax.default_backend(), "device_kind": jax.devices()[0].device_kind,
                 "step": [], "em": [], "pipeline": None, "profile": None,
                 "peak_rss_mb": peak_rss_mb()})
