@@ -56,6 +56,24 @@ run()
 """
 
 
+# Runs the CLI with the process held once phase1.json is in its staging directory (store.write_json
+# sleeps after writing it), so that a kill lands between phase1.json and the commit: that window is
+# otherwise the ~40 ms the remaining files take to write, which a poll can miss.
+HOLD_AFTER_PHASE1 = """
+import sys, time
+from acslwl_jax.output import store
+write_json = store.write_json
+def held(obj, path, *args, **kwargs):
+    write_json(obj, path, *args, **kwargs)
+    if str(path).endswith("phase1.json"):
+        time.sleep(600)
+store.write_json = held
+sys.argv = ["acslwl-run"] + sys.argv[1:]
+from acslwl_jax.cli import run
+run()
+"""
+
+
 def cli(*args, cwd=None, umask=0o022, **kw):
     return subprocess.run([sys.executable, "-m", "acslwl_jax.cli", *args], capture_output=True, text=True,
                           timeout=600, cwd=cwd, env=ENV, umask=umask, **kw)
@@ -182,12 +200,15 @@ def test_sigkill_of_real_runs_never_leaves_a_false_done(tmp_path):
     beside a later paper-prior run's DONE."""
     rng = random.Random(4)
     out = tmp_path / "K"
-    learned = popen(*TINY, "agent.initial_ddn=learned", "phase1.steps=2000", f"output.dir={out}", cwd=tmp_path)
+    learned = subprocess.Popen([sys.executable, "-c", HOLD_AFTER_PHASE1, *TINY, "agent.initial_ddn=learned",
+                                "phase1.steps=2000", f"output.dir={out}"], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=ENV, umask=0o022)
     t0 = time.monotonic()
     while not list(out.glob(store.STAGING_PREFIX + "*/phase1.json")):
         assert learned.poll() is None, learned.communicate()
         assert time.monotonic() - t0 < 300
         time.sleep(0.05)
+    assert learned.poll() is None  # held after phase1.json, before the other files and the commit
     learned.send_signal(signal.SIGKILL)
     learned.wait(30)
     assert not (out / "DONE").exists() and not (out / "phase1.json").exists()
