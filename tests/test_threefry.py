@@ -99,3 +99,10 @@ def test_a_run_is_the_same_with_either_lowering(tmp_path):
     same = subprocess.run([sys.executable, str(ROOT / "scripts" / "same_run.py"), str(dirs["unrolled"]),
                            str(dirs["rolled"])], capture_output=True, text=True, timeout=120)
     assert same.returncode == 0 and same.stdout.strip().endswith("same"), same.stdout + same.stderr
+
+
+def test_an_unknown_choice_warns_naming_the_allowed_values():
+    proc = subprocess.run([sys.executable, "-c", "import acslwl_jax.model.threefry as t; print(t.UNROLLED)"],
+                          capture_output=True, text=True, timeout=120, env=_env(ACSLWL_THREEFRY="unroled"), cwd=ROOT)
+    assert proc.returncode == 0 and proc.stdout.strip() == "True", proc.stderr
+    assert "ACSLWL_THREEFRY='unroled' is not one of ('unrolled', 'rolled'); using 'unrolled'" in proc.stderr

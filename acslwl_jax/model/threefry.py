@@ -19,7 +19,8 @@ package, and any other JAX code in the same process, uses it once ``acslwl_jax.m
 anything that imports it) is imported.
 
 ``ACSLWL_THREEFRY=rolled`` in the environment before the import keeps JAX's own lowering (the
-same numbers). :data:`UNROLLED` says which lowering is registered.
+same numbers); ``unrolled`` (the default) registers this one, and any other value warns, naming the
+two, and registers it. :data:`UNROLLED` says which lowering is registered.
 
 Only public JAX names are used: ``jax.extend.random.threefry2x32_p`` and
 ``jax.interpreters.mlir.register_lowering`` / ``lower_fun``.
@@ -28,6 +29,7 @@ Only public JAX names are used: ``jax.extend.random.threefry2x32_p`` and
 from __future__ import annotations
 
 import os
+import warnings
 
 import numpy as np
 from jax.extend.random import threefry2x32_p
@@ -72,8 +74,14 @@ def _hash(key1, key2, x1, x2):
     return list(threefry2x32(key1, key2, x1, x2))
 
 
+LOWERINGS = ("unrolled", "rolled")  # the values of ACSLWL_THREEFRY
+
+
 def _register() -> bool:
-    if os.environ.get("ACSLWL_THREEFRY", "unrolled") == "rolled":
+    choice = os.environ.get("ACSLWL_THREEFRY", "unrolled")
+    if choice not in LOWERINGS:
+        warnings.warn(f"ACSLWL_THREEFRY={choice!r} is not one of {LOWERINGS}; using 'unrolled'", stacklevel=2)
+    if choice == "rolled":
         return False
     mlir.register_lowering(threefry2x32_p, mlir.lower_fun(_hash, multiple_results=True), platform="cpu")
     return True
